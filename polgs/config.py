@@ -33,6 +33,14 @@ class FitConfig:
     warmup: int = 1000  # iterations before L_pol and the specular lobe switch on (official 1000)
     eta: float | None = None  # refractive index of the pBRDF (None: the dataset's, else 1.5)
     detach_pol_colors: bool = True  # s1/s2 use detached C and L_r, so L_pol moves geometry only (official)
+    lobe: Literal["official", "fresnel"] = "official"  # s0 = C + L_r (official) or C T+ + R+ E (Fresnel-weighted, HDR E)
+    env_activation: Literal["auto", "sigmoid", "exp"] = "auto"  # cube-map activation (auto: exp for fresnel, else sigmoid)
+    pol_loss: Literal["l1", "normalized"] = "l1"  # L1(s1)+L1(s2) (official) or the same divided by GT s0 (DoP scale)
+    lambda_aop: float = 0.0  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware)
+    aop_branch: Literal["min", "pbrdf", "specular"] = "min"  # which AoP branch the azimuth loss enforces
+    aop_dop_min: float = 0.02  # pixels with GT DoP below this carry no AoP (azimuth loss weight 0)
+    lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
+    threads: int = 0  # Dr.Jit CPU threads (0: all cores); 1 makes LLVM runs bit-reproducible (no atomics races)
     n_init: int = 20000  # surfels seeded on the visual hull
     hull_grid: int = 96  # voxels per side when carving the visual hull
     env_resolution: int = 64  # cube-map face size (official 128)

@@ -185,6 +185,18 @@ class Dataset(MetaProperties):
         path = self._path(self.views[i], "depth")
         return read_exr(path)["Z"]
 
+    def split_stokes(self, i: int, part: str) -> np.ndarray | None:
+        """Stokes [4, H, W, C] of the 'diffuse' or 'specular' part (`polsynth render --split`), None without."""
+        v = self.views[i]
+        if part not in v.files:
+            return None
+        path = self._path(v, part)
+        try:
+            s = stack_channels(read_exr(path), stokes_channel_names(self.colors), str(path))
+        except KeyError as e:
+            raise DatasetError(str(e).strip('"')) from None
+        return s.reshape(s.shape[0], s.shape[1], 4, len(self.colors)).transpose(2, 0, 1, 3)
+
     def image(self, i: int, kind: str) -> np.ndarray:
         """An extra image of a view by kind (e.g. 'diffuse', 'specular' Stokes; 'polarizer' I_a)."""
         path = self._path(self.views[i], kind)

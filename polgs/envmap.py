@@ -36,7 +36,7 @@ import numpy as np
 
 from polgs._xp import is_drjit, xp
 
-Activation = Literal["sigmoid", "none"]
+Activation = Literal["sigmoid", "exp", "none"]
 
 
 # ------------------------------------------------------------------------ direction <-> face/(s,t)
@@ -213,8 +213,10 @@ def _logit(p, eps=1e-4):
 class EnvironmentCubemap:
     """A learnable RGB cube map: `texels` (raw, AD leaf), seamless bilinear `lookup`, lat-long I/O.
 
-    resolution: texels per face edge R (official 128). activation: "sigmoid" (official, applied
-    after interpolation) or "none". dtype: "float32" (training) or "float64" (reference tests).
+    resolution: texels per face edge R (official 128). activation, applied after interpolation:
+    "sigmoid" (official: radiance in (0, 1)), "exp" (HDR: any positive radiance, as real environments
+    and the built-in scenes' skies, which reach 100; the physically based lobe needs it because R+ is
+    only 0.04 at normal incidence) or "none". dtype: "float32" (training) or "float64" (reference tests).
     """
 
     lr: float = 0.05  # official Adam learning rate of the cube map
@@ -223,7 +225,7 @@ class EnvironmentCubemap:
         self,
         resolution: int = 128,
         activation: Activation = "sigmoid",
-        texels: np.ndarray | None = None,  # raw values [6, R, R, 3]; None: uniform in [-5, 5] (official)
+        texels: np.ndarray | None = None,  # raw values [6, R, R, 3]; None: random (see below)
         seed: int = 0,
         dtype: Literal["float32", "float64"] = "float32",
     ):
@@ -231,7 +233,7 @@ class EnvironmentCubemap:
 
         if resolution < 2:
             raise ValueError(f"cubemap resolution must be >= 2, got {resolution}")
-        if activation not in ("sigmoid", "none"):
+        if activation not in ("sigmoid", "exp", "none"):
             raise ValueError(f"unknown activation {activation!r}")
         self.resolution = R = int(resolution)
         self.activation = activation
@@ -240,8 +242,9 @@ class EnvironmentCubemap:
         f64 = dtype == "float64"
         self._Float = m.Float64 if f64 else m.Float
         self._Vec = m.Array3f64 if f64 else m.Array3f
-        if texels is None:
-            texels = np.random.default_rng(seed).uniform(-5.0, 5.0, size=(6, R, R, 3))
+        if texels is None:  # sigmoid: uniform in [-5, 5] (official); exp: radiance in [e^-2, 1]
+            lo, hi = (-5.0, 5.0) if activation != "exp" else (-2.0, 0.0)
+            texels = np.random.default_rng(seed).uniform(lo, hi, size=(6, R, R, 3))
         texels = np.asarray(texels, np.float64)
         if texels.shape != (6, R, R, 3):
             raise ValueError(f"texels must be [6, {R}, {R}, 3], got {texels.shape}")
@@ -275,7 +278,7 @@ class EnvironmentCubemap:
         if img.ndim != 3 or img.shape[2] != 3:
             raise ValueError(f"lat-long image must be [H, W, 3], got {img.shape}")
         vals = _latlong_sample(img, texel_directions(resolution), to_world, convention)
-        raw = _logit(vals) if activation == "sigmoid" else vals
+        raw = _logit(vals) if activation == "sigmoid" else np.log(np.maximum(vals, 1e-4)) if activation == "exp" else vals
         return cls(resolution, activation, texels=raw, dtype=dtype)
 
     def to_latlong(self, height: int = 256, width: int | None = None, to_world: np.ndarray | None = None,
@@ -296,6 +299,8 @@ class EnvironmentCubemap:
     def texel_values(self) -> np.ndarray:
         """Activated texel values [6, R, R, 3] (numpy)."""
         raw = self.texels.numpy().astype(np.float64).reshape(6, self.resolution, self.resolution, 3)
+        if self.activation == "exp":
+            return np.exp(raw)
         return 1.0 / (1.0 + np.exp(-raw)) if self.activation == "sigmoid" else raw
 
     # -- lookup
@@ -338,6 +343,8 @@ class EnvironmentCubemap:
         val = (t00 * (1.0 - fu) + t01 * fu) * (1.0 - fv) + (t10 * (1.0 - fu) + t11 * fu) * fv
         if raw or self.activation == "none":
             return val
+        if self.activation == "exp":
+            return dr.exp(val)
         return 1.0 / (1.0 + dr.exp(-val))
 
     def specular(self, ray_d, normal):

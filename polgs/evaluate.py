@@ -33,7 +33,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     eval_dir = run_dir / "eval"
     eval_dir.mkdir(exist_ok=True)
     preds, gts, masks, per_view = [], [], [], []
-    aop_e, dop_e, aop_n, psnrs = [], [], [], []
+    pol_stats, psnrs, diff_s0, spec_s0, gt_diff, gt_spec = [], [], [], [], [], []
     tiles = []
     for i, v in enumerate(gt.views):
         r = read_render(run_dir, v.name)
@@ -46,12 +46,19 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         masks.append(m)
         s_gt_masked = s_gt * m[None, ..., None]
         psnrs.append(M.psnr(r["s"][0], s_gt_masked[0], m))
-        a, d, n = M.polarization_errors(r["s"], s_gt, m)
-        aop_e.append(a * n)
-        aop_n.append(n)
-        dop_e.append(d)
+        st = M.polarization_stats(r["s"], s_gt, m)
+        pol_stats.append(st)
+        pv = M.pooled_polarization([st])
+        diff_s0.append(r["diffuse"])
+        spec_s0.append(r["specular"])
+        gd, gs = gt.split_stokes(i, "diffuse"), gt.split_stokes(i, "specular")
+        if gd is not None and gs is not None:
+            gt_diff.append(gd[0])
+            gt_spec.append(gs[0])
         per_view.append({"view": v.name, "normal_mae_deg": float(err[m].mean()), "psnr_s0": psnrs[-1],
-                         "aop_err_deg": a, "dop_err": d})
+                         "aop_err_deg": pv["aop_err_deg"], "aop_flip_frac": pv["aop_flip_frac"],
+                         "dop_err": pv["dop_err"],
+                         "specular_share": M.specular_share(r["diffuse"], r["specular"], m)})
         heat = _heat(err, m)
         Image.fromarray(heat).save(eval_dir / f"{v.name}_normal_err.png")
         if len(tiles) < 6:
@@ -61,8 +68,9 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     out = {
         "normal_mae_deg": M.normal_mae_deg(preds, gts, masks),
         "psnr_s0": float(np.mean(psnrs)),
-        "aop_err_deg": float(np.sum(aop_e) / max(np.sum(aop_n), 1)),
-        "dop_err": float(np.mean(dop_e)),
+        **M.pooled_polarization(pol_stats),
+        "specular_share": M.specular_share(diff_s0, spec_s0, masks),
+        "gt_specular_share": (M.specular_share(gt_diff, gt_spec, masks) if len(gt_spec) == len(masks) else None),
         "views": len(gt.views),
     }
     mesh_path = run_dir / "mesh.ply"
@@ -96,12 +104,17 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
 def _summary_html(path: Path, m: dict) -> None:
     rows = "".join(f"<tr><td>{k}</td><td>{v:.4g}</td></tr>" for k, v in m.items()
                    if isinstance(v, float))
-    views = "".join(f"<tr><td>{p['view']}</td><td>{p['normal_mae_deg']:.2f}</td><td>{p['psnr_s0']:.2f}</td>"
-                    f"<td>{p['aop_err_deg']:.2f}</td><td>{p['dop_err']:.4f}</td></tr>" for p in m["per_view"])
+    def f(x, fmt):
+        return "–" if x is None else format(x, fmt)
+
+    views = "".join(f"<tr><td>{p['view']}</td><td>{f(p['normal_mae_deg'], '.2f')}</td><td>{f(p['psnr_s0'], '.2f')}</td>"
+                    f"<td>{f(p['aop_err_deg'], '.2f')}</td><td>{f(p['aop_flip_frac'], '.3f')}</td>"
+                    f"<td>{f(p['dop_err'], '.4f')}</td><td>{f(p['specular_share'], '.3f')}</td></tr>"
+                    for p in m["per_view"])
     path.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>polgs eval</title>
 <style>body{{font-family:sans-serif;margin:2em}} td,th{{padding:2px 10px;text-align:right}}</style></head>
 <body><h1>polgs evaluation</h1><table>{rows}</table>
 <p>Rows of summary.png: GT normals | rendered normals | angular error (blue 0°, red ≥ 45°).</p>
 <img src="summary.png" style="image-rendering:pixelated;width:60%">
 <h2>Per view</h2><table><tr><th>view</th><th>normal MAE °</th><th>PSNR s0</th><th>AoP err °</th>
-<th>DoP err</th></tr>{views}</table></body></html>""")
+<th>AoP flip frac</th><th>DoP err</th><th>specular share</th></tr>{views}</table></body></html>""")

@@ -44,6 +44,26 @@ class StepStats:
     l_rgb: float
     l_pol: float
     n: int
+    l_aop: float = 0.0
+
+
+@dataclass
+class ViewRender:
+    """One view's forward pass: Stokes images (TensorXf [H, W, 3]), the raster output, the s0 of each
+    lobe, and the surfel activations it used (the opacity term reuses them)."""
+
+    s0: object
+    s1: object
+    s2: object
+    raster: object
+    specular: object  # s0 of the specular lobe, TensorXf [H, W, 3]
+    diffuse: object  # s0 of the diffuse lobe, TensorXf [H, W, 3]
+    act: object
+    normal: object  # Array3f [H*W], rendered (blended) world normal
+    specular_dominant: object  # Bool [H*W]: the model's polarized specular exceeds its polarized diffuse
+
+    def __iter__(self):  # (s0, s1, s2, raster, specular, diffuse), the tuple render_view used to return
+        return iter((self.s0, self.s1, self.s2, self.raster, self.specular, self.diffuse))
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
@@ -102,6 +122,8 @@ class Trainer:
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self.backend = backend.set_backend(cfg.backend)
+        if cfg.threads > 0:
+            dr.set_thread_count(cfg.threads)
         self.views = load_views(dataset)  # validates everything before training starts
         self.eta = cfg.eta if cfg.eta is not None else float(getattr(dataset, "ior", 1.5))
         self.dev: list[DeviceView] = [to_device(v) for v in self.views]
@@ -114,7 +136,12 @@ class Trainer:
                                         HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
         colors = self._initial_colors(pts)
         self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed)
-        self.env = EnvironmentCubemap(cfg.env_resolution, seed=cfg.seed)
+        self.env = EnvironmentCubemap(cfg.env_resolution, activation=self.env_activation, seed=cfg.seed)
+        self.aop_targets = None
+        if cfg.lambda_aop > 0:
+            from .azimuth import make_target
+
+            self.aop_targets = [make_target(v, cfg.aop_dop_min) for v in self.views]
         params = dict(self.model.params)
         dr.enable_grad(self.env.texels)
         params["envmap"] = self.env.texels
@@ -129,6 +156,11 @@ class Trainer:
         self._stop = False
 
     # ----------------------------------------------------------------------------------- set-up
+    @property
+    def env_activation(self) -> str:
+        a = self.cfg.env_activation
+        return ("exp" if self.cfg.lobe == "fresnel" else "sigmoid") if a == "auto" else a
+
     def _initial_colors(self, pts: np.ndarray) -> np.ndarray:
         """Mean s0 of the views that see each seed point (inside their masks), else grey."""
         acc = np.zeros((len(pts), 3))
@@ -153,13 +185,13 @@ class Trainer:
             self.order = list(self.rng.permutation(len(self.dev)))
         return int(self.order.pop())
 
-    def render_view(self, dv: DeviceView, it: int | None = None):
-        """Forward pass of one view: (s0, s1, s2 as TensorXf [H, W, C], raster output, specular, diffuse)."""
-        from .pbrdf import render_stokes, safe_normalize
+    def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
+        """Forward pass of one view (it: the iteration, None after training: everything on)."""
+        from .pbrdf import safe_normalize, shade
         from .raster import render
 
         m = backend.ad()
-        act = self._act = self.model.activated()  # step() reuses it for the opacity term
+        act = self.model.activated()
         N = dr.width(act.opacities)
         feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
         out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
@@ -172,29 +204,45 @@ class Trainer:
             L = self.env.specular(dv.ray_d, safe_normalize(nrm)) * alpha
         else:
             L = dr.zeros(m.Array3f, H * W)
-        s0, s1, s2 = render_stokes(nrm, dv.ray_d, dv.up, C, L, eta=self.eta,
-                                   detach_pol_colors=self.cfg.detach_pol_colors)
+        sh = shade(nrm, dv.ray_d, dv.up, C, L, eta=self.eta, detach_pol_colors=self.cfg.detach_pol_colors,
+                   fresnel_weights=self.cfg.lobe == "fresnel")
         T = m.TensorXf
         img = lambda v: T(dr.ravel(v), shape=(H, W, 3))  # noqa: E731
-        return img(s0), img(s1), img(s2), out, img(L), img(C)
+        # the AoP branch the model predicts: the specular one where its polarized radiance dominates
+        pd = dr.detach(sh.polarized)
+        spec_dom = (pd[0] + pd[1] + pd[2]) < 0
+        return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
+                          spec_dom)
 
     def step(self, it: int) -> StepStats:
         from . import losses as Lo
 
         cfg = self.cfg
-        dv = self.dev[self._next_view()]
-        s0, s1, s2, out, _, _ = self.render_view(dv, it)
+        idx = self._next_view()
+        dv = self.dev[idx]
+        r = self.render_view(dv, it)
+        s0, s1, s2, out = r.s0, r.s1, r.s2, r.raster
         l_rgb, l_win = windowed_losses(cfg, it, s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
                                        dv.s0_crop)
         loss = l_rgb + l_win
-        l_pol = None
+        l_pol = l_aop = None
         if cfg.use_pol and it >= cfg.warmup:
-            l_pol = Lo.stokes_loss(s1, s2, dv.s1, dv.s2, dv.mask)
+            if cfg.pol_loss == "normalized":
+                l_pol = Lo.normalized_stokes_loss(s1, s2, dv.s1, dv.s2, dv.s0, dv.mask)
+            else:
+                l_pol = Lo.stokes_loss(s1, s2, dv.s1, dv.s2, dv.mask)
             loss = loss + cfg.lambda_pol * l_pol
+        if cfg.use_pol and self.aop_targets is not None and it >= cfg.warmup:
+            from .azimuth import azimuth_loss
+
+            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch, r.specular_dominant)
+            loss = loss + cfg.lambda_aop * l_aop
+        if cfg.lambda_mask_bce > 0:
+            loss = loss + cfg.lambda_mask_bce * Lo.alpha_bce(out.alpha.array, dv.mask.array)
         if cfg.lambda_mask > 0:  # opacity rendered outside the dilated GT mask (official)
             loss = loss + cfg.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
         if cfg.lambda_opacity > 0:
-            loss = loss + cfg.lambda_opacity * Lo.opacity_loss(self._act.opacities)
+            loss = loss + cfg.lambda_opacity * Lo.opacity_loss(r.act.opacities)
         dr.backward(loss)
 
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
@@ -214,7 +262,8 @@ class Trainer:
         if self.model.n == 0:
             raise TrainingError(f"every surfel was pruned at iteration {it}")
         scalar = lambda x: float(x.array[0]) if hasattr(x, "array") else float(x[0])  # noqa: E731
-        return StepStats(lv, scalar(l_rgb), scalar(l_pol) if l_pol is not None else 0.0, self.model.n)
+        return StepStats(lv, scalar(l_rgb), scalar(l_pol) if l_pol is not None else 0.0, self.model.n,
+                         scalar(l_aop) if l_aop is not None else 0.0)
 
     # ------------------------------------------------------------------------------ checkpoints
     def save_checkpoint(self, it: int) -> Path:
@@ -290,7 +339,7 @@ class Trainer:
                     if it % cfg.log_every == 0 or it == cfg.iterations:
                         rate = (it - it0) / max(time.perf_counter() - t0, 1e-9)
                         rec = {"iteration": it, "loss": stats.loss, "l_rgb": stats.l_rgb, "l_pol": stats.l_pol,
-                               "surfels": stats.n, "it_per_s": rate}
+                               "l_aop": stats.l_aop, "surfels": stats.n, "it_per_s": rate}
                         log.write(json.dumps(rec) + "\n")
                         log.flush()
                         if bar is not None:

@@ -149,6 +149,29 @@ def stokes_loss(s1, s2, gt_s1, gt_s2, mask=None, denominator: Denominator = "all
     return masked_l1(s1, gt_s1, mask, denominator) + masked_l1(s2, gt_s2, mask, denominator)
 
 
+def normalized_stokes_loss(s1, s2, gt_s1, gt_s2, gt_s0, mask, s0_floor: float = 0.02):
+    """L_pol on the DoP scale: Σ_mask (|s1 - g1| + |s2 - g2|) / max(g0, floor), / (#mask pixels · C).
+
+    On objects whose polarized parts are ~1/30 of s0 the plain L1 is noise in the total; dividing by the
+    GT s0 compares s1/s0, s2/s0 (DoP cos 2·AoP, DoP sin 2·AoP) without the 0/0 of a predicted s0 near zero.
+    All TensorXf [H, W, 3] except mask [H, W, 1]."""
+    import drjit as dr
+
+    H, W, C = _shape3(s1, "s1")
+    w = _pixel_broadcast(mask, H, W, C) / dr.maximum(gt_s0.array, s0_floor)
+    d = dr.abs(s1.array - gt_s1.array) + dr.abs(s2.array - gt_s2.array)
+    return dr.sum(d * w, axis=None) / dr.maximum(dr.sum(_pixel_broadcast(mask, H, W, C), axis=None), 1.0)
+
+
+def alpha_bce(alpha, mask, eps: float = 1e-4):
+    """Binary cross-entropy of the rendered alpha (Float [H*W]) against the undilated GT mask (Float [H*W]),
+    mean over pixels: unlike the dilated mask term it also empties the narrow gaps between thin parts."""
+    import drjit as dr
+
+    a = dr.clip(alpha, eps, 1.0 - eps)
+    return -_mean(mask * dr.log(a) + (1.0 - mask) * dr.log(1.0 - a))
+
+
 # ------------------------------------------------------------------------------------------ SSIM
 def gaussian_window(size: int = 11, sigma: float = 1.5) -> np.ndarray:
     """Normalized 1-D Gaussian taps [size] (float64), centred, as 3DGS's `gaussian()`."""
@@ -514,6 +537,8 @@ __all__ = [
     "gaussian_window",
     "l1",
     "mask_loss",
+    "normalized_stokes_loss",
+    "alpha_bce",
     "masked_l1",
     "max_filter",
     "opacity_loss",

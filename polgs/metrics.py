@@ -11,7 +11,9 @@ The protocols are written here once, so every number in docs/ means the same thi
   chamfer_rel = chamfer / GT bounding-box diagonal.
 - PSNR of s0 on the GT mask, peak 1.0 (Stokes images are linear radiance; our scenes keep s0 ≲ 1).
 - AoP error: mean |ΔAoP| (mod 180°) over GT-mask pixels whose GT DoP > `dop_min` (AoP is noise below);
-  DoP error: mean |ΔDoP| on the GT mask.
+  aop_flip_frac: the share of those pixels with |ΔAoP| ≥ 75° (the diffuse/specular 90° ambiguity resolved
+  the wrong way); DoP error: mean |ΔDoP| on the GT mask. Pooled over the pixels of all views.
+- specular share: Σ specular s0 / Σ s0 over the mask pixels of all views (the split between the lobes).
 """
 
 from __future__ import annotations
@@ -95,13 +97,53 @@ def psnr(pred: np.ndarray, gt: np.ndarray, mask: np.ndarray | None = None, peak:
     return float("inf") if mse == 0 else float(10 * np.log10(peak**2 / mse))
 
 
+def polarization_stats(pred_s: np.ndarray, gt_s: np.ndarray, mask: np.ndarray, dop_min: float = 0.02,
+                       flip_lo_deg: float = 75.0) -> dict:
+    """Sums behind the polarization metrics of one view, so views can be pooled without NaN.
+
+    pred_s, gt_s: Stokes [3+, H, W, C] (channel mean taken); mask [H, W]. Returns
+    aop_sum (sum of |ΔAoP| in degrees over the AoP pixels), aop_n (GT-mask pixels with GT DoP > dop_min),
+    flip_n (of those, |ΔAoP| in [flip_lo_deg, 90]: the 90° ambiguity resolved the wrong way),
+    dop_sum and mask_n (sum of |ΔDoP| over the mask, mask pixels).
+    """
+    p = [np.asarray(pred_s[k], np.float64).mean(-1) for k in range(3)]
+    g = [np.asarray(gt_s[k], np.float64).mean(-1) for k in range(3)]
+    dp, dg = dop(*p), dop(*g)
+    sel = mask & (dg > dop_min)
+    err = np.abs(np.degrees(angle_diff(aop(p[1], p[2]), aop(g[1], g[2]))))[sel]
+    return {"aop_sum": float(err.sum()), "aop_n": int(sel.sum()), "flip_n": int((err >= flip_lo_deg).sum()),
+            "dop_sum": float(np.abs(dp - dg)[mask].sum()), "mask_n": int(mask.sum())}
+
+
+def pooled_polarization(stats: list[dict]) -> dict:
+    """aop_err_deg, aop_flip_frac, dop_err pooled over views (pixel-weighted); None where no pixel counts
+    (strict JSON has no NaN)."""
+    an = sum(s["aop_n"] for s in stats)
+    mn = sum(s["mask_n"] for s in stats)
+    return {"aop_err_deg": sum(s["aop_sum"] for s in stats) / an if an else None,
+            "aop_flip_frac": sum(s["flip_n"] for s in stats) / an if an else None,
+            "aop_pixels": an,
+            "dop_err": sum(s["dop_sum"] for s in stats) / mn if mn else None}
+
+
 def polarization_errors(pred_s: np.ndarray, gt_s: np.ndarray, mask: np.ndarray,
                         dop_min: float = 0.02) -> tuple[float, float, int]:
-    """(mean |ΔAoP| in degrees, mean |ΔDoP|, pixels used for AoP) from Stokes [3+, H, W, C] (channel mean)."""
-    p = [np.asarray(pred_s[k]).mean(-1) for k in range(3)]
-    g = [np.asarray(gt_s[k]).mean(-1) for k in range(3)]
-    dp, dg = dop(*p), dop(*g)
-    dop_err = float(np.abs(dp - dg)[mask].mean()) if mask.any() else float("nan")
-    sel = mask & (dg > dop_min)
-    aop_err = np.abs(np.degrees(angle_diff(aop(p[1], p[2]), aop(g[1], g[2]))))[sel]
-    return (float(aop_err.mean()) if aop_err.size else float("nan")), dop_err, int(sel.sum())
+    """(mean |ΔAoP| in degrees, mean |ΔDoP|, pixels used for AoP) from Stokes [3+, H, W, C] (channel mean);
+    NaN where no pixel qualifies."""
+    st = polarization_stats(pred_s, gt_s, mask, dop_min)
+    a = st["aop_sum"] / st["aop_n"] if st["aop_n"] else float("nan")
+    d = st["dop_sum"] / st["mask_n"] if st["mask_n"] else float("nan")
+    return a, d, st["aop_n"]
+
+
+def specular_share(diffuse: np.ndarray, specular: np.ndarray, mask: np.ndarray) -> float | None:
+    """Share of s0 carried by the specular lobe over the mask: Σ specular / Σ (diffuse + specular).
+
+    diffuse, specular: the s0 contributions [H, W, C] (or lists of them, with a list of masks)."""
+    if isinstance(diffuse, list):
+        num = sum(float(np.asarray(s, np.float64)[m].sum()) for s, m in zip(specular, mask))
+        den = num + sum(float(np.asarray(d, np.float64)[m].sum()) for d, m in zip(diffuse, mask))
+    else:
+        num = float(np.asarray(specular, np.float64)[mask].sum())
+        den = num + float(np.asarray(diffuse, np.float64)[mask].sum())
+    return num / den if den > 0 else None

@@ -32,6 +32,7 @@ Official PolGS code (gaussian_renderer/__init__.py, utils/polarization_utils.py)
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -106,24 +107,31 @@ def polarization_factors(normal, ray_d, up, eta: float = 1.5):
     return cos_theta, cos2phi, sin2phi, F.rho_d_cos(c, eta), F.rho_s_cos(c, eta)
 
 
-def render_stokes(
+@dataclass
+class Shading:
+    """The pBRDF's output per pixel (each Array3f [N], RGB): Stokes s0, s1, s2 and the s0 of each lobe."""
+
+    s0: Any
+    s1: Any
+    s2: Any
+    diffuse: Any  # s0 of the diffuse lobe (C, or C T+ with Fresnel weights)
+    specular: Any  # s0 of the specular lobe (L_r, or R+ E with Fresnel weights)
+    polarized: Any  # signed polarized radiance rho_d C - rho_s L (> 0: the diffuse AoP phi wins)
+
+
+def shade(
     normal,  # Array3f [N], world normal, any length (normalized here; 0 allowed)
     ray_d,  # Array3f [N], world ray direction camera -> scene
     up,  # Array3f [1 or N] or a 3-sequence: the camera's up vector in world coordinates
     diffuse,  # Array3f [N], RGB diffuse colour C
-    specular,  # Array3f [N], RGB specular radiance L_r
+    specular,  # Array3f [N], RGB specular radiance (L_r; the incident radiance E with fresnel_weights)
     *,
     eta: float = 1.5,
     detach_pol_colors: bool = False,
     fresnel_weights: bool = False,
     clip_backfacing: bool = True,
-):
-    """Stokes (s0, s1, s2), each Array3f [N] (RGB), of the PolGS pBRDF in the dataset frame.
-
-    detach_pol_colors: s1/s2 use dr.detach(C), dr.detach(L_r) (official code: the Stokes loss
-    then moves only geometry). fresnel_weights: s0 weights T+ (diffuse) and R+ (specular) instead of
-    1 (official: absorbed, False). clip_backfacing: zero the specular term where n.o <= 0 (official).
-    """
+) -> Shading:
+    """The PolGS pBRDF in the dataset frame; see `render_stokes` for the options."""
     import drjit as dr
 
     T = _vec_type(normal)
@@ -142,10 +150,33 @@ def render_stokes(
     Lp = dr.detach(L) if detach_pol_colors else L
     p_d = rho_d * Cp  # polarized diffuse radiance
     p_s = rho_s * Lp  # polarized specular radiance
-    s0 = C + L
-    s1 = (p_d - p_s) * c2
-    s2_ = (p_d - p_s) * s2
-    return s0, s1, s2_
+    p = p_d - p_s
+    return Shading(C + L, p * c2, p * s2, C, L, p)
+
+
+def render_stokes(
+    normal,  # Array3f [N], world normal, any length (normalized here; 0 allowed)
+    ray_d,  # Array3f [N], world ray direction camera -> scene
+    up,  # Array3f [1 or N] or a 3-sequence: the camera's up vector in world coordinates
+    diffuse,  # Array3f [N], RGB diffuse colour C
+    specular,  # Array3f [N], RGB specular radiance L_r
+    *,
+    eta: float = 1.5,
+    detach_pol_colors: bool = False,
+    fresnel_weights: bool = False,
+    clip_backfacing: bool = True,
+):
+    """Stokes (s0, s1, s2), each Array3f [N] (RGB), of the PolGS pBRDF in the dataset frame.
+
+    detach_pol_colors: s1/s2 use dr.detach(C), dr.detach(L_r) (official code: the Stokes loss
+    then moves only geometry). fresnel_weights: s0 weights T+ (diffuse) and R+ (specular) instead of
+    1 (official: absorbed, False); then `specular` is the incident radiance E along the mirror
+    direction and the same Fresnel terms weight s1/s2 (the physically based lobe, docs/method.md).
+    clip_backfacing: zero the specular term where n.o <= 0 (official).
+    """
+    sh = shade(normal, ray_d, up, diffuse, specular, eta=eta, detach_pol_colors=detach_pol_colors,
+               fresnel_weights=fresnel_weights, clip_backfacing=clip_backfacing)
+    return sh.s0, sh.s1, sh.s2
 
 
 # ------------------------------------------------------------------------------ image conveniences

@@ -211,3 +211,32 @@ def test_reflect():
     d = unit(np.array([[1.0, -1.0, 0.0]]))
     n = np.array([[0.0, 1.0, 0.0]])
     assert np.allclose(E.reflect(d, n), unit(np.array([[1.0, 1.0, 0.0]])))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_hdr_exp_activation_keeps_radiance_above_one(name):
+    """The exp activation (physically based lobe) stores HDR radiance: a sky of radiance up to 50 survives
+    the lat-long -> cube -> lat-long round trip (the sigmoid would cap it below 1), and gradients reach
+    the raw texels through exp."""
+    import drjit as dr
+
+    m = use_backend(name)
+    H, W = 32, 64
+    from polgs.latlong import latlong_directions as polgs_dirs
+
+    d = polgs_dirs(W, H)
+    img = 0.2 + 50.0 * np.clip(d[..., 2:3], 0, 1) ** 4 * np.ones(3)
+    em = E.EnvironmentCubemap.from_latlong(img, resolution=32, activation="exp")
+    assert em.texel_values().max() > 40
+    back = em.to_latlong(H, W)
+    rel = np.abs(back - img) / img
+    assert np.median(rel) < 0.02 and back.max() > 40
+    sig = E.EnvironmentCubemap.from_latlong(img, resolution=32, activation="sigmoid")
+    assert sig.texel_values().max() < 1.0
+    dr.enable_grad(em.texels)
+    v = em.lookup(m.Array3f(0.0, 0.0, 1.0))
+    dr.backward(v[0])
+    g = dr.grad(em.texels).numpy()
+    assert g.max() > 1.0  # d exp(x)/dx = exp(x) ~ 50 at the zenith texels (bilinear weights sum to 1)
+    with pytest.raises(ValueError, match="activation"):
+        E.EnvironmentCubemap(4, activation="relu")

@@ -196,3 +196,43 @@ def test_windowed_losses_on_the_crop_equal_the_full_image():
     assert a1 == pytest.approx(a2, rel=1e-5) and b1 == pytest.approx(b2, rel=1e-5)
     for x, y in zip(g1, g2):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6 * np.abs(y).max())
+
+
+def test_same_seed_same_run_with_one_thread(tmp_path):
+    """With threads=1 an LLVM fit is bit-reproducible (float atomics of the backward scatters run in one
+    order), through densification, the physically based lobe and every polarimetric term; a second seed
+    gives another run (the check can fail)."""
+    import drjit as dr
+
+    root = tmp_path / "ds"
+    make_sphere_dataset(root, n_views=4, size=32)
+    ds = load_dataset(root)
+    old = dr.thread_count()
+    try:
+        cfg = dict(iterations=40, warmup=5, threads=1, lobe="fresnel", lambda_aop=0.5, pol_loss="normalized",
+                   lambda_mask_bce=0.05, densify=__import__("polgs.densify", fromlist=["x"]).DensifyConfig(
+                       start=10, interval=10, grad_threshold=1e-6))
+        runs = [Trainer(ds, tmp_path / f"r{k}", tiny(**cfg, seed=s), progress=False).run()
+                for k, s in enumerate((0, 0, 1))]
+    finally:
+        dr.set_thread_count(old)
+    a, b, c = (r.model.to_host() for r in runs)
+    assert runs[0].model.n != 500  # densification ran
+    for k in a:
+        assert a[k].shape == b[k].shape and np.array_equal(a[k], b[k]), k
+    assert any(a[k].shape != c[k].shape or not np.array_equal(a[k], c[k]) for k in a)
+    np.testing.assert_array_equal(runs[0].opt.params["envmap"].numpy(), runs[1].opt.params["envmap"].numpy())
+
+
+@pytest.mark.parametrize("kw", [dict(lobe="fresnel"), dict(lambda_aop=0.5, aop_branch="pbrdf"),
+                                dict(pol_loss="normalized", detach_pol_colors=False),
+                                dict(lambda_mask_bce=0.1)])
+def test_polarimetric_options_train(sphere, tmp_path, kw):
+    """Each option of the physically based model runs a few steps with finite losses and logs l_aop."""
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=4, warmup=1, **kw), progress=False).run()
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["loss"]) for r in log)
+    if kw.get("lambda_aop"):
+        assert log[-1]["l_aop"] > 0
+    if kw.get("lobe") == "fresnel":
+        assert tr.env.activation == "exp"

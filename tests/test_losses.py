@@ -295,3 +295,39 @@ def test_loss_weights_schedule():
     assert abs(w.at(15000, 15000)["depth_normal"] - 0.55) < 1e-12
     assert abs(w.at(0, 15000)["depth_normal"] - 0.05) < 1e-12
     assert a["mask"] == 0.1 and a["curvature"] == 0.005 and a["opacity"] == 0.01
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_normalized_stokes_loss_matches_numpy(name):
+    """Σ_mask (|Δs1| + |Δs2|) / max(g0, 0.02) / (#mask · C), against a direct numpy evaluation."""
+    m = use_backend(name)
+    r = np.random.default_rng(3)
+    H, W = 9, 11
+    s1, s2, g1, g2 = (r.normal(0, 0.05, (H, W, 3)) for _ in range(4))
+    g0 = r.uniform(0.0, 0.5, (H, W, 3))
+    g0[0, 0] = 0.001  # below the floor
+    mask = (r.uniform(size=(H, W, 1)) > 0.4).astype(np.float64)
+    ref = ((np.abs(s1 - g1) + np.abs(s2 - g2)) * mask / np.maximum(g0, 0.02)).sum() / (mask.sum() * 3)
+    got = val(L.normalized_stokes_loss(*(T(m, x) for x in (s1, s2, g1, g2, g0)), T(m, mask)))
+    assert abs(got - ref) < 1e-5 * max(1.0, ref)
+    assert val(L.normalized_stokes_loss(*(T(m, x) for x in (g1, g2, g1, g2, g0)), T(m, mask))) == 0.0
+
+
+@pytest.mark.parametrize("name", BACKENDS)
+def test_alpha_bce_matches_numpy_and_its_gradient_empties_the_gaps(name):
+    import drjit as dr
+
+    m = use_backend(name)
+    r = np.random.default_rng(4)
+    a = r.uniform(0.0, 1.0, 200)
+    mk = (r.uniform(size=200) > 0.5).astype(np.float64)
+    ac = np.clip(a, 1e-4, 1 - 1e-4)
+    ref = -np.mean(mk * np.log(ac) + (1 - mk) * np.log(1 - ac))
+    x = m.Float(a.astype(np.float32))
+    dr.enable_grad(x)
+    loss = L.alpha_bce(x, m.Float(mk.astype(np.float32)))
+    assert abs(val(loss) - ref) < 1e-4 * ref
+    dr.backward(loss)
+    g = dr.grad(x).numpy()
+    # gradient descent raises alpha inside the mask and lowers it outside (the gaps between thin parts)
+    assert (g[mk > 0] < 0).all() and (g[mk == 0] > 0).all()

@@ -83,3 +83,31 @@ def test_psnr_and_polarization_errors():
     pr[1], pr[2] = 0.2 * np.cos(2 * th2), 0.2 * np.sin(2 * th2)
     aop_err, dop_err, n = polarization_errors(pr, gt, np.ones((4, 5), bool))
     assert aop_err == pytest.approx(10.0) and dop_err == pytest.approx(0.1) and n == 20
+
+
+def test_flip_fraction_pooling_and_specular_share():
+    """A view with half its polarized pixels 90° off has aop_flip_frac 0.5; a view without polarized pixels
+    adds nothing and gives no NaN; the specular share is Σ specular / Σ s0 over the masks."""
+    from polgs.metrics import pooled_polarization, polarization_stats, specular_share
+
+    gt = np.zeros((3, 4, 6, 1))
+    gt[0], gt[1] = 1.0, 0.3  # AoP 0, DoP 0.3
+    pr = gt.copy()
+    pr[1, :, :3] = -0.3  # AoP 90°: the flipped branch
+    mask = np.ones((4, 6), bool)
+    st = polarization_stats(pr, gt, mask)
+    assert st["aop_n"] == 24 and st["flip_n"] == 12
+    unpol = np.zeros_like(gt)
+    unpol[0] = 1.0
+    st0 = polarization_stats(unpol, unpol, mask)
+    assert st0["aop_n"] == 0
+    pooled = pooled_polarization([st, st0])
+    assert pooled["aop_flip_frac"] == pytest.approx(0.5) and pooled["aop_err_deg"] == pytest.approx(45.0)
+    assert pooled_polarization([st0])["aop_err_deg"] is None  # strict JSON: no NaN
+    a, _, n = polarization_errors(unpol, unpol, mask)
+    assert n == 0 and np.isnan(a)
+    d = np.full((4, 6, 3), 0.3)
+    s = np.full((4, 6, 3), 0.1)
+    assert specular_share(d, s, mask) == pytest.approx(0.25)
+    assert specular_share([d, d], [s, 3 * s], [mask, mask]) == pytest.approx(0.4 / (0.6 + 0.4))
+    assert specular_share(d, s, np.zeros((4, 6), bool)) is None

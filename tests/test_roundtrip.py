@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+AOP_BOUND = 30.0  # degrees, at 64² / 600 iterations (measured figures in the test's print)
 
 
 def _cli(*args):
@@ -49,6 +50,38 @@ def test_blob_round_trip_beats_initialization(blob_small):
     assert fit["chamfer_rel"] < 0.03
     assert fit["chamfer_rel"] < 0.5 * init["chamfer_rel"]
     assert fit["psnr_s0"] > init["psnr_s0"] + 5
+
+
+def _flip_s2(src: Path, dst: Path) -> None:
+    """A copy of dataset src with s2 negated (the AoP mirrored): data no surface can produce."""
+    from polgs.dataset import DatasetWriter, load_dataset
+
+    ds = load_dataset(src)
+    w = DatasetWriter(dst)
+    for i, v in enumerate(ds.views):
+        s = ds.stokes(i).copy()
+        s[2] = -s[2]
+        w.write_view(v.name, v.camera, s, ds.mask(i), ds.normal(i), ds.depth(i))
+    shutil.copy(ds.mesh_path, dst / "mesh.ply")
+    w.finalize([v.name for v in ds.views], {"material": ds.meta.get("material", {}), "mesh": "mesh.ply"})
+
+
+def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_small):
+    """The default fit (with the polarimetric terms) against --no-pol on the same data and seed, one thread
+    each (bit-reproducible): polarization must lower the AoP error and the flip share and must not cost
+    normal accuracy. Negative control: on data with s2 negated the AoP cannot be fitted (the error against
+    that data stays large), so the AoP bounds test the physics, not the optimizer."""
+    ds = blob_small / "ds"
+    pol = _fit_eval(ds, blob_small / "pol", 600, "--threads", "1")
+    nopol = _fit_eval(ds, blob_small / "nopol", 600, "--threads", "1", "--no-pol")
+    _flip_s2(ds, blob_small / "ds_flip")
+    bad = _fit_eval(blob_small / "ds_flip", blob_small / "flip", 600, "--threads", "1")
+    for k, m in (("pol", pol), ("nopol", nopol), ("flipped", bad)):
+        print(f"{k}: MAE {m['normal_mae_deg']:.2f} AoP {m['aop_err_deg']:.1f} flip {m['aop_flip_frac']:.3f} "
+              f"chamfer_rel {m['chamfer_rel']:.4f}")
+    assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
+    assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 2.0
+    assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] + 0.5
 
 
 @pytest.mark.slow

@@ -1,0 +1,62 @@
+"""`polgs eval` controls: a perfect prediction scores zero error; a flipped polarization is caught.
+
+The GT itself is written as a run's renders and mesh (perfect prediction): normal MAE, Chamfer, AoP error
+and aop_flip_frac must be ~0. With s2 negated in the prediction (the AoP mirrored, a negative control)
+the AoP metrics must show it.
+"""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from analytic_scene import make_sphere_dataset
+from polgs.dataset import load_dataset
+from polgs.evaluate import evaluate
+from polgs.exr import write_exr
+
+
+def _write_run(ds, run, flip_s2=False, spec_share=0.25):
+    (run / "renders").mkdir(parents=True)
+    for i, v in enumerate(ds.views):
+        m = ds.mask(i)
+        s = ds.stokes(i)[:3] * m[None, ..., None]
+        if flip_s2:
+            s[2] = -s[2]
+        n = ds.normal(i)
+        ch = {f"S{k}.{c}": s[k][..., j] for k in range(3) for j, c in enumerate("RGB")}
+        ch.update({f"D.{c}": (1 - spec_share) * s[0][..., j] for j, c in enumerate("RGB")})
+        ch.update({f"L.{c}": spec_share * s[0][..., j] for j, c in enumerate("RGB")})
+        ch.update({f"N.{c}": n[..., j] for j, c in enumerate("XYZ")})
+        ch.update({"Z": ds.depth(i), "A": m.astype(np.float32)})
+        write_exr(run / "renders" / f"{v.name}.exr", ch)
+    shutil.copy(ds.mesh_path, run / "mesh.ply")
+
+
+@pytest.fixture(scope="module")
+def sphere_gt(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalctl") / "ds"
+    make_sphere_dataset(root, n_views=3, size=40)
+    return load_dataset(root)
+
+
+def test_perfect_prediction_scores_zero(sphere_gt, tmp_path):
+    _write_run(sphere_gt, tmp_path / "run")
+    m = evaluate(tmp_path / "run", sphere_gt, n_points=20000)
+    assert m["normal_mae_deg"] < 0.05
+    assert m["aop_err_deg"] < 1e-3 and m["aop_flip_frac"] == 0.0 and m["aop_pixels"] > 500
+    assert m["dop_err"] < 1e-6
+    # two independent samplings of the same mesh: every seen GT point has a predicted one nearby (the
+    # accuracy half also counts the predicted points on the sphere's unseen underside)
+    assert m["chamfer_completeness"] / m["gt_bbox_diagonal"] < 5e-3 and m["chamfer_rel"] < 0.01
+    assert m["specular_share"] == pytest.approx(0.25, abs=1e-6)
+    json.loads((tmp_path / "run" / "metrics.json").read_text())
+
+
+def test_negated_s2_is_caught(sphere_gt, tmp_path):
+    """s2 → −s2 mirrors the AoP (a → −a): the AoP error jumps while normals and Chamfer stay perfect."""
+    _write_run(sphere_gt, tmp_path / "run", flip_s2=True)
+    m = evaluate(tmp_path / "run", sphere_gt, n_points=20000)
+    assert m["normal_mae_deg"] < 0.05
+    assert m["aop_err_deg"] > 20.0 and m["aop_flip_frac"] > 0.1
