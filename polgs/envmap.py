@@ -21,11 +21,8 @@ Cube faces: 0..5 = +X, -X, +Y, -Y, +Z, -Z with the OpenGL (s, t) table: for majo
 Texel (row, col) of face f covers s in [-1 + 2col/R, -1 + 2(col+1)/R], t likewise with row.
 Storage: one flat Float [6 * R * R * 3] of raw values, layout [face, row, col, channel].
 
-Lat-long images follow Mitsuba 3's `envmap` emitter (measured on 3.9 `envmap.eval`, see the
-tests): in the map's local frame (y up) pixel (row i, col j) of an H x W image looks along
-phi = 2 pi (j + 0.5)/W (columns are pixel-centred and periodic) and theta = pi i/(H - 1) (row 0
-*on* the +y pole, row H-1 on the -y pole), d = (sin phi sin theta, cos theta, -cos phi sin theta);
-`to_world` [3, 3] maps local to world as the emitter's to_world rotation does.
+Lat-long images: `from_latlong` / `to_latlong` read and write both layouts of polgs.latlong
+(polgs's world-z-up layout, or Mitsuba's envmap layout with its `to_world` rotation).
 """
 
 from __future__ import annotations
@@ -147,52 +144,21 @@ def padding_tables(resolution: int) -> np.ndarray:
 
 
 # ------------------------------------------------------------------------------- lat-long helpers
-def latlong_directions(height: int, width: int, to_world: np.ndarray | None = None) -> np.ndarray:
-    """World directions of lat-long pixel centres (Mitsuba `envmap` convention), [H, W, 3] float64."""
-    phi = 2.0 * np.pi * (np.arange(width) + 0.5) / width
-    theta = np.pi * np.arange(height) / max(height - 1, 1)
-    th, ph = np.meshgrid(theta, phi, indexing="ij")
-    d = np.stack([np.sin(ph) * np.sin(th), np.cos(th), -np.cos(ph) * np.sin(th)], -1)
-    if to_world is not None:
-        d = d @ np.asarray(to_world, np.float64)[:3, :3].T
-    return d
-
-
-def sample_latlong(img: np.ndarray, dirs: np.ndarray, to_world: np.ndarray | None = None) -> np.ndarray:
-    """Bilinear lookup of a lat-long image [H, W, C] along world directions [..., 3] (numpy)."""
-    img = np.asarray(img, np.float64)
-    H, W = img.shape[:2]
-    d = np.asarray(dirs, np.float64)
-    if to_world is not None:
-        d = d @ np.asarray(to_world, np.float64)[:3, :3]  # world -> local (rotation inverse)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    u = (np.arctan2(d[..., 0], -d[..., 2]) / (2 * np.pi)) % 1.0
-    v = np.arccos(np.clip(d[..., 1], -1, 1)) / np.pi
-    x = u * W - 0.5
-    y = np.clip(v * (H - 1), 0, H - 1)
-    x0 = np.floor(x).astype(np.int64)
-    y0 = np.clip(np.floor(y).astype(np.int64), 0, H - 1)
-    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
-    x1, y1 = (x0 + 1) % W, np.minimum(y0 + 1, H - 1)
-    x0 %= W
-    top = img[y0, x0] * (1 - fx) + img[y0, x1] * fx
-    bot = img[y1, x0] * (1 - fx) + img[y1, x1] * fx
-    return top * (1 - fy) + bot * fy
-
-
 def _latlong_dirs(height, width, to_world, convention):
+    """Pixel directions of an H x W lat-long image in one of polgs.latlong's two layouts."""
     from . import latlong
 
     if convention == "polgs":
         if to_world is not None:
             raise ValueError("to_world applies to the 'mitsuba' lat-long convention only")
-        return latlong.latlong_directions(width, height)
+        return latlong.latlong_directions(height=height, width=width)
     if convention == "mitsuba":
-        return latlong_directions(height, width, to_world)
+        return latlong.mitsuba_latlong_directions(height=height, width=width, to_world=to_world)
     raise ValueError(f"unknown lat-long convention {convention!r}")
 
 
 def _latlong_sample(img, dirs, to_world, convention):
+    """Bilinear lookup of a lat-long image along world directions in one of polgs.latlong's layouts."""
     from . import latlong
 
     if convention == "polgs":
@@ -200,13 +166,14 @@ def _latlong_sample(img, dirs, to_world, convention):
             raise ValueError("to_world applies to the 'mitsuba' lat-long convention only")
         return latlong.latlong_lookup(img, dirs).astype(np.float64)
     if convention == "mitsuba":
-        return sample_latlong(img, dirs, to_world)
+        return latlong.mitsuba_latlong_lookup(img, dirs, to_world=to_world)
     raise ValueError(f"unknown lat-long convention {convention!r}")
 
 
 def _logit(p, eps=1e-4):
-    p = np.clip(p, eps, 1 - eps)
-    return np.log(p) - np.log1p(-p)
+    from scipy.special import logit
+
+    return logit(np.clip(p, eps, 1 - eps))
 
 
 # ---------------------------------------------------------------------------------------- the map

@@ -121,9 +121,9 @@ def albedo_texture(width: int = 1024, height: int = 512) -> np.ndarray:
 def procedural_sky(width: int = 512) -> np.ndarray:
     """Linear RGB lat-long [W/2, W, 3] in Mitsuba's convention (+y up): sky gradient, dim ground,
     a small bright sun and two rectangular window lights (specular structure for glossy objects)."""
-    from .envmap import mitsuba_latlong_directions
+    from polgs.latlong import mitsuba_latlong_directions
 
-    d = mitsuba_latlong_directions(width, width // 2)
+    d = mitsuba_latlong_directions(height=width // 2, width=width)
     up = d[..., 1]
     sky = np.where(up[..., None] > 0,
                    np.array([0.35, 0.55, 1.0]) * (0.4 + 0.6 * up[..., None]) + np.array([0.6, 0.6, 0.55]) * (1 - up[..., None]) ** 4,

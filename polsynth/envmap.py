@@ -1,16 +1,8 @@
 """Environment maps: open3d KTX skyboxes, cube <-> lat-long, and the dataset's GT environment map.
 
-Three direction conventions meet here; each function says which it uses.
-
-* Mitsuba's `envmap` plugin (3.9.1), local frame, +y up. A lat-long image of W x H is read as a
-  periodic texture with column i at phi = 2 pi (i + 1/2) / W and row j at theta = pi j / (H - 1)
-  (the first and last rows are the poles), bilinear, and direction
-  d_local = (sin theta sin phi, cos theta, -sin theta cos phi); world = to_world . d_local.
-  `mitsuba_envmap_lookup` reproduces that lookup (tests check it against renders).
-* The dataset's GT map (`envmap.exr`, docs/dataset-format.md; `polgs.latlong`), world frame: pixel (row j, col i)
-  holds the radiance arriving from world direction
-  d = (sin theta cos phi, sin theta sin phi, cos theta), theta = pi (j + 1/2) / H, phi = 2 pi (i + 1/2) / W,
-  i.e. +z at the top row, phi counter-clockwise from +x seen from above.
+Three direction conventions meet here; each function says which it uses. The two lat-long layouts
+(Mitsuba's `envmap` plugin, local +y up, and the dataset's GT `envmap.exr`, world z up:
+docs/dataset-format.md) are written once in `polgs.latlong`.
 * KTX cube faces (OpenGL cube-map convention, faces +X -X +Y -Y +Z -Z), +y up.
 """
 
@@ -20,6 +12,8 @@ import struct
 from pathlib import Path
 
 import numpy as np
+
+from polgs.latlong import mitsuba_latlong_directions
 
 _KTX_MAGIC = b"\xabKTX 11\xbb\r\n\x1a\n"
 _GL_R11F_G11F_B10F = 0x8C3A
@@ -99,47 +93,9 @@ def cube_lookup(faces: np.ndarray, d: np.ndarray) -> np.ndarray:
             + wt * ((1 - ws) * f[face, t0 + 1, s0] + ws * f[face, t0 + 1, s0 + 1])).astype(np.float32)
 
 
-def mitsuba_latlong_directions(width: int, height: int) -> np.ndarray:
-    """Local (+y up) direction [H, W, 3] that Mitsuba's envmap assigns to each pixel of a W x H image."""
-    phi = 2 * np.pi * (np.arange(width) + 0.5) / width
-    theta = np.pi * np.arange(height) / (height - 1)
-    th, ph = np.meshgrid(theta, phi, indexing="ij")
-    return np.stack([np.sin(th) * np.sin(ph), np.cos(th), -np.sin(th) * np.cos(ph)], -1)
-
-
-def mitsuba_envmap_lookup(image: np.ndarray, d_local: np.ndarray) -> np.ndarray:
-    """Radiance Mitsuba's envmap (3.9.1) returns for local directions d_local [..., 3] from image [H, W, C].
-
-    Mirrors the plugin: u = atan2(x, -z) / 2pi, v = acos(y) / pi, columns periodic with centres at
-    (i + 1/2)/W (the plugin pads a copy of column 0 and averages the first and last column),
-    rows at j / (H - 1), bilinear.
-    """
-    img = np.asarray(image, np.float64)
-    H, W = img.shape[:2]
-    # the plugin's periodic padding: extra column = column 0, then first/last columns averaged
-    pad = np.concatenate([img, img[:, :1]], axis=1)
-    avg = 0.5 * (pad[:, 0] + pad[:, -1])
-    pad[:, 0] = avg
-    pad[:, -1] = avg
-    d = np.asarray(d_local, np.float64)
-    u = np.arctan2(d[..., 0], -d[..., 2]) / (2 * np.pi)
-    v = np.arccos(np.clip(d[..., 1], -1, 1)) / np.pi
-    u = u - 0.5 / W
-    u = u - np.floor(u)
-    x = u * W
-    y = v * (H - 1)
-    x0 = np.minimum(np.floor(x).astype(int), W - 1)
-    y0 = np.minimum(np.floor(y).astype(int), H - 2)
-    wx = (x - x0)[..., None]
-    wy = (y - y0)[..., None]
-    return ((1 - wy) * ((1 - wx) * pad[y0, x0] + wx * pad[y0, x0 + 1])
-            + wy * ((1 - wx) * pad[y0 + 1, x0] + wx * pad[y0 + 1, x0 + 1])).astype(np.float32)
-
-
 def cube_to_mitsuba_latlong(faces: np.ndarray, width: int = 512) -> np.ndarray:
     """A lat-long image [W/2, W, 3] for Mitsuba's envmap from cube faces, both +y up (same local frame)."""
-    d = mitsuba_latlong_directions(width, width // 2)
-    return cube_lookup(faces, d)
+    return cube_lookup(faces, mitsuba_latlong_directions(height=width // 2, width=width))
 
 
 def open3d_skybox_path(name: str) -> Path:

@@ -336,15 +336,13 @@ def gt_mesh(loaded: LoadedScene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def gt_envmap(loaded: LoadedScene, width: int = 512) -> np.ndarray | None:
-    """The GT environment map in the dataset's world lat-long convention (polsynth.envmap), [W/2, W, 3].
+    """The GT environment map in the dataset's world lat-long convention (polgs.latlong), [W/2, W, 3].
 
     For an `envmap` emitter, each pixel is Mitsuba's own lookup (bilinear, scale applied) in that
     pixel's world direction, so it is exactly what the renderer saw there (up to the spectral
     upsampling of its RGB); a `constant` emitter gives a constant map. None for other emitters.
     """
-    from polgs.latlong import latlong_directions
-
-    from .envmap import mitsuba_envmap_lookup
+    from polgs.latlong import latlong_directions, mitsuba_latlong_lookup
 
     e = loaded.emitter
     if e is None:
@@ -355,11 +353,8 @@ def gt_envmap(loaded: LoadedScene, width: int = 512) -> np.ndarray | None:
     if e["type"] == "constant":
         return np.broadcast_to(np.asarray(e["radiance"], np.float32), (H, width, 3)).copy()
     img = read_image_linear(e["filename"])
-    d_world = latlong_directions(width, H)
-    R = e["to_world"][:3, :3]
-    d_local = d_world @ np.linalg.inv(R).T
-    d_local /= np.linalg.norm(d_local, axis=-1, keepdims=True)
-    return e["scale"] * mitsuba_envmap_lookup(img, d_local)
+    d_world = latlong_directions(height=H, width=width)
+    return (e["scale"] * mitsuba_latlong_lookup(img, d_world, to_world=e["to_world"])).astype(np.float32)
 
 
 def read_image_linear(path: str | Path) -> np.ndarray:

@@ -9,6 +9,7 @@ import pytest
 
 from _shading_backends import BACKENDS, use_backend
 from polgs import envmap as E
+from polgs.latlong import latlong_directions, mitsuba_latlong_directions, mitsuba_latlong_lookup
 
 
 def V(m, a, f64=False):
@@ -165,22 +166,20 @@ def test_gradients_vs_finite_differences(name):
 def test_latlong_round_trip(name):
     use_backend(name)
     H, W = 64, 128
-    img = smooth_fn(E.latlong_directions(H, W))
+    img = smooth_fn(mitsuba_latlong_directions(height=H, width=W))
     em = E.EnvironmentCubemap.from_latlong(img, resolution=32, convention="mitsuba")
     back = em.to_latlong(H, W, convention="mitsuba")
     assert back.shape == (H, W, 3) and back.dtype == np.float32
     assert np.abs(back - img).max() < 5e-3, np.abs(back - img).max()
     # polgs convention (world z up, polgs.latlong): the same world function, the same texels
-    from polgs.latlong import latlong_directions as polgs_dirs
-
-    img_p = smooth_fn(polgs_dirs(W, H))
+    img_p = smooth_fn(latlong_directions(height=H, width=W))
     em_p = E.EnvironmentCubemap.from_latlong(img_p, resolution=32)
     assert np.abs(em_p.texel_values() - em.texel_values()).max() < 5e-3
     assert np.abs(em_p.to_latlong(H, W) - img_p).max() < 5e-3
     # with a rotation: the same world function survives any to_world
     a = np.radians(40)
     Rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
-    img_r = smooth_fn(E.latlong_directions(H, W, Rx))
+    img_r = smooth_fn(mitsuba_latlong_directions(height=H, width=W, to_world=Rx))
     em_r = E.EnvironmentCubemap.from_latlong(img_r, resolution=32, to_world=Rx, convention="mitsuba")
     assert np.abs(em_r.texel_values() - em.texel_values()).max() < 5e-3
     assert np.abs(em_r.to_latlong(H, W, to_world=Rx, convention="mitsuba") - img_r).max() < 5e-3
@@ -200,11 +199,15 @@ def test_latlong_matches_mitsuba_envmap():
     M[:3, :3] = Rz
     em = mi.load_dict({"type": "envmap", "bitmap": mi.Bitmap(img), "to_world": mi.ScalarTransform4f(M.tolist())})
     d = unit(np.random.default_rng(5).normal(size=(50, 3)))
-    ours = E.sample_latlong(img, d, to_world=Rz)
+    # and at the seam: local u = atan2(x, -z) / 2π near 0 and 1, i.e. world directions either side of it
+    eps = np.array([-1e-3, -0.02, 1e-3, 0.02])
+    seam_local = unit(np.stack([eps, np.array([0.3, -0.5, 0.1, 0.7]), -np.ones(4)], -1))
+    d = np.concatenate([d, seam_local @ Rz.T])
+    ours = mitsuba_latlong_lookup(img, d, to_world=Rz)
     for k in range(len(d)):
         si = dr.zeros(mi.SurfaceInteraction3f)
         si.wi = mi.Vector3f(*(-d[k]))
-        assert np.allclose(np.array(em.eval(si)), ours[k], atol=1e-3)
+        assert np.allclose(np.array(em.eval(si)), ours[k], atol=1e-3), k
 
 
 def test_reflect():

@@ -5,8 +5,9 @@ import pytest
 
 from polgs.camera import Camera, intrinsics_from_fov, look_at
 from polgs.exr import read_exr
+from polgs.latlong import mitsuba_latlong_directions, mitsuba_latlong_lookup
 from polgs.interop.outputs import (
-    ENVMAP_TO_WORLD, SH_C0, direction_to_latlong, latlong_directions, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
+    ENVMAP_TO_WORLD, SH_C0, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
     write_envmap_exr, write_mesh, write_mitsuba_scene, write_surfels_ply,
 )
 
@@ -64,16 +65,20 @@ def test_mesh_roundtrip(tmp_path, ext):
         write_mesh(tmp_path / "bad.ply", box.vertices, box.faces + 100)
 
 
+def _scene_dirs(height, width):
+    """World directions of the pixels of a Mitsuba-layout map placed with ENVMAP_TO_WORLD."""
+    return mitsuba_latlong_directions(height=height, width=width, to_world=ENVMAP_TO_WORLD)
+
+
 def test_latlong_convention():
-    d = latlong_directions(8, 16)
+    d = _scene_dirs(8, 16)
     np.testing.assert_allclose(d[0, :, 2], 1.0)  # top row is the zenith +z, bottom row the nadir
     np.testing.assert_allclose(d[-1, :, 2], -1.0)
-    mid = latlong_directions(3, 4)[1]  # horizon row, columns at φ = -45°, -135°, -225°, -315°
+    mid = _scene_dirs(3, 4)[1]  # horizon row, columns at φ = -45°, -135°, -225°, -315°
     np.testing.assert_allclose(np.arctan2(mid[:, 1], mid[:, 0]), np.radians([-45, -135, 135, 45]), atol=1e-12)
-    u, v = direction_to_latlong(d, 8, 16)
-    uu, vv = np.meshgrid(np.arange(16.0), np.arange(8.0))
-    np.testing.assert_allclose(u[1:-1], uu[1:-1], atol=1e-9)  # azimuth is undefined at the poles
-    np.testing.assert_allclose(v, vv, atol=1e-9)
+    # the lookup inverts the directions: at pixel centres it returns the pixels (poles: azimuth undefined)
+    img = np.random.default_rng(1).random((8, 16, 3))
+    np.testing.assert_allclose(mitsuba_latlong_lookup(img, d, to_world=ENVMAP_TO_WORLD)[1:-1], img[1:-1], atol=1e-9)
 
 
 def _scene(tmp_path, cams):
@@ -115,7 +120,7 @@ def test_mitsuba_loads_scene_and_agrees_on_envmap_and_cameras(tmp_path):
     to_world[:3, :3] = ENVMAP_TO_WORLD
     emitter = mi.load_dict({"type": "envmap", "filename": str(tmp_path / "env.exr"),
                             "to_world": mi.ScalarTransform4f(to_world)})
-    dirs = latlong_directions(8, 16)
+    dirs = _scene_dirs(8, 16)
     for v in range(1, 7, 2):  # (the poles' rows collapse to one direction: skip them)
         for u in range(0, 16, 3):
             si = mi.SurfaceInteraction3f()

@@ -8,14 +8,11 @@ f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), opacity = logit
 rot = unit quaternion (w, x, y, z). A 2D surfel's flat third axis is stored as log(max(s, 1e-7)).
 The original SIBR viewer wants SH degree 3 (45 f_rest values): pass f_rest=45 to add zeros.
 
-Lat-long environments: `write_envmap_exr` writes polgs's convention (polgs.latlong: world z up, the
-layout of every envmap.exr a dataset or a run holds). A Mitsuba scene needs Mitsuba's own layout, so
-`mitsuba_envmap_image` resamples into it: row v (0-based, top to bottom) has polar angle θ = π v / (H - 1)
-from +z (the first row is the zenith, the last the nadir: Mitsuba's envmap samples rows this way, measured
-in the test); column u has azimuth φ = -2π (u + ½) / W from +x toward +y; direction
-d = (sin θ cos φ, sin θ sin φ, cos θ). `latlong_directions` / `direction_to_latlong` implement that
-layout; in Mitsuba it needs envmap to_world = ENVMAP_TO_WORLD (a proper rotation; the test checks
-Mitsuba's envmap lookup against ours).
+Lat-long environments: `write_envmap_exr` writes polgs's layout (polgs.latlong: world z up, the
+layout of every envmap.exr a dataset or a run holds). A Mitsuba scene needs Mitsuba's own layout
+(polgs.latlong as well), so `mitsuba_envmap_image` resamples into it; placed with envmap
+to_world = ENVMAP_TO_WORLD (a proper rotation taking Mitsuba's local +y to world +z; the test checks
+Mitsuba's envmap lookup against ours), its first row is the zenith and its last the nadir.
 """
 
 from __future__ import annotations
@@ -29,6 +26,7 @@ import numpy as np
 from ..camera import Camera
 from ..atomic import write_atomic
 from ..exr import write_exr
+from ..latlong import latlong_lookup, mitsuba_latlong_directions
 
 SH_C0 = 0.28209479177387814
 ENVMAP_TO_WORLD = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -165,33 +163,12 @@ def write_mesh(
 # ---------------------------------------------------------------------------------------------- envmap
 
 
-def latlong_directions(height: int, width: int) -> np.ndarray:
-    """World directions [H, W, 3] of the pixel centres of a Mitsuba-layout lat-long image (module docstring)."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    theta = np.pi * v / (height - 1)
-    phi = -2 * np.pi * (u + 0.5) / width
-    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
-
-
-def direction_to_latlong(d: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous pixel coordinates (u, v) (0-based, pixel centres at integers) of world directions."""
-    d = np.asarray(d, np.float64)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    theta = np.arccos(np.clip(d[..., 2], -1, 1))
-    phi = np.arctan2(d[..., 1], d[..., 0])
-    u = np.mod(-phi / (2 * np.pi), 1.0) * width - 0.5
-    v = theta / np.pi * (height - 1)
-    return u, v
-
-
 def mitsuba_envmap_image(image: np.ndarray, height: int | None = None) -> np.ndarray:
     """Resample a polgs lat-long image [H, W, 3] (polgs.latlong) into Mitsuba's layout [H', 2H', 3]
     (module docstring), to be loaded with envmap to_world = ENVMAP_TO_WORLD."""
-    from ..latlong import latlong_lookup
-
     img = np.asarray(image, np.float32)
     h = int(height or img.shape[0])
-    return latlong_lookup(img, latlong_directions(h, 2 * h))
+    return latlong_lookup(img, mitsuba_latlong_directions(height=h, width=2 * h, to_world=ENVMAP_TO_WORLD))
 
 
 def write_envmap_exr(path: str | os.PathLike, image: np.ndarray, half: bool = False) -> None:
