@@ -105,3 +105,20 @@ def intrinsics_from_fov(width: int, height: int, fov_x_deg: float) -> np.ndarray
     """Pixel-index K for a centred pinhole with horizontal field of view fov_x (Mitsuba's `fov_axis x`)."""
     fx = 0.5 * width / np.tan(np.radians(fov_x_deg) / 2)
     return np.array([[fx, 0, width / 2 - 0.5], [0, fx, height / 2 - 0.5], [0, 0, 1.0]])
+
+
+def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Split a 3x4 projection P = K [R | t] into K (positive diagonal, K[2,2]=1), R (det +1) and t."""
+    M = P[:, :3]
+    # RQ decomposition via QR of the flipped transpose.
+    flip = np.flipud(np.eye(3))
+    Q, U = np.linalg.qr((flip @ M).T)
+    K = flip @ U.T @ flip
+    R = flip @ Q.T
+    D = np.diag(np.sign(np.diag(K)))
+    K, R = K @ D, D @ R
+    if np.linalg.det(R) < 0:
+        R, K = -R, -K
+    t = np.linalg.solve(K, P[:, 3])
+    scale = K[2, 2]
+    return K / scale, R, t

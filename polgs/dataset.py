@@ -333,55 +333,8 @@ class DatasetWriter:
             **meta,
             "views": [v.to_json() for v in views],
         }
-        write_idr_cameras(self.root / "cameras.npz", [v.camera for v in views], meta.get("bbox"))
+        from .interop.idr import write_cameras_npz
+
+        write_cameras_npz(self.root / "cameras.npz", [v.camera for v in views], meta.get("bbox"))
         _dump_json_atomic(self.root / "dataset.json", full)
         return Dataset(root=self.root, meta=full, views=views)
-
-
-def write_idr_cameras(path: Path, cameras: list[Camera], bbox: list | None = None) -> None:
-    """IDR/NeuS-style cameras.npz: world_mat_i = [K|0] @ w2c and scale_mat_i mapping the unit sphere
-    onto the object's bounding sphere (identity when no bbox is known)."""
-    scale = np.eye(4)
-    if bbox is not None:
-        lo, hi = np.asarray(bbox[0], float), np.asarray(bbox[1], float)
-        centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2 * 1.1
-        scale[:3, :3] *= radius
-        scale[:3, 3] = centre
-    arrays = {}
-    for i, cam in enumerate(cameras):
-        K4 = np.eye(4)
-        K4[:3, :3] = cam.K
-        arrays[f"world_mat_{i}"] = K4 @ cam.w2c
-        arrays[f"scale_mat_{i}"] = scale
-    save_npz_atomic(path, arrays)
-
-
-def read_idr_cameras(path: str | os.PathLike, width: int, height: int) -> list[Camera]:
-    """Cameras from an IDR/NeuS cameras.npz (world_mat_i, K and pose recovered by RQ decomposition)."""
-    data = np.load(path)
-    n = len([k for k in data.files if k.startswith("world_mat_")])
-    cams = []
-    for i in range(n):
-        P = data[f"world_mat_{i}"][:3, :4]
-        K, R, t = decompose_projection(P)
-        w2c = np.eye(4)
-        w2c[:3, :3], w2c[:3, 3] = R, t
-        cams.append(Camera(K, w2c, width, height))
-    return cams
-
-
-def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split a 3x4 projection P = K [R | t] into K (positive diagonal, K[2,2]=1), R (det +1) and t."""
-    M = P[:, :3]
-    # RQ decomposition via QR of the flipped transpose.
-    flip = np.flipud(np.eye(3))
-    Q, U = np.linalg.qr((flip @ M).T)
-    K = flip @ U.T @ flip
-    R = flip @ Q.T
-    D = np.diag(np.sign(np.diag(K)))
-    K, R = K @ D, D @ R
-    if np.linalg.det(R) < 0:
-        R, K = -R, -K
-    t = np.linalg.solve(K, P[:, 3])
-    scale = K[2, 2]
-    return K / scale, R, t

@@ -5,14 +5,9 @@ import json
 import numpy as np
 import pytest
 
-from polgs.camera import Camera, intrinsics_from_fov, look_at
-from polgs.dataset import (
-    DatasetError,
-    DatasetWriter,
-    decompose_projection,
-    load_dataset,
-    read_idr_cameras,
-)
+from polgs.camera import Camera, decompose_projection, intrinsics_from_fov, look_at
+from polgs.dataset import DatasetError, DatasetWriter, load_dataset
+from polgs.interop.idr import bbox_scale_mat, read_cameras_npz
 
 
 def _camera(i, W=12, H=8):
@@ -54,7 +49,12 @@ def test_roundtrip_equal(tmp_path):
 
 def test_idr_cameras_roundtrip(tmp_path):
     _, ds, data = _write(tmp_path)
-    cams = read_idr_cameras(tmp_path / "ds" / "cameras.npz", 12, 8)
+    names, cams, scales = read_cameras_npz(tmp_path / "ds" / "cameras.npz", 12, 8)
+    assert names == [str(i) for i in range(len(data))]
+    S = np.diag([1.1 * np.sqrt(3)] * 3 + [1.0])  # bbox [-1, 1]^3: centre 0, 1.1 x the half-diagonal
+    np.testing.assert_allclose(bbox_scale_mat(ds.meta["bbox"]), S, atol=1e-12)
+    for s in scales:
+        np.testing.assert_allclose(s, S, atol=1e-12)
     for cam, (ref, *_) in zip(cams, data):
         np.testing.assert_allclose(cam.K, ref.K, atol=1e-9)
         np.testing.assert_allclose(cam.w2c, ref.w2c, atol=1e-9)

@@ -1,4 +1,5 @@
-"""IDR/NeuS `cameras.npz` as the foreign layouts use it: key naming variants, scale_mat, and a fallback
+"""IDR/NeuS `cameras.npz`, written once: the file every polgs dataset carries (`write_cameras_npz`) and
+the foreign layouts' variants: key naming variants, scale_mat, and a fallback
 object sphere when the dataset carries no bounding box.
 
 world_mat_k = [K | 0] @ w2c (4x4) maps world_mat-world points to pixels; scale_mat_k maps the unit
@@ -15,8 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..camera import Camera
-from ..dataset import DatasetError, decompose_projection
+from ..atomic import save_npz_atomic
+from ..camera import Camera, decompose_projection
+from ..dataset import DatasetError
 
 
 def _suffix_order(keys: list[str], prefix: str) -> list[str]:
@@ -58,10 +60,8 @@ def scale_mat_for(cameras: list[Camera], bbox=None) -> np.ndarray:
     """scale_mat mapping the unit sphere onto the object: from bbox (as DatasetWriter does: centre and
     1.1 x half-diagonal) or, without one, a sphere around the point nearest to all optical axes that every
     camera sees whole (radius = 0.9 x the smallest distance x sin(half the narrower field of view))."""
-    S = np.eye(4)
     if bbox is not None:
-        lo, hi = np.asarray(bbox[0], float), np.asarray(bbox[1], float)
-        centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2 * 1.1
+        return bbox_scale_mat(bbox)
     else:
         A, b = np.zeros((3, 3)), np.zeros(3)
         for c in cameras:
@@ -75,12 +75,35 @@ def scale_mat_for(cameras: list[Camera], bbox=None) -> np.ndarray:
             dist = np.linalg.norm(c.center - centre)
             half = min(np.arctan2(c.width / 2, c.K[0, 0]), np.arctan2(c.height / 2, c.K[1, 1]))
             radius = min(radius, 0.9 * dist * np.sin(half))
+    return _sphere_mat(centre, radius)
+
+
+def _sphere_mat(centre, radius) -> np.ndarray:
+    S = np.eye(4)
     S[:3, :3] *= radius
     S[:3, 3] = centre
     return S
 
 
+def bbox_scale_mat(bbox) -> np.ndarray:
+    """scale_mat of a bounding box [lo, hi]: the sphere at its centre with 1.1 x its half-diagonal."""
+    lo, hi = np.asarray(bbox[0], float), np.asarray(bbox[1], float)
+    return _sphere_mat((lo + hi) / 2, np.linalg.norm(hi - lo) / 2 * 1.1)
+
+
 def world_mat(camera: Camera) -> np.ndarray:
+    """world_mat = [K | 0] @ w2c (4x4)."""
     K4 = np.eye(4)
     K4[:3, :3] = camera.K
     return K4 @ camera.w2c
+
+
+def write_cameras_npz(path: str | os.PathLike, cameras: list[Camera], bbox=None) -> None:
+    """A polgs dataset's cameras.npz, atomically: world_mat_i and scale_mat_i (from bbox as
+    `bbox_scale_mat`, identity when no bbox is known), i = 0.. in view order."""
+    S = bbox_scale_mat(bbox) if bbox is not None else np.eye(4)
+    arrays = {}
+    for i, cam in enumerate(cameras):
+        arrays[f"world_mat_{i}"] = world_mat(cam)
+        arrays[f"scale_mat_{i}"] = S
+    save_npz_atomic(path, arrays)
