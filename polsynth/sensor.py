@@ -1,5 +1,5 @@
 """A polarization-camera model: four polarizer images I0/I45/I90/I135 with shot and read noise,
-saturation and 8/12-bit quantization, the raw 2x2 polarizer mosaic, and the Stokes vector a real
+saturation and 8/12-bit quantization (the raw 2x2 polarizer mosaic: polgs.interop.raw.mosaic), and the Stokes vector a real
 pipeline computes from them (polgs.stokes.polarizer_images_to_stokes, the four-angle formula).
 
 Per pixel, colour channel and angle a:  ideal I_a = (s0 + s1 cos 2a + s2 sin 2a) / 2 (radiance);
@@ -15,11 +15,11 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from polgs.interop.raw import DEFAULT_PATTERN as MOSAIC_LAYOUT  # Sony IMX250MZR: rows (90, 45), (135, 0)
+from polgs.interop.raw import mosaic  # noqa: F401  (the raw mosaic of the DN images; polsynth --mosaic)
 from polgs.stokes import polarizer_images_to_stokes, stokes_to_polarizer_images
 
 ANGLES = (0, 45, 90, 135)
-# Sony Polarsens (IMX250MZR) superpixel: row 0 = 90, 45; row 1 = 135, 0 (degrees)
-MOSAIC_LAYOUT = ((90, 45), (135, 0))
 
 
 @dataclass(frozen=True)
@@ -51,7 +51,7 @@ class SensorModel:
     def to_json(self) -> dict:
         return {**asdict(self), "dn_per_electron": self.dn_per_electron,
                 "radiance_per_dn": 1.0 / (self.dn_per_electron * self.exposure), "angles_deg": list(ANGLES),
-                "mosaic_layout_deg": [list(r) for r in MOSAIC_LAYOUT]}
+                "mosaic_layout_deg": [[int(a) for a in r] for r in MOSAIC_LAYOUT]}
 
     def capture(self, intensity: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """Digital numbers (float64 holding integers) for ideal polarizer-filtered radiance `intensity`."""
@@ -75,36 +75,3 @@ def simulate(stokes: np.ndarray, model: SensorModel, rng: np.random.Generator
     m0, m1, m2 = polarizer_images_to_stokes(*(model.to_radiance(dn[a]) for a in ANGLES))
     est = np.stack([m0, m1, m2, np.zeros_like(m0)]).astype(np.float32)
     return dn, est
-
-
-BAYER = ((0, 1), (1, 2))  # colour index per 2x2 superpixel: R G / G B (RGGB at superpixel level)
-
-
-def mosaic_pattern(height: int, width: int, channels: int) -> tuple[np.ndarray, np.ndarray]:
-    """Polarizer angle (degrees) and colour index of every raw pixel [H, W].
-
-    Angles repeat every 2x2 pixels as MOSAIC_LAYOUT; with colour (channels == 3) each 2x2
-    polarizer superpixel sits under one Bayer filter, RGGB over 4x4 pixels (as in Sony's
-    IMX250MYR); mono sensors use colour 0 everywhere.
-    """
-    y, x = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
-    ang = np.asarray(MOSAIC_LAYOUT)[y % 2, x % 2]
-    col = np.asarray(BAYER)[(y // 2) % 2, (x // 2) % 2] if channels == 3 else np.zeros_like(y)
-    return ang, col
-
-
-def mosaic(images: dict[int, np.ndarray]) -> np.ndarray:
-    """The raw single-channel sensor image [H, W] from full-resolution DN images {angle: [H, W, C]}."""
-    first = next(iter(images.values()))
-    H, W, C = first.shape
-    ang, col = mosaic_pattern(H, W, C)
-    stack = np.stack([images[a] for a in ANGLES])  # [4, H, W, C]
-    idx = np.searchsorted(np.asarray(ANGLES), ang)
-    y, x = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
-    return stack[idx, y, x, col]
-
-
-def split_mosaic(raw: np.ndarray) -> dict[int, np.ndarray]:
-    """The four polarizer sub-images at superpixel resolution, {angle: raw[dy::2, dx::2]} (colour:
-    each sub-image is itself a Bayer RGGB image)."""
-    return {MOSAIC_LAYOUT[dy][dx]: raw[dy::2, dx::2] for dy in range(2) for dx in range(2)}

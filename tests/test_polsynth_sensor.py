@@ -4,7 +4,8 @@ estimate, and the raw mosaic layout."""
 import numpy as np
 import pytest
 
-from polsynth.sensor import ANGLES, MOSAIC_LAYOUT, SensorModel, mosaic, mosaic_pattern, simulate, split_mosaic
+from polgs.interop.raw import demosaic, mosaic_pattern, raw_to_stokes
+from polsynth.sensor import ANGLES, MOSAIC_LAYOUT, SensorModel, mosaic, simulate
 
 
 def test_noise_statistics():
@@ -71,11 +72,17 @@ def test_mosaic_layout_round_trip():
     assert ang[0, 0] == MOSAIC_LAYOUT[0][0] == 90 and ang[1, 1] == 0 and ang[0, 1] == 45 and ang[1, 0] == 135
     assert all(sorted(ang[y:y + 2, x:x + 2].ravel()) == sorted(ANGLES) for y in (0, 2) for x in (0, 4))
     assert col[0:2, 0:2].tolist() == [[0, 0], [0, 0]] and col[0, 2] == 1 and col[2, 0] == 1 and col[2, 2] == 2
-    sub = split_mosaic(raw)
-    for dy in range(2):
-        for dx in range(2):
-            a = MOSAIC_LAYOUT[dy][dx]
-            np.testing.assert_array_equal(sub[a], imgs[a][dy::2, dx::2][np.arange(H // 2)[:, None],
-                                                                    np.arange(W // 2)[None], col[dy::2, dx::2]])
+    # the reader takes the colour mosaic apart again: binned RGGB Stokes = the Stokes of each 4x4 cell
+    # (G the mean of its two green blocks)
+    s = raw_to_stokes(raw / 4095, method="bin", color="rggb")
+    blocks = {c: [(dy, dx) for dy in range(2) for dx in range(2) if col[2 * dy, 2 * dx] == c] for c in range(3)}
+    for c in range(3):
+        def cell(a):
+            dy, dx = next((i, j) for i in range(2) for j in range(2) if MOSAIC_LAYOUT[i][j] == a)
+            return np.mean([imgs[a][2 * by + dy::4, 2 * bx + dx::4, c] for by, bx in blocks[c]], 0) / 4095
+
+        np.testing.assert_allclose(s[1, :, :, c], cell(0) - cell(90), atol=1e-6)
+        np.testing.assert_allclose(s[2, :, :, c], cell(45) - cell(135), atol=1e-6)
     mono = mosaic({a: v[..., :1] for a, v in imgs.items()})
-    np.testing.assert_array_equal(split_mosaic(mono)[0], imgs[0][1::2, 1::2, 0])
+    bins, angles = demosaic(mono, method="bin")
+    np.testing.assert_array_equal(bins[angles.index(0.0)], imgs[0][1::2, 1::2, 0])

@@ -75,14 +75,34 @@ def _check_pattern(pattern) -> np.ndarray:
     return p
 
 
-def mosaic(images: dict[float, np.ndarray], pattern=DEFAULT_PATTERN) -> np.ndarray:
-    """Inverse of demosaicing for tests and synthesis: {angle: [H, W]} -> the raw mosaic [H, W]."""
+BAYER = ((0, 1), (1, 2))  # colour index per 2x2 polarizer block: R G / G B (IMX250MYR, RGGB over 4x4 pixels)
+
+
+def mosaic_pattern(height: int, width: int, channels: int = 1, pattern=DEFAULT_PATTERN
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Polarizer angle (degrees) and colour index of every raw pixel [H, W]: angles repeat every 2x2
+    pixels as `pattern`; with colour (channels == 3) each 2x2 polarizer block sits under one Bayer
+    filter (BAYER); mono sensors use colour 0 everywhere."""
     p = _check_pattern(pattern)
-    H, W = next(iter(images.values())).shape
+    y, x = np.meshgrid(np.arange(height), np.arange(width), indexing="ij")
+    col = np.asarray(BAYER)[(y // 2) % 2, (x // 2) % 2] if channels == 3 else np.zeros_like(y)
+    return p[y % 2, x % 2], col
+
+
+def mosaic(images: dict[float, np.ndarray], pattern=DEFAULT_PATTERN) -> np.ndarray:
+    """The raw sensor image [H, W] from full-resolution polarizer images {angle: [H, W] or [H, W, C]}
+    (the inverse of demosaicing, for synthesis and tests; C = 3: the RGGB colour mosaic of `mosaic_pattern`)."""
+    first = np.asarray(next(iter(images.values())))
+    H, W = first.shape[:2]
+    C = first.shape[2] if first.ndim == 3 else 1
+    ang, col = mosaic_pattern(H, W, C, pattern)
+    y, x = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     raw = np.zeros((H, W), np.float64)
-    for i in range(2):
-        for j in range(2):
-            raw[i::2, j::2] = images[float(p[i, j])][i::2, j::2]
+    for a in np.unique(ang):
+        img = np.asarray(images[float(a)], np.float64)
+        img = img if img.ndim == 3 else img[..., None]
+        sel = ang == a
+        raw[sel] = img[y[sel], x[sel], col[sel]]
     return raw
 
 
