@@ -14,8 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .init_hull import quat_to_matrix
-from .model import SurfelModel, inverse_sigmoid
+from .activation import expit, inverse_sigmoid
+from .model import SurfelModel
+from .rotation import quat_to_matrix
 from .optim import Adam
 
 
@@ -110,7 +111,7 @@ class Densifier:
         new = {k: np.concatenate(v) for k, v in parts.items()}
         idx = np.concatenate(index)
 
-        opac = 1 / (1 + np.exp(-new["opacity_logit"][:, 0]))
+        opac = expit(new["opacity_logit"][:, 0])
         prune = opac < c.min_opacity
         is_parent_split = np.zeros(len(idx), bool)
         is_parent_split[split] = True  # the parents are replaced by their children
@@ -132,7 +133,7 @@ class Densifier:
 
     def reset_opacity(self, model: SurfelModel, opt: Adam) -> None:
         h = model.to_host()
-        opac = 1 / (1 + np.exp(-h["opacity_logit"]))
+        opac = expit(h["opacity_logit"])
         h["opacity_logit"] = inverse_sigmoid(opac * self.cfg.opacity_reset_factor).astype(np.float32)
         opt.remap(np.arange(len(opac)), {"opacity_logit": h["opacity_logit"]})
         model.params = opt.params

@@ -171,9 +171,9 @@ def _latlong_sample(img, dirs, to_world, convention):
 
 
 def _logit(p, eps=1e-4):
-    from scipy.special import logit
+    from .activation import inverse_sigmoid
 
-    return logit(np.clip(p, eps, 1 - eps))
+    return inverse_sigmoid(p, eps)
 
 
 # ---------------------------------------------------------------------------------------- the map

@@ -4,7 +4,7 @@ Raw parameters (what the optimizer moves) and their activations:
   means [N, 3]          -> positions
   quats [N, 4] (w,x,y,z) -> rotations (normalized in the rasterizer); normal = third column
   log_scales [N, 2]     -> scales = exp(.) of the two tangent axes (the third is flat)
-  opacity_logit [N]     -> opacity = 1 / (1 + exp(-x))
+  opacity_logit [N]     -> opacity = sigmoid(x) (polgs.activation)
   color_dc [N, 3]       -> diffuse colour = max(SH_C0 * x + 0.5, 0) (zero-order SH, as 3DGS stores it)
 """
 
@@ -16,20 +16,11 @@ import drjit as dr
 import numpy as np
 
 from . import backend
+from .activation import expit, inverse_sigmoid, sigmoid
 
 SH_C0 = 0.28209479177387814
 
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3}
-
-
-def sigmoid(x):
-    """Logistic function for Dr.Jit arrays (Dr.Jit has no dr.sigmoid)."""
-    return dr.rcp(1.0 + dr.exp(-x))
-
-
-def inverse_sigmoid(p: np.ndarray) -> np.ndarray:
-    p = np.clip(p, 1e-6, 1 - 1e-6)
-    return np.log(p / (1 - p))
 
 
 def color_to_dc(rgb: np.ndarray) -> np.ndarray:
@@ -58,7 +49,7 @@ class SurfelModel:
     def from_points(points: np.ndarray, normals: np.ndarray, spacing: float, colors: np.ndarray | None = None,
                     opacity: float = 0.1, seed: int = 0) -> "SurfelModel":
         """Round surfels of radius ~spacing at points, oriented by normals."""
-        from .init_hull import quat_from_normals
+        from .rotation import quat_from_normals
 
         n = len(points)
         rng = np.random.default_rng(seed)
@@ -110,6 +101,6 @@ class SurfelModel:
             "means": h["means"],
             "quats": h["quats"] / np.linalg.norm(h["quats"], axis=1, keepdims=True),
             "scales": np.exp(h["log_scales"]),
-            "opacities": 1 / (1 + np.exp(-h["opacity_logit"][:, 0])),
+            "opacities": expit(h["opacity_logit"][:, 0]),
             "colors": np.maximum(SH_C0 * h["color_dc"] + 0.5, 0),
         }

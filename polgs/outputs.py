@@ -76,7 +76,7 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
 
 def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     """Renders, environment, mesh and surfels of a finished Trainer."""
-    from .init_hull import quat_to_matrix
+    from .rotation import quat_normals
     from .interop.outputs import (mitsuba_envmap_image, write_envmap_exr, write_mesh, write_mitsuba_scene,
                                   write_surfels_ply)
     from .mesh import mesh_from_depth
@@ -86,7 +86,7 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     env = trainer.env.to_latlong(128)
     write_envmap_exr(run_dir / "envmap.exr", env)
     h = trainer.model.host_activated()
-    normals = quat_to_matrix(h["quats"].astype(np.float64))[:, :, 2]
+    normals = quat_normals(h["quats"])
     write_surfels_ply(run_dir / "surfels.ply", h["means"], normals, h["colors"], h["opacities"], h["scales"],
                       h["quats"])
     info = {"views": len(renders), "surfels": trainer.model.n}

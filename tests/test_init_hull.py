@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from polgs.init_hull import HullInit, carve, hull_points, matrix_to_quat, quat_from_normals, quat_to_matrix
+from polgs.init_hull import HullInit, carve, hull_points
+from polgs.rotation import matrix_to_quat, quat_from_normals, quat_to_matrix
 from test_metrics_mesh import R, sphere_views
 
 

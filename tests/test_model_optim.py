@@ -6,7 +6,7 @@ import pytest
 
 from polgs import backend
 from polgs.densify import DensifyConfig, Densifier
-from polgs.init_hull import quat_to_matrix
+from polgs.rotation import quat_to_matrix
 from polgs.model import GROUPS, SurfelModel
 from polgs.optim import Adam
 

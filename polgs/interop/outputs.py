@@ -24,6 +24,7 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from ..camera import Camera
+from ..activation import expit, logit
 from ..atomic import write_atomic
 from ..exr import write_exr
 from ..latlong import latlong_lookup, mitsuba_latlong_directions
@@ -65,7 +66,7 @@ def write_surfels_ply(
     qn = np.linalg.norm(q, axis=1, keepdims=True)
     if (qn < 1e-12).any():
         raise ValueError("rotation has zero quaternions")
-    cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), np.log(op / (1 - op))[:, None],
+    cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), logit(op)[:, None],
             np.log(np.maximum(sc, 1e-7)), q / qn]
     data = np.concatenate(cols, 1).astype("<f4")
     names = surfel_attribute_names(f_rest)
@@ -115,7 +116,7 @@ def read_surfels_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "xyz": st("x", "y", "z"),
         "normals": st("nx", "ny", "nz"),
         "rgb": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,
-        "opacity": 1 / (1 + np.exp(-v["opacity"].astype(np.float64))),
+        "opacity": expit(v["opacity"].astype(np.float64)),
         "scale": np.exp(st("scale_0", "scale_1", "scale_2")),
         "rotation": st("rot_0", "rot_1", "rot_2", "rot_3"),
     }
