@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))  # the torch twin is a test tool
 
 import drjit as dr  # noqa: E402
 
@@ -113,7 +114,7 @@ def bench_drjit(cam, xs, cots, steps: int):
 def bench_torch(cam, arrays, cots_np, steps: int):
     import torch
 
-    from polgs.raster.reference import render_reference_tiled
+    from raster_reference import render_reference_tiled
 
     torch.set_num_threads(2)
     fwd, full = [], []

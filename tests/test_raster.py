@@ -1,4 +1,4 @@
-"""polgs.raster against its float64 torch twin (polgs/raster/reference.py), plus edge cases.
+"""polgs.raster against its float64 torch twin (tests/raster_reference.py), plus edge cases.
 
 Tolerances (float32 Dr.Jit vs float64 torch, measured ~1e-6 relative):
   forward: max abs error <= 2e-5 * (1 + max |reference|) on pixels outside the ambiguity band;
@@ -19,7 +19,7 @@ import drjit as dr
 from polgs import backend as B
 from polgs.camera import Camera, intrinsics_from_fov, look_at
 from polgs.raster import bin_tiles, camera_params, project, rasterize, render
-from polgs.raster.reference import project_reference, render_reference
+from raster_reference import project_reference, render_reference
 
 from raster_scenes import random_scene, to_drjit, to_torch
 
@@ -158,7 +158,7 @@ def test_densification_gradient(backend):
     """meta.mean2d_grad_norm() is |dL/dxy| scaled by (W/2, H/2), xy from the reference's projection."""
     cam, *arrs = random_scene(4)
     tin = to_torch(*arrs, grad=True)
-    import polgs.raster.reference as refmod
+    import raster_reference as refmod
 
     captured = {}
     orig = refmod.project_reference
@@ -382,7 +382,7 @@ def test_lane_layouts_agree(backend, k, monkeypatch):
 
 def test_tiled_torch_reference_agrees_without_t_cutoff():
     """The benchmark's torch tiled baseline computes the same images where T stays above 1e-4."""
-    from polgs.raster.reference import render_reference_tiled
+    from raster_reference import render_reference_tiled
 
     cam, *arrs = random_scene(15, n=20, width=21, height=13)
     ts = to_torch(*arrs)

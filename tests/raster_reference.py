@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..camera import Camera
+from polgs.camera import Camera
 
 ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
