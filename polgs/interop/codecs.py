@@ -1,7 +1,7 @@
 """Small image codecs the foreign layouts need and Pillow lacks: 16-bit PNG (grey/RGB/RGBA) and Radiance RGBE.
 
-Both are plain numpy + zlib, written atomically. NeRSP's `input_azimuth_maps` are 16-bit RGBA PNGs
-(Pillow cannot write 16-bit RGBA and reads it truncated to 8 bits); PANDORA's Stokes are Radiance `.hdr`
+PNGs are read with imagecodecs (libpng) and written with numpy + zlib; RGBE is plain numpy; writes are
+atomic. NeRSP's `input_azimuth_maps` are 16-bit RGBA PNGs (Pillow cannot write 16-bit RGBA and reads it truncated to 8 bits); PANDORA's Stokes are Radiance `.hdr`
 files (Pillow cannot read them). The official loaders read them with OpenCV (`cv2.imread(..., -1)`) and
 imageio; the writers here produce the standard forms both accept (PNG filter 0 rows; RGBE with the
 standard `-Y H +X W` orientation and new-style run-length scanlines).
@@ -20,7 +20,6 @@ import numpy as np
 from ..atomic import write_atomic
 
 _PNG_SIG = b"\x89PNG\r\n\x1a\n"
-_PNG_CHANNELS = {0: 1, 2: 3, 4: 2, 6: 4}  # colour type -> channels
 
 
 def _write_atomic(path, data: bytes) -> None:
@@ -56,71 +55,19 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
     _write_atomic(path, data)
 
 
-def _unfilter(data: np.ndarray, H: int, stride: int, bpp: int) -> np.ndarray:
-    out = np.zeros((H, stride), np.uint8)
-    prev = np.zeros(stride, np.int32)
-    pos = 0
-    for y in range(H):
-        f = data[pos]
-        line = data[pos + 1 : pos + 1 + stride].astype(np.int32)
-        pos += 1 + stride
-        if f == 0:
-            cur = line
-        elif f == 2:
-            cur = (line + prev) & 0xFF
-        else:  # Sub, Average and Paeth depend on the reconstructed left neighbour: byte loop
-            cur = np.zeros(stride, np.int32)
-            for x in range(stride):
-                a = cur[x - bpp] if x >= bpp else 0
-                b = prev[x]
-                c = prev[x - bpp] if x >= bpp else 0
-                if f == 1:
-                    p = a
-                elif f == 3:
-                    p = (a + b) >> 1
-                elif f == 4:
-                    pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
-                    p = a if (pa <= pb and pa <= pc) else (b if pb <= pc else c)
-                else:
-                    raise ValueError(f"PNG row filter {f} is not valid")
-                cur[x] = (line[x] + p) & 0xFF
-        out[y] = cur
-        prev = cur
-    return out
-
-
 def read_png(path: str | os.PathLike) -> np.ndarray:
-    """Read a non-interlaced, non-palette PNG as uint8/uint16 [H, W, C] with its full bit depth."""
+    """Read a PNG as uint8/uint16 [H, W, C] with its full bit depth, via imagecodecs (libpng; Pillow
+    truncates 16-bit colour to 8 bits). Palette images come back as RGB(A)."""
+    import imagecodecs
+
     raw = Path(path).read_bytes()
     if raw[:8] != _PNG_SIG:
         raise ValueError(f"{path} is not a PNG file")
-    pos, idat, hdr = 8, [], None
-    while pos < len(raw):
-        (n,) = struct.unpack(">I", raw[pos : pos + 4])
-        kind, data = raw[pos + 4 : pos + 8], raw[pos + 8 : pos + 8 + n]
-        pos += 12 + n
-        if kind == b"IHDR":
-            hdr = struct.unpack(">IIBBBBB", data)
-        elif kind == b"IDAT":
-            idat.append(data)
-        elif kind == b"IEND":
-            break
-    if hdr is None:
-        raise ValueError(f"{path}: PNG without IHDR")
-    W, H, depth, ctype, _, _, interlace = hdr
-    if ctype not in _PNG_CHANNELS or depth not in (8, 16) or interlace:
-        # Palette, sub-byte or interlaced PNGs: Pillow reads those fine at 8 bits.
-        from PIL import Image
-
-        a = np.asarray(Image.open(path))
-        return a if a.ndim == 3 else a[..., None]
-    C = _PNG_CHANNELS[ctype]
-    bpp = C * depth // 8
-    buf = np.frombuffer(zlib.decompress(b"".join(idat)), np.uint8)
-    rows = _unfilter(buf, H, W * bpp, bpp)
-    if depth == 16:
-        return rows.view(">u2").astype(np.uint16).reshape(H, W, C)
-    return rows.reshape(H, W, C)
+    try:
+        a = imagecodecs.png_decode(raw)
+    except Exception as e:  # imagecodecs raises its PngError, or a UnicodeDecodeError for some corrupt files
+        raise ValueError(f"{path}: not a readable PNG ({type(e).__name__})") from None
+    return a if a.ndim == 3 else a[..., None]
 
 
 # ---------------------------------------------------------------------------------------------- RGBE
