@@ -21,7 +21,7 @@ import numpy as np
 
 from polgs.exr import write_exr
 
-from .plyio import write_ply
+from polgs.interop.outputs import write_mesh
 
 
 def _normalize(v: np.ndarray) -> np.ndarray:
@@ -166,7 +166,7 @@ def _write_png(path: Path, img: np.ndarray) -> None:
 def _mesh_writer(fn: Callable) -> Callable[[Path], None]:
     def write(path: Path) -> None:
         out = fn()
-        write_ply(path, out[0], out[1], normals=out[2], uv=out[3] if len(out) > 3 else None)
+        write_mesh(path, out[0], out[1], normals=out[2], uv=out[3] if len(out) > 3 else None)
     return write
 
 

@@ -268,12 +268,12 @@ def _finalize(args, loaded, plan, names, writer, model, config) -> None:
 
     from polgs.exr import write_exr
 
-    from .plyio import write_ply
+    from polgs.interop.outputs import write_mesh
     from .scene import gt_envmap, gt_mesh
 
     root = writer.root
     V, F = gt_mesh(loaded)
-    write_ply(root / "mesh.ply", V, F)
+    write_mesh(root / "mesh.ply", V, F)
     env = gt_envmap(loaded)
     if env is not None:
         write_exr(root / "envmap.exr", {c: env[..., k] for k, c in enumerate("RGB")})

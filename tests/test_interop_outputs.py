@@ -29,7 +29,8 @@ def test_surfels_ply_roundtrip_and_layout(tmp_path):
     raw = (tmp_path / "p.ply").read_bytes()
     head = raw[: raw.index(b"end_header\n")].decode()
     assert "format binary_little_endian 1.0" in head and "element vertex 50" in head
-    assert [ln.split()[-1] for ln in head.splitlines() if ln.startswith("property")] == surfel_attribute_names()
+    vertex = head[head.index("element vertex"):].split("element ")[1]  # the vertex element's properties
+    assert [ln.split()[-1] for ln in vertex.splitlines() if ln.startswith("property")] == surfel_attribute_names()
     assert len(raw) - len(head) - len("end_header\n") == 50 * 17 * 4
     back = read_surfels_ply(tmp_path / "p.ply")
     for k in ("xyz", "normals", "rgb", "opacity", "rotation"):
@@ -46,10 +47,11 @@ def test_surfels_ply_sibr_layout_and_other_readers(tmp_path):
     s = _surfels(7)
     write_surfels_ply(tmp_path / "p.ply", **s, f_rest=45)
     assert len(read_ply_vertices(tmp_path / "p.ply")) == 62
-    import trimesh  # an independent PLY reader
+    o3d = pytest.importorskip("open3d")  # an independent PLY reader (trimesh writes and reads ours)
 
-    pc = trimesh.load(tmp_path / "p.ply")
-    np.testing.assert_allclose(np.asarray(pc.vertices), s["xyz"], rtol=1e-6, atol=1e-6)
+    pc = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
+    np.testing.assert_allclose(np.asarray(pc.points), s["xyz"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pc.normals), s["normals"], rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("ext", ["ply", "obj"])
@@ -63,6 +65,26 @@ def test_mesh_roundtrip(tmp_path, ext):
     np.testing.assert_array_equal(back.faces, box.faces)
     with pytest.raises(ValueError, match="do not exist"):
         write_mesh(tmp_path / "bad.ply", box.vertices, box.faces + 100)
+
+
+def test_mesh_ply_normals_and_uv_reach_mitsuba(tmp_path):
+    """The built-in scenes' meshes (polsynth.assets) are written by write_mesh: Mitsuba's ply plugin must
+    read our vertex normals and texture coordinates, not recompute or drop them."""
+    mi = pytest.importorskip("mitsuba")
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    rng = np.random.default_rng(2)
+    nrm = rng.normal(size=ico.vertices.shape)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)  # deliberately not the geometric normals
+    uv = rng.random((len(ico.vertices), 2))
+    write_mesh(tmp_path / "m.ply", ico.vertices, ico.faces, normals=nrm, uv=uv)
+    mi.set_variant("scalar_rgb")
+    shape = mi.load_dict({"type": "ply", "filename": str(tmp_path / "m.ply"), "face_normals": False})
+    assert shape.has_vertex_normals() and shape.has_vertex_texcoords()
+    np.testing.assert_allclose(np.array(shape.vertex_positions_buffer()).reshape(-1, 3), ico.vertices, atol=1e-6)
+    np.testing.assert_allclose(np.array(shape.vertex_normals_buffer()).reshape(-1, 3), nrm, atol=1e-6)
+    np.testing.assert_allclose(np.array(shape.vertex_texcoords_buffer()).reshape(-1, 2), uv, atol=1e-6)
 
 
 def _scene_dirs(height, width):

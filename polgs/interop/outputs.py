@@ -2,8 +2,9 @@
 and a Mitsuba 3 scene XML that re-renders the reconstruction with polsynth's polarized variants.
 
 Surfels PLY — the attribute layout of the original 3DGS code (and Gaussian Surfels / PolGS), binary
-little-endian float32, one `vertex` element:
+little-endian float32, in the `vertex` element
     x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  [f_rest_0 ..]  opacity  scale_0 scale_1 scale_2  rot_0 rot_1 rot_2 rot_3
+(written by trimesh, which adds an empty `face` element after it)
 f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), opacity = logit(alpha), scale = log(s),
 rot = unit quaternion (w, x, y, z). A 2D surfel's flat third axis is stored as log(max(s, 1e-7)).
 The original SIBR viewer wants SH degree 3 (45 f_rest values): pass f_rest=45 to add zeros.
@@ -70,42 +71,27 @@ def write_surfels_ply(
             np.log(np.maximum(sc, 1e-7)), q / qn]
     data = np.concatenate(cols, 1).astype("<f4")
     names = surfel_attribute_names(f_rest)
-    header = "ply\nformat binary_little_endian 1.0\ncomment polgs surfels (3DGS layout)\n"
-    header += f"element vertex {N}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    import trimesh
 
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(data.tobytes())
-
-    write_atomic(Path(path), write)
+    cloud = trimesh.Trimesh(vertices=data[:, :3], faces=np.zeros((0, 3), np.int64), process=False)
+    for k, name in enumerate(names[6:], start=6):  # x y z and nx ny nz are trimesh's own columns
+        cloud.vertex_attributes[name] = data[:, k]
+    cloud.vertex_normals = data[:, 3:6]
+    ply = trimesh.exchange.ply.export_ply(cloud, encoding="binary", vertex_normal=True, include_attributes=True)
+    write_atomic(Path(path), lambda tmp: Path(tmp).write_bytes(ply))
 
 
 def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The `vertex` element of a binary little-endian PLY with scalar properties, as {name: [N]}."""
-    raw = Path(path).read_bytes()
-    end = raw.find(b"end_header\n")
-    if not raw.startswith(b"ply\n") or end < 0:
-        raise ValueError(f"{path} is not a PLY file")
-    lines = raw[:end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        raise ValueError(f"{path}: only binary little-endian PLY is read here")
-    types = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "int": "<i4",
-             "int32": "<i4", "uint": "<u4", "short": "<i2", "ushort": "<u2", "char": "i1"}
-    n, fields, in_vertex = 0, [], False
-    for ln in lines:
-        p = ln.split()
-        if p[:2] == ["element", "vertex"]:
-            n, in_vertex = int(p[2]), True
-        elif p and p[0] == "element":
-            if in_vertex:
-                break
-        elif in_vertex and p[0] == "property":
-            if p[1] == "list":
-                raise ValueError(f"{path}: list properties in the vertex element are not supported")
-            fields.append((p[2], types[p[1]]))
-    arr = np.frombuffer(raw, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
-    return {name: np.array(arr[name]) for name, _ in fields}
+    """The `vertex` element of a PLY file (binary or ASCII, read by trimesh) as {property name: [N]}."""
+    import trimesh
+
+    try:
+        with open(path, "rb") as f:
+            elements = trimesh.exchange.ply.load_ply(f)["metadata"]["_ply_raw"]
+        data = elements["vertex"]["data"]
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path} is not a PLY file with a vertex element ({e})") from None
+    return {name: np.array(data[name]).reshape(len(data)) for name in data.dtype.names}
 
 
 def read_surfels_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -131,6 +117,7 @@ def write_mesh(
     faces: np.ndarray,  # [F, 3] int
     normals: np.ndarray | None = None,  # [V, 3]
     colors: np.ndarray | None = None,  # [V, 3] in [0, 1]
+    uv: np.ndarray | None = None,  # [V, 2] texture coordinates (PLY: properties s, t, which Mitsuba reads)
 ) -> None:
     """Write a triangle mesh as .ply (binary) or .obj (chosen by suffix), atomically, via trimesh."""
     import trimesh
@@ -148,11 +135,13 @@ def write_mesh(
         kw["vertex_normals"] = np.asarray(normals, np.float64)
     if colors is not None:
         kw["vertex_colors"] = np.round(np.clip(np.asarray(colors), 0, 1) * 255).astype(np.uint8)
+    if uv is not None:
+        kw["visual"] = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, **kw)
 
     def write(tmp):
         if kind == "ply":
-            data = mesh.export(file_type="ply", encoding="binary")
+            data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=normals is not None)
         else:
             data = mesh.export(file_type="obj", include_normals=normals is not None,
                                include_color=colors is not None)
