@@ -6,10 +6,12 @@ run/
   checkpoint.npz         resumable state
   surfels.ply            surfels in the 3DGS attribute layout (opens in 3DGS viewers)
   envmap.exr             the learned environment, lat-long in polgs.latlong's convention (as the dataset's)
+  envmap_mitsuba.exr     the same environment in Mitsuba's lat-long layout (polgs.latlong), for scene.xml
   mesh.ply               triangle mesh (TSDF fusion of the rendered depth; Poisson as an option)
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z, alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
+  fit_summary.json       surfels, train_seconds, iterations, peak_rss_mb (written by `polgs fit`)
 """
 
 from __future__ import annotations

@@ -4,11 +4,13 @@ Scene XMLs reference these by file name (e.g. `meshes/blob.ply`); when such a fi
 `polsynth render` generates it next to the XML from the recipe of the same name, so a fresh clone
 renders without downloads. Recipes are deterministic (fixed parameters, no randomness at run time).
 
-Environment maps are written in Mitsuba's envmap convention, local +y up (see polsynth.envmap);
-the scenes rotate them to world +z up with `<rotate x="1" angle="90"/>`:
-  o3d_<name>.exr - open3d's `<name>_skybox.ktx` (installed wheel, MIT), cube -> lat-long, 512 x 256,
-                   radiance clipped at 100 (the KTX suns reach 6.5e4, the float format's limit, which
-                   makes glossy renders converge only at thousands of spp)
+Environment maps are written in Mitsuba's envmap layout, local +y up (polgs.latlong); the scenes
+rotate them to world +z up with `<rotate x="1" angle="90"/>`:
+  o3d_<name>.exr - open3d's `<name>_skybox.ktx` (MIT), cube -> lat-long, 512 x 256 half floats, radiance
+                   clipped at 100 (the KTX suns reach 6.5e4, the float format's limit, which makes glossy
+                   renders converge only at thousands of spp). Shipped, converted, in scenes/envmaps
+                   (SHIPPED_ENVMAPS): a missing copy next to an XML is copied from there, so rendering
+                   never needs open3d; `convert_open3d_envmap` (open3d installed) remakes them.
   sky.exr        - a procedural sky (gradient, ground, a sun and two window lights), 512 x 256
 """
 
@@ -148,8 +150,29 @@ def open3d_sky(name: str, width: int = 512, clip: float = 100.0) -> np.ndarray:
     return np.minimum(cube_to_mitsuba_latlong(read_ktx_cubemap(open3d_skybox_path(name)), width), clip)
 
 
-def _write_rgb_exr(path: Path, img: np.ndarray) -> None:
-    write_exr(path, {c: img[..., i] for i, c in enumerate("RGB")})
+SHIPPED_ENVMAPS = Path(__file__).resolve().parents[1] / "scenes" / "envmaps"
+
+
+def convert_open3d_envmap(path: str | Path) -> Path:
+    """Write `o3d_<name>.exr` (as shipped in SHIPPED_ENVMAPS) from the installed open3d's skybox."""
+    path = Path(path)
+    _write_rgb_exr(path, open3d_sky(path.name[4:-4]), half=True)
+    return path
+
+
+def _shipped_envmap(path: Path) -> None:
+    import shutil
+
+    from polgs.atomic import write_atomic
+
+    src = SHIPPED_ENVMAPS / path.name
+    if not src.is_file():
+        raise FileNotFoundError(f"{path.name} is not among the shipped environment maps in {SHIPPED_ENVMAPS}")
+    write_atomic(path, lambda tmp: shutil.copyfile(src, tmp))
+
+
+def _write_rgb_exr(path: Path, img: np.ndarray, half: bool = False) -> None:
+    write_exr(path, {c: img[..., i] for i, c in enumerate("RGB")}, half=half)
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -190,7 +213,7 @@ def make(path: str | Path) -> Path:
     if name in RECIPES:
         RECIPES[name](path)
     elif name.startswith("o3d_") and name.endswith(".exr"):
-        _write_rgb_exr(path, open3d_sky(name[4:-4]))
+        _shipped_envmap(path)
     else:
         raise KeyError(f"no recipe for asset {name}")
     return path

@@ -101,10 +101,10 @@ def _ensure_assets(tree: ET.ElementTree, folder: Path) -> list[str]:
         if not p.exists() and assets.has_recipe(p.name):
             try:
                 assets.make(p)
+            except FileNotFoundError as e:  # (a subclass of OSError: caught first)
+                raise SceneError(one_line(e)) from None
             except OSError as e:
                 raise SceneError(f"cannot write the generated asset {p}: {e.strerror or e}") from None
-            except FileNotFoundError as e:
-                raise SceneError(one_line(e)) from None
             made.append(str(p))
     return made
 

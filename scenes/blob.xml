@@ -1,8 +1,8 @@
 <!-- polsynth built-in scene: a smooth, texture-less, statue-like blob.
      Mesh: meshes/blob.ply, procedural (polsynth.assets.blob_mesh), generated on first render.
      Material: pplastic (Baek et al. 2018 pBRDF), eta 1.5, low roughness.
-     Environment: open3d's "park" skybox (open3d/resources/park_skybox.ktx from the installed open3d
-     or open3d-cpu wheel, MIT), converted to the lat-long envmaps/o3d_park.exr on first render;
+     Environment: open3d's "park" skybox (open3d/resources/park_skybox.ktx, MIT), converted once to the
+     lat-long envmaps/o3d_park.exr shipped with the scenes (polsynth.assets; no open3d needed);
      rotated so the sky is world +z. No sensors: polsynth renders an orbit rig. -->
 <scene version="3.0.0">
     <bsdf type="pplastic" id="mat">

@@ -2,8 +2,8 @@
      Mesh: meshes/vase.ply (surface of revolution with uv), procedural (polsynth.assets.vase_mesh).
      Texture: textures/albedo_checker.png, procedural (polsynth.assets.albedo_texture), sRGB.
      Material: pplastic with the bitmap as diffuse_reflectance, eta 1.5, low roughness.
-     Environment: open3d's "hall" skybox (open3d/resources/hall_skybox.ktx, MIT) -> envmaps/o3d_hall.exr.
-     All assets are generated on first render. -->
+     Environment: open3d's "hall" skybox (open3d/resources/hall_skybox.ktx, MIT), converted once to the
+     shipped envmaps/o3d_hall.exr (no open3d needed). Mesh and texture are generated on first render. -->
 <scene version="3.0.0">
     <shape type="ply" id="vase">
         <string name="filename" value="meshes/vase.ply"/>
