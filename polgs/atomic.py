@@ -38,6 +38,13 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> None
             tmp.unlink()
 
 
+def save_json_atomic(path: str | os.PathLike, data) -> None:
+    """`data` as indented JSON at `path`, atomically."""
+    import json
+
+    write_atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=1)))
+
+
 def save_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
     """np.savez of `arrays` to `path`, atomically."""
     import numpy as np

@@ -12,12 +12,11 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from .camera import Camera
-from .atomic import save_npz_atomic, write_atomic
+from .atomic import save_json_atomic, write_atomic
 from .exr import read_exr, stack_channels, write_exr
 
 FORMAT_NAME = "polgs-dataset"
@@ -41,13 +40,6 @@ class DatasetError(ValueError):
 def stokes_channel_names(colors: tuple[str, ...]) -> list[str]:
     """EXR channel names S0.R .. S3.B (or S0.Y .. S3.Y for mono), Stokes-major."""
     return [f"S{k}.{c}" for k in range(4) for c in colors]
-
-
-def _dump_json_atomic(path: Path, data: Any) -> None:
-    def _write(tmp):
-        tmp.write_text(json.dumps(data, indent=1, sort_keys=False))
-
-    write_atomic(path, _write)
 
 
 def _save_png_atomic(path: Path, image: np.ndarray) -> None:
@@ -308,7 +300,7 @@ class DatasetWriter:
             files[f"preview_{kind}"] = f"preview/{name}_{kind}.png"
             _save_png_atomic(self.root / files[f"preview_{kind}"], img)
         view = View(name=name, camera=camera, files=files)
-        _dump_json_atomic(self.marker(name), view.to_json())
+        save_json_atomic(self.marker(name), view.to_json())
         return view
 
     def finished_views(self, names: list[str]) -> list[View]:
@@ -336,5 +328,5 @@ class DatasetWriter:
         from .interop.idr import write_cameras_npz
 
         write_cameras_npz(self.root / "cameras.npz", [v.camera for v in views], meta.get("bbox"))
-        _dump_json_atomic(self.root / "dataset.json", full)
+        save_json_atomic(self.root / "dataset.json", full)
         return Dataset(root=self.root, meta=full, views=views)

@@ -48,7 +48,7 @@ def load_views(dataset, scale: float = 1.0) -> list[TrainView]:
             raise DatasetError(f"view {v.name}: camera is {cam.width}x{cam.height}, images are "
                                f"{m.shape[1]}x{m.shape[0]}")
         s = s[:3].astype(np.float32) * scale
-        out.append(TrainView(v.name, cam, s, m))
+        out.append(TrainView(name=v.name, camera=cam, s=s, mask=m))
         centres.append(cam.center)
     centres = np.array(centres)
     if len(out) > 1 and np.ptp(centres, axis=0).max() < 1e-9:
@@ -56,7 +56,7 @@ def load_views(dataset, scale: float = 1.0) -> list[TrainView]:
     return out
 
 
-@dataclass
+@dataclass(kw_only=True)
 class DeviceView:
     """One view's buffers on the Dr.Jit backend, built once and reused every time it is drawn."""
 
@@ -85,10 +85,18 @@ def to_device(v: TrainView) -> DeviceView:
     crop = loss_crop(v.mask)
     y0, y1, x0, x1 = crop
     s0c = (v.s[0] * v.mask[..., None])[y0:y1, x0:x1]
-    return DeviceView(v.camera, T(np.ascontiguousarray(v.s[0] * v.mask[..., None])), T(np.ascontiguousarray(v.s[1])),
-                      T(np.ascontiguousarray(v.s[2])), mask, m.Float(outside.reshape(-1)), ray_d,
-                      m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)), crop,
-                      T(np.ascontiguousarray(s0c)))
+    return DeviceView(
+        camera=v.camera,
+        s0=T(np.ascontiguousarray(v.s[0] * v.mask[..., None])),
+        s1=T(np.ascontiguousarray(v.s[1])),
+        s2=T(np.ascontiguousarray(v.s[2])),
+        mask=mask,
+        outside=m.Float(outside.reshape(-1)),
+        ray_d=ray_d,
+        up=m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)),
+        crop=crop,
+        s0_crop=T(np.ascontiguousarray(s0c)),
+    )
 
 
 def loss_crop(mask: np.ndarray, margin: int = 16, quantum: int = 32) -> tuple[int, int, int, int]:

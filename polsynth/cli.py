@@ -163,9 +163,9 @@ def _check_config(root: Path, config: dict) -> None:
             raise CliError(f"{root} holds a render with other settings ({', '.join(diff)}); "
                            "use the same options or a new output folder")
     else:
-        from polgs.dataset import _dump_json_atomic
+        from polgs.atomic import save_json_atomic
 
-        _dump_json_atomic(path, config)
+        save_json_atomic(path, config)
 
 
 def _view_seed(seed: int, i: int) -> int:

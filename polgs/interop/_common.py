@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import numpy as np
 
 from ..camera import Camera, stokes_frame
+from ..atomic import save_json_atomic as save_json  # noqa: F401  (re-exported for the layouts)
 from ..atomic import save_npz_atomic, write_atomic
 
 
@@ -15,13 +15,6 @@ def save_npy(path: Path, array: np.ndarray) -> None:
     def _write(tmp):
         with open(tmp, "wb") as f:
             np.save(f, array)
-
-    write_atomic(path, _write)
-
-
-def save_json(path: Path, data) -> None:
-    def _write(tmp):
-        tmp.write_text(json.dumps(data, indent=1))
 
     write_atomic(path, _write)
 
