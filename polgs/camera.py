@@ -72,7 +72,7 @@ class Camera:
 
 
 def stokes_frame(d: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Per-pixel Stokes reference frame of Mitsuba's stokes integrator (DESIGN.md).
+    """Per-pixel Stokes reference frame of Mitsuba's stokes integrator (docs/conventions.md, "Stokes frame").
 
     x_m = normalize(d x up), y_m = (-d) x x_m, with d the ray direction [..., 3] and up the camera's
     up vector [3]. At the image centre x_m is image right and y_m image up.

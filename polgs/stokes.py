@@ -55,7 +55,7 @@ def dop(s0, s1, s2, eps: float = 1e-8):
 def rotate_stokes(s1, s2, theta):
     """Express (s1, s2) in a frame rotated by θ (counter-clockwise) from the current one.
 
-    s1' = cos2θ s1 + sin2θ s2, s2' = -sin2θ s1 + cos2θ s2 (DESIGN.md's exporter formula).
+    s1' = cos2θ s1 + sin2θ s2, s2' = -sin2θ s1 + cos2θ s2 (docs/conventions.md, "Changing frames").
     """
     c, s = np.cos(2 * theta), np.sin(2 * theta)
     return c * s1 + s * s2, -s * s1 + c * s2

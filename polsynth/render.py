@@ -2,7 +2,7 @@
 the pixel-centre ground-truth geometry (mask, world normals, camera z-depth).
 
 The Stokes vector comes from Mitsuba's `stokes` integrator around `path`, whose frame is the
-dataset's per-pixel camera frame (DESIGN.md; tests/test_polsynth_physics.py checks it against
+dataset's per-pixel camera frame (docs/conventions.md, "Stokes frame"; tests/test_polsynth_physics.py checks it against
 Fresnel theory). The geometry is not taken from AOVs: one ray per pixel centre, through the
 dataset's own camera, is intersected with the scene, so mask, normal and depth are exact at the
 pixel centre (the `depth` AOV would be a box-filtered ray length measured from the near-plane

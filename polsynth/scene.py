@@ -15,7 +15,7 @@ import numpy as np
 
 from . import assets
 
-# BSDFs whose polarization Mitsuba keeps (DESIGN.md); others are rendered but flagged.
+# BSDFs whose polarization Mitsuba keeps (docs/conventions.md, "Mitsuba notes"); others are rendered but flagged.
 POLARIZING_BSDFS = {"pplastic", "conductor", "roughconductor", "dielectric", "measured_polarized",
                     "polarizer", "retarder", "circular"}
 _WRAPPERS = {"twosided", "mask", "bumpmap", "normalmap", "blendbsdf"}

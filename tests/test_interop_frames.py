@@ -63,7 +63,7 @@ def test_level_camera_frames_coincide():
 def test_diffuse_model_of_their_renderer_maps_to_ours():
     """Their diffuse pBRDF (stokes_fac_from_normal: x_o = normalize((-o_y, o_x, 0)), y_o = x_o × o,
     φ_o = atan2(-n_o·x_o, n_o·y_o), s = [1, ρ cos2φ_o, -ρ sin2φ_o], ρ = T⁻/T⁺ < 0) rewritten here from its
-    formulas: in our frame it must be DESIGN.md's diffuse AoP = φ = atan2(n·y_m, n·x_m) (mod π)."""
+    formulas: in our frame it must be our diffuse AoP = φ = atan2(n·y_m, n·x_m) (mod π) (docs/conventions.md, pBRDF)."""
     cam = cameras()[2]  # rolled
     rng = np.random.default_rng(5)
     _, d = cam.pixel_rays()

@@ -1,4 +1,4 @@
-"""Physics of polsynth datasets against Fresnel theory (DESIGN.md's contract).
+"""Physics of polsynth datasets against Fresnel theory (docs/conventions.md, "The pBRDF in the per-pixel frame").
 
 A sphere under a constant environment, rendered through `polsynth render` into a dataset, then read
 back with polgs's reader: with the dataset's own normals and cameras, phi = atan2(n.y_m, n.x_m)

@@ -1,6 +1,6 @@
 """Stokes reference frames of the foreign layouts and the per-pixel conversion to and from ours.
 
-Ours (DESIGN.md, docs/dataset-format.md): x_m = normalize(d × u_c), y_m = o × x_m with o = -d, u_c the
+Ours (docs/conventions.md, "Stokes frame"): x_m = normalize(d × u_c), y_m = o × x_m with o = -d, u_c the
 camera's up vector; angles counter-clockwise from x_m toward y_m, i.e. about o.
 
 world_z — the frame the official PANDORA, NeRSP and PolGS renderers build (`stokes_fac_from_normal` in
@@ -19,7 +19,7 @@ perpendicular to the ray, b = o × a (image up at the centre).
 
 Conversion: with a the target frame's first axis, θ = atan2(o·(x_m × a), x_m·a) is the angle from x_m
 to a about o, and (s1', s2') = rotate_stokes(s1, s2, θ) = (cos2θ s1 + sin2θ s2, -sin2θ s1 + cos2θ s2)
-expresses ours in the target frame (DESIGN.md's exporter formula; tests check it against AoPs of a known
+expresses ours in the target frame (docs/conventions.md, "Changing frames"; tests check it against AoPs of a known
 3D polarization direction and against the diffuse model above).
 """
 
