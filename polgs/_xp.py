@@ -22,18 +22,15 @@ def is_drjit(*xs) -> bool:
     return any(dr.is_array_v(x) for x in xs)
 
 
+_SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor")  # identical in numpy and Dr.Jit
+
+
 def _np_ns() -> SimpleNamespace:
     return SimpleNamespace(
-        sqrt=np.sqrt,
-        maximum=np.maximum,
-        minimum=np.minimum,
+        **{k: getattr(np, k) for k in _SAME_NAME},
         where=np.where,
-        abs=np.abs,
-        cos=np.cos,
-        sin=np.sin,
         atan2=np.arctan2,
         acos=lambda x: np.arccos(np.clip(x, -1.0, 1.0)),
-        floor=np.floor,
         asarray=lambda x: np.asarray(x, dtype=np.float64),
         is_dr=False,
     )
@@ -43,16 +40,10 @@ def _dr_ns() -> SimpleNamespace:
     import drjit as dr
 
     return SimpleNamespace(
-        sqrt=dr.sqrt,
-        maximum=dr.maximum,
-        minimum=dr.minimum,
+        **{k: getattr(dr, k) for k in _SAME_NAME},
         where=dr.select,
-        abs=dr.abs,
-        cos=dr.cos,
-        sin=dr.sin,
         atan2=dr.atan2,
         acos=dr.safe_acos,
-        floor=dr.floor,
         asarray=lambda x: x,
         is_dr=True,
     )

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +18,32 @@ def save_npy(path: Path, array: np.ndarray) -> None:
             np.save(f, array)
 
     write_atomic(path, _write)
+
+
+def export_cameras(ds, frame: str, bbox=None) -> tuple[list[Camera], np.ndarray, np.ndarray]:
+    """(cameras, scale_mat, world z axis of the normalised world) for writing `ds` in a foreign layout
+    whose Stokes are stored in `frame`; bbox (default: the dataset's meta bbox) sizes the scale_mat."""
+    from .frames import FRAMES, world_z_axis
+    from .idr import scale_mat_for
+
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    cams = [v.camera for v in ds.views]
+    if any(not np.allclose(c.K, cams[0].K) for c in cams):
+        warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
+    S = scale_mat_for(cams, bbox if bbox is not None else ds.meta.get("bbox"))
+    return cams, S, world_z_axis(S)
+
+
+def export_view_camera(arrays: dict, i: int, camera: Camera, scale_mat: np.ndarray, frame: str, z, mask) -> int:
+    """Add view i's world_mat_i / scale_mat_i to `arrays`; the number of masked pixels whose `frame` is
+    undefined there (world_z frame looking along z; 0 for the other frames)."""
+    from .frames import rotation_to_frame
+    from .idr import world_mat
+
+    arrays[f"world_mat_{i}"] = world_mat(camera)
+    arrays[f"scale_mat_{i}"] = scale_mat
+    return int(rotation_to_frame(camera, frame, z)[1][mask].sum()) if frame == "world_z" else 0
 
 
 def save_npz(path: Path, arrays: dict) -> None:

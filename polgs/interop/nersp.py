@@ -31,6 +31,8 @@ from ..dataset import RGB, DatasetError
 from ..stokes import aop
 from ._common import (
     aop_direction,
+    export_cameras,
+    export_view_camera,
     image_azimuth,
     int_stems,
     preview_u8,
@@ -40,8 +42,8 @@ from ._common import (
     to_rgb3,
 )
 from .codecs import read_png, write_png
-from .frames import FRAMES, Frame, from_frame, rotation_to_frame, to_frame, world_z_axis
-from .idr import read_cameras_npz, scale_mat_for, world_mat
+from .frames import FRAMES, Frame, from_frame, to_frame, world_z_axis
+from .idr import read_cameras_npz
 from .memory import MemoryDataset, MemoryView, bbox_from_scale_mat, has_kind
 
 LAYOUT = "nersp"
@@ -166,14 +168,7 @@ def write_nersp(
     Views are renamed 0000, 0001, ... in dataset order. Returns the output folder.
     """
     out = Path(out)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
-    cams = [v.camera for v in ds.views]
-    if any(not np.allclose(c.K, cams[0].K) for c in cams):
-        warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
-    bbox = bbox if bbox is not None else ds.meta.get("bbox")
-    S = scale_mat_for(cams, bbox)
-    z = world_z_axis(S)
+    _, S, z = export_cameras(ds, frame, bbox)
     img_dirs = {"both": ["image", "train"], "nersp": ["image"], "polgs": ["train"]}[flavor]
     az_dirs = {"both": ["input_azimuth_maps", "train_input_azimuth_maps"], "nersp": ["input_azimuth_maps"],
                "polgs": ["train_input_azimuth_maps"]}[flavor]
@@ -199,10 +194,7 @@ def write_nersp(
             write_png(out / d / f"{stem}.png", prev)
         if has_kind(ds, i, "normal"):
             save_npy(out / "normal" / f"{stem}.npy", np.asarray(ds.normal(i), np.float32))
-        if frame == "world_z":
-            degenerate += int(rotation_to_frame(v.camera, frame, z)[1][mask].sum())
-        arrays[f"world_mat_{i}"] = world_mat(v.camera)
-        arrays[f"scale_mat_{i}"] = S
+        degenerate += export_view_camera(arrays, i, v.camera, S, frame, z, mask)
     save_npz(out / "cameras.npz", arrays)
     save_json(out / "polgs_export.json", {
         "written_by": "polgs.interop.write_nersp", "layout": LAYOUT, "stokes_frame": frame,

@@ -36,10 +36,10 @@ from typing import Literal
 import numpy as np
 
 from ..dataset import RGB, DatasetError
-from ._common import preview_u8, save_json, save_npz, to_rgb3
+from ._common import export_cameras, export_view_camera, preview_u8, save_json, save_npz, to_rgb3
 from .codecs import read_hdr, read_png, write_hdr, write_png
-from .frames import FRAMES, Frame, from_frame, rotation_to_frame, to_frame, world_z_axis
-from .idr import read_cameras_npz, scale_mat_for, world_mat
+from .frames import FRAMES, Frame, from_frame, to_frame, world_z_axis
+from .idr import read_cameras_npz
 from .memory import MemoryDataset, MemoryView, bbox_from_scale_mat
 from .nersp import azimuth_map
 
@@ -166,13 +166,7 @@ def write_pandora(
     counted in polgs_export.json. RGBE keeps about 2^-8 of each pixel's largest channel.
     """
     out = Path(out)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
-    cams = [v.camera for v in ds.views]
-    if any(not np.allclose(c.K, cams[0].K) for c in cams):
-        warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
-    S = scale_mat_for(cams, bbox if bbox is not None else ds.meta.get("bbox"))
-    z = world_z_axis(S)
+    _, S, z = export_cameras(ds, frame, bbox)
     sdirs = {"both": STOKES_DIRS, "nersp": ("images_stokes",), "polgs": ("train_images_stokes",)}[flavor]
     img_dirs = {"both": ("image", "train"), "nersp": ("image",), "polgs": ("train",)}[flavor]
     az_dirs = {"both": ("input_azimuth_maps", "train_input_azimuth_maps"), "nersp": ("input_azimuth_maps",),
@@ -199,10 +193,7 @@ def write_pandora(
             white = float(np.percentile(inside, 99)) if inside.size else 1.0
         for d in img_dirs:
             write_png(out / d / f"{stem}.png", preview_u8(s[0], white))
-        if frame == "world_z":
-            degenerate += int(rotation_to_frame(v.camera, frame, z)[1][mask].sum())
-        arrays[f"world_mat_{i}"] = world_mat(v.camera)
-        arrays[f"scale_mat_{i}"] = S
+        degenerate += export_view_camera(arrays, i, v.camera, S, frame, z, mask)
     save_npz(out / "cameras.npz", arrays)
     save_json(out / "polgs_export.json", {
         "written_by": "polgs.interop.write_pandora", "layout": LAYOUT, "stokes_frame": frame,
