@@ -63,7 +63,7 @@ def test_mosaic_layout_round_trip():
     H, W = 8, 12
     imgs = {a: rng.integers(0, 4096, (H, W, 3)).astype(float) for a in ANGLES}
     raw = mosaic(imgs)
-    ang, col = mosaic_pattern(H, W, 3)
+    ang, col = mosaic_pattern(height=H, width=W, channels=3)
     assert raw.shape == (H, W)
     for y in range(H):
         for x in range(W):

@@ -78,7 +78,7 @@ def _check_pattern(pattern) -> np.ndarray:
 BAYER = ((0, 1), (1, 2))  # colour index per 2x2 polarizer block: R G / G B (IMX250MYR, RGGB over 4x4 pixels)
 
 
-def mosaic_pattern(height: int, width: int, channels: int = 1, pattern=DEFAULT_PATTERN
+def mosaic_pattern(*, height: int, width: int, channels: int = 1, pattern=DEFAULT_PATTERN
                    ) -> tuple[np.ndarray, np.ndarray]:
     """Polarizer angle (degrees) and colour index of every raw pixel [H, W]: angles repeat every 2x2
     pixels as `pattern`; with colour (channels == 3) each 2x2 polarizer block sits under one Bayer
@@ -95,7 +95,7 @@ def mosaic(images: dict[float, np.ndarray], pattern=DEFAULT_PATTERN) -> np.ndarr
     first = np.asarray(next(iter(images.values())))
     H, W = first.shape[:2]
     C = first.shape[2] if first.ndim == 3 else 1
-    ang, col = mosaic_pattern(H, W, C, pattern)
+    ang, col = mosaic_pattern(height=H, width=W, channels=C, pattern=pattern)
     y, x = np.meshgrid(np.arange(H), np.arange(W), indexing="ij")
     raw = np.zeros((H, W), np.float64)
     for a in np.unique(ang):
