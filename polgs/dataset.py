@@ -12,12 +12,11 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from .camera import Camera
-from .atomic import save_npz_atomic, write_atomic
+from .atomic import save_json_atomic, write_atomic
 from .exr import read_exr, stack_channels, write_exr
 
 FORMAT_NAME = "polgs-dataset"
@@ -41,13 +40,6 @@ class DatasetError(ValueError):
 def stokes_channel_names(colors: tuple[str, ...]) -> list[str]:
     """EXR channel names S0.R .. S3.B (or S0.Y .. S3.Y for mono), Stokes-major."""
     return [f"S{k}.{c}" for k in range(4) for c in colors]
-
-
-def _dump_json_atomic(path: Path, data: Any) -> None:
-    def _write(tmp):
-        tmp.write_text(json.dumps(data, indent=1, sort_keys=False))
-
-    write_atomic(path, _write)
 
 
 def _save_png_atomic(path: Path, image: np.ndarray) -> None:
@@ -320,7 +312,7 @@ class DatasetWriter:
             files[f"preview_{kind}"] = f"preview/{name}_{kind}.png"
             _save_png_atomic(self.root / files[f"preview_{kind}"], img)
         view = View(name=name, camera=camera, files=files)
-        _dump_json_atomic(self.marker(name), view.to_json())
+        save_json_atomic(self.marker(name), view.to_json())
         return view
 
     def finished_views(self, names: list[str]) -> list[View]:
@@ -345,55 +337,8 @@ class DatasetWriter:
             **meta,
             "views": [v.to_json() for v in views],
         }
-        write_idr_cameras(self.root / "cameras.npz", [v.camera for v in views], meta.get("bbox"))
-        _dump_json_atomic(self.root / "dataset.json", full)
+        from .interop.idr import write_cameras_npz
+
+        write_cameras_npz(self.root / "cameras.npz", [v.camera for v in views], meta.get("bbox"))
+        save_json_atomic(self.root / "dataset.json", full)
         return Dataset(root=self.root, meta=full, views=views)
-
-
-def write_idr_cameras(path: Path, cameras: list[Camera], bbox: list | None = None) -> None:
-    """IDR/NeuS-style cameras.npz: world_mat_i = [K|0] @ w2c and scale_mat_i mapping the unit sphere
-    onto the object's bounding sphere (identity when no bbox is known)."""
-    scale = np.eye(4)
-    if bbox is not None:
-        lo, hi = np.asarray(bbox[0], float), np.asarray(bbox[1], float)
-        centre, radius = (lo + hi) / 2, np.linalg.norm(hi - lo) / 2 * 1.1
-        scale[:3, :3] *= radius
-        scale[:3, 3] = centre
-    arrays = {}
-    for i, cam in enumerate(cameras):
-        K4 = np.eye(4)
-        K4[:3, :3] = cam.K
-        arrays[f"world_mat_{i}"] = K4 @ cam.w2c
-        arrays[f"scale_mat_{i}"] = scale
-    save_npz_atomic(path, arrays)
-
-
-def read_idr_cameras(path: str | os.PathLike, width: int, height: int) -> list[Camera]:
-    """Cameras from an IDR/NeuS cameras.npz (world_mat_i, K and pose recovered by RQ decomposition)."""
-    data = np.load(path)
-    n = len([k for k in data.files if k.startswith("world_mat_")])
-    cams = []
-    for i in range(n):
-        P = data[f"world_mat_{i}"][:3, :4]
-        K, R, t = decompose_projection(P)
-        w2c = np.eye(4)
-        w2c[:3, :3], w2c[:3, 3] = R, t
-        cams.append(Camera(K, w2c, width, height))
-    return cams
-
-
-def decompose_projection(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split a 3x4 projection P = K [R | t] into K (positive diagonal, K[2,2]=1), R (det +1) and t."""
-    M = P[:, :3]
-    # RQ decomposition via QR of the flipped transpose.
-    flip = np.flipud(np.eye(3))
-    Q, U = np.linalg.qr((flip @ M).T)
-    K = flip @ U.T @ flip
-    R = flip @ Q.T
-    D = np.diag(np.sign(np.diag(K)))
-    K, R = K @ D, D @ R
-    if np.linalg.det(R) < 0:
-        R, K = -R, -K
-    t = np.linalg.solve(K, P[:, 3])
-    scale = K[2, 2]
-    return K / scale, R, t

@@ -6,10 +6,12 @@ run/
   checkpoint.npz         resumable state
   surfels.ply            surfels in the 3DGS attribute layout (opens in 3DGS viewers)
   envmap.exr             the learned environment, lat-long in polgs.latlong's convention (as the dataset's)
+  envmap_mitsuba.exr     the same environment in Mitsuba's lat-long layout (polgs.latlong), for scene.xml
   mesh.ply               triangle mesh (TSDF fusion of the rendered depth; Poisson as an option)
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z, alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
+  fit_summary.json       surfels, train_seconds, iterations, peak_rss_mb (written by `polgs fit`)
 """
 
 from __future__ import annotations
@@ -76,7 +78,7 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
 
 def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     """Renders, environment, mesh and surfels of a finished Trainer."""
-    from .init_hull import quat_to_matrix
+    from .rotation import quat_normals
     from .interop.outputs import (mitsuba_envmap_image, write_envmap_exr, write_mesh, write_mitsuba_scene,
                                   write_surfels_ply)
     from .mesh import mesh_from_depth
@@ -86,7 +88,7 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     env = trainer.env.to_latlong(128)
     write_envmap_exr(run_dir / "envmap.exr", env)
     h = trainer.model.host_activated()
-    normals = quat_to_matrix(h["quats"].astype(np.float64))[:, :, 2]
+    normals = quat_normals(h["quats"])
     write_surfels_ply(run_dir / "surfels.ply", h["means"], normals, h["colors"], h["opacities"], h["scales"],
                       h["quats"])
     info = {"views": len(renders), "surfels": trainer.model.n}

@@ -163,9 +163,9 @@ def _check_config(root: Path, config: dict) -> None:
             raise CliError(f"{root} holds a render with other settings ({', '.join(diff)}); "
                            "use the same options or a new output folder")
     else:
-        from polgs.dataset import _dump_json_atomic
+        from polgs.atomic import save_json_atomic
 
-        _dump_json_atomic(path, config)
+        save_json_atomic(path, config)
 
 
 def _view_seed(seed: int, i: int) -> int:
@@ -268,12 +268,12 @@ def _finalize(args, loaded, plan, names, writer, model, config) -> None:
 
     from polgs.exr import write_exr
 
-    from .plyio import write_ply
+    from polgs.interop.outputs import write_mesh
     from .scene import gt_envmap, gt_mesh
 
     root = writer.root
     V, F = gt_mesh(loaded)
-    write_ply(root / "mesh.ply", V, F)
+    write_mesh(root / "mesh.ply", V, F)
     env = gt_envmap(loaded)
     if env is not None:
         write_exr(root / "envmap.exr", {c: env[..., k] for k, c in enumerate("RGB")})

@@ -15,7 +15,7 @@ import numpy as np
 
 from . import assets
 
-# BSDFs whose polarization Mitsuba keeps (DESIGN.md); others are rendered but flagged.
+# BSDFs whose polarization Mitsuba keeps (docs/conventions.md, "Mitsuba notes"); others are rendered but flagged.
 POLARIZING_BSDFS = {"pplastic", "conductor", "roughconductor", "dielectric", "measured_polarized",
                     "polarizer", "retarder", "circular"}
 _WRAPPERS = {"twosided", "mask", "bumpmap", "normalmap", "blendbsdf"}
@@ -101,10 +101,10 @@ def _ensure_assets(tree: ET.ElementTree, folder: Path) -> list[str]:
         if not p.exists() and assets.has_recipe(p.name):
             try:
                 assets.make(p)
+            except FileNotFoundError as e:  # (a subclass of OSError: caught first)
+                raise SceneError(one_line(e)) from None
             except OSError as e:
                 raise SceneError(f"cannot write the generated asset {p}: {e.strerror or e}") from None
-            except FileNotFoundError as e:
-                raise SceneError(one_line(e)) from None
             made.append(str(p))
     return made
 
@@ -336,15 +336,13 @@ def gt_mesh(loaded: LoadedScene) -> tuple[np.ndarray, np.ndarray]:
 
 
 def gt_envmap(loaded: LoadedScene, width: int = 512) -> np.ndarray | None:
-    """The GT environment map in the dataset's world lat-long convention (polsynth.envmap), [W/2, W, 3].
+    """The GT environment map in the dataset's world lat-long convention (polgs.latlong), [W/2, W, 3].
 
     For an `envmap` emitter, each pixel is Mitsuba's own lookup (bilinear, scale applied) in that
     pixel's world direction, so it is exactly what the renderer saw there (up to the spectral
     upsampling of its RGB); a `constant` emitter gives a constant map. None for other emitters.
     """
-    from polgs.latlong import latlong_directions
-
-    from .envmap import mitsuba_envmap_lookup
+    from polgs.latlong import latlong_directions, mitsuba_latlong_lookup
 
     e = loaded.emitter
     if e is None:
@@ -355,11 +353,8 @@ def gt_envmap(loaded: LoadedScene, width: int = 512) -> np.ndarray | None:
     if e["type"] == "constant":
         return np.broadcast_to(np.asarray(e["radiance"], np.float32), (H, width, 3)).copy()
     img = read_image_linear(e["filename"])
-    d_world = latlong_directions(width, H)
-    R = e["to_world"][:3, :3]
-    d_local = d_world @ np.linalg.inv(R).T
-    d_local /= np.linalg.norm(d_local, axis=-1, keepdims=True)
-    return e["scale"] * mitsuba_envmap_lookup(img, d_local)
+    d_world = latlong_directions(height=H, width=width)
+    return (e["scale"] * mitsuba_latlong_lookup(img, d_world, to_world=e["to_world"])).astype(np.float32)
 
 
 def read_image_linear(path: str | Path) -> np.ndarray:

@@ -5,8 +5,9 @@ import pytest
 
 from polgs.camera import Camera, intrinsics_from_fov, look_at
 from polgs.exr import read_exr
+from polgs.latlong import mitsuba_latlong_directions, mitsuba_latlong_lookup
 from polgs.interop.outputs import (
-    ENVMAP_TO_WORLD, SH_C0, direction_to_latlong, latlong_directions, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
+    ENVMAP_TO_WORLD, SH_C0, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
     write_envmap_exr, write_mesh, write_mitsuba_scene, write_surfels_ply,
 )
 
@@ -28,7 +29,8 @@ def test_surfels_ply_roundtrip_and_layout(tmp_path):
     raw = (tmp_path / "p.ply").read_bytes()
     head = raw[: raw.index(b"end_header\n")].decode()
     assert "format binary_little_endian 1.0" in head and "element vertex 50" in head
-    assert [ln.split()[-1] for ln in head.splitlines() if ln.startswith("property")] == surfel_attribute_names()
+    vertex = head[head.index("element vertex"):].split("element ")[1]  # the vertex element's properties
+    assert [ln.split()[-1] for ln in vertex.splitlines() if ln.startswith("property")] == surfel_attribute_names()
     assert len(raw) - len(head) - len("end_header\n") == 50 * 17 * 4
     back = read_surfels_ply(tmp_path / "p.ply")
     for k in ("xyz", "normals", "rgb", "opacity", "rotation"):
@@ -45,10 +47,11 @@ def test_surfels_ply_sibr_layout_and_other_readers(tmp_path):
     s = _surfels(7)
     write_surfels_ply(tmp_path / "p.ply", **s, f_rest=45)
     assert len(read_ply_vertices(tmp_path / "p.ply")) == 62
-    import trimesh  # an independent PLY reader
+    o3d = pytest.importorskip("open3d")  # an independent PLY reader (trimesh writes and reads ours)
 
-    pc = trimesh.load(tmp_path / "p.ply")
-    np.testing.assert_allclose(np.asarray(pc.vertices), s["xyz"], rtol=1e-6, atol=1e-6)
+    pc = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
+    np.testing.assert_allclose(np.asarray(pc.points), s["xyz"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(pc.normals), s["normals"], rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.parametrize("ext", ["ply", "obj"])
@@ -64,16 +67,40 @@ def test_mesh_roundtrip(tmp_path, ext):
         write_mesh(tmp_path / "bad.ply", box.vertices, box.faces + 100)
 
 
+def test_mesh_ply_normals_and_uv_reach_mitsuba(tmp_path):
+    """The built-in scenes' meshes (polsynth.assets) are written by write_mesh: Mitsuba's ply plugin must
+    read our vertex normals and texture coordinates, not recompute or drop them."""
+    mi = pytest.importorskip("mitsuba")
+    import trimesh
+
+    ico = trimesh.creation.icosphere(subdivisions=1)
+    rng = np.random.default_rng(2)
+    nrm = rng.normal(size=ico.vertices.shape)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)  # deliberately not the geometric normals
+    uv = rng.random((len(ico.vertices), 2))
+    write_mesh(tmp_path / "m.ply", ico.vertices, ico.faces, normals=nrm, uv=uv)
+    mi.set_variant("scalar_rgb")
+    shape = mi.load_dict({"type": "ply", "filename": str(tmp_path / "m.ply"), "face_normals": False})
+    assert shape.has_vertex_normals() and shape.has_vertex_texcoords()
+    np.testing.assert_allclose(np.array(shape.vertex_positions_buffer()).reshape(-1, 3), ico.vertices, atol=1e-6)
+    np.testing.assert_allclose(np.array(shape.vertex_normals_buffer()).reshape(-1, 3), nrm, atol=1e-6)
+    np.testing.assert_allclose(np.array(shape.vertex_texcoords_buffer()).reshape(-1, 2), uv, atol=1e-6)
+
+
+def _scene_dirs(height, width):
+    """World directions of the pixels of a Mitsuba-layout map placed with ENVMAP_TO_WORLD."""
+    return mitsuba_latlong_directions(height=height, width=width, to_world=ENVMAP_TO_WORLD)
+
+
 def test_latlong_convention():
-    d = latlong_directions(8, 16)
+    d = _scene_dirs(8, 16)
     np.testing.assert_allclose(d[0, :, 2], 1.0)  # top row is the zenith +z, bottom row the nadir
     np.testing.assert_allclose(d[-1, :, 2], -1.0)
-    mid = latlong_directions(3, 4)[1]  # horizon row, columns at φ = -45°, -135°, -225°, -315°
+    mid = _scene_dirs(3, 4)[1]  # horizon row, columns at φ = -45°, -135°, -225°, -315°
     np.testing.assert_allclose(np.arctan2(mid[:, 1], mid[:, 0]), np.radians([-45, -135, 135, 45]), atol=1e-12)
-    u, v = direction_to_latlong(d, 8, 16)
-    uu, vv = np.meshgrid(np.arange(16.0), np.arange(8.0))
-    np.testing.assert_allclose(u[1:-1], uu[1:-1], atol=1e-9)  # azimuth is undefined at the poles
-    np.testing.assert_allclose(v, vv, atol=1e-9)
+    # the lookup inverts the directions: at pixel centres it returns the pixels (poles: azimuth undefined)
+    img = np.random.default_rng(1).random((8, 16, 3))
+    np.testing.assert_allclose(mitsuba_latlong_lookup(img, d, to_world=ENVMAP_TO_WORLD)[1:-1], img[1:-1], atol=1e-9)
 
 
 def _scene(tmp_path, cams):
@@ -115,7 +142,7 @@ def test_mitsuba_loads_scene_and_agrees_on_envmap_and_cameras(tmp_path):
     to_world[:3, :3] = ENVMAP_TO_WORLD
     emitter = mi.load_dict({"type": "envmap", "filename": str(tmp_path / "env.exr"),
                             "to_world": mi.ScalarTransform4f(to_world)})
-    dirs = latlong_directions(8, 16)
+    dirs = _scene_dirs(8, 16)
     for v in range(1, 7, 2):  # (the poles' rows collapse to one direction: skip them)
         for u in range(0, 16, 3):
             si = mi.SurfaceInteraction3f()

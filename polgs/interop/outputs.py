@@ -2,20 +2,18 @@
 and a Mitsuba 3 scene XML that re-renders the reconstruction with polsynth's polarized variants.
 
 Surfels PLY — the attribute layout of the original 3DGS code (and Gaussian Surfels / PolGS), binary
-little-endian float32, one `vertex` element:
+little-endian float32, in the `vertex` element
     x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  [f_rest_0 ..]  opacity  scale_0 scale_1 scale_2  rot_0 rot_1 rot_2 rot_3
+(written by trimesh, which adds an empty `face` element after it)
 f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), opacity = logit(alpha), scale = log(s),
 rot = unit quaternion (w, x, y, z). A 2D surfel's flat third axis is stored as log(max(s, 1e-7)).
 The original SIBR viewer wants SH degree 3 (45 f_rest values): pass f_rest=45 to add zeros.
 
-Lat-long environments: `write_envmap_exr` writes polgs's convention (polgs.latlong: world z up, the
-layout of every envmap.exr a dataset or a run holds). A Mitsuba scene needs Mitsuba's own layout, so
-`mitsuba_envmap_image` resamples into it: row v (0-based, top to bottom) has polar angle θ = π v / (H - 1)
-from +z (the first row is the zenith, the last the nadir: Mitsuba's envmap samples rows this way, measured
-in the test); column u has azimuth φ = -2π (u + ½) / W from +x toward +y; direction
-d = (sin θ cos φ, sin θ sin φ, cos θ). `latlong_directions` / `direction_to_latlong` implement that
-layout; in Mitsuba it needs envmap to_world = ENVMAP_TO_WORLD (a proper rotation; the test checks
-Mitsuba's envmap lookup against ours).
+Lat-long environments: `write_envmap_exr` writes polgs's layout (polgs.latlong: world z up, the
+layout of every envmap.exr a dataset or a run holds). A Mitsuba scene needs Mitsuba's own layout
+(polgs.latlong as well), so `mitsuba_envmap_image` resamples into it; placed with envmap
+to_world = ENVMAP_TO_WORLD (a proper rotation taking Mitsuba's local +y to world +z; the test checks
+Mitsuba's envmap lookup against ours), its first row is the zenith and its last the nadir.
 """
 
 from __future__ import annotations
@@ -27,8 +25,10 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from ..camera import Camera
+from ..activation import expit, logit
 from ..atomic import write_atomic
 from ..exr import write_exr
+from ..latlong import latlong_lookup, mitsuba_latlong_directions
 
 SH_C0 = 0.28209479177387814
 ENVMAP_TO_WORLD = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
@@ -67,46 +67,31 @@ def write_surfels_ply(
     qn = np.linalg.norm(q, axis=1, keepdims=True)
     if (qn < 1e-12).any():
         raise ValueError("rotation has zero quaternions")
-    cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), np.log(op / (1 - op))[:, None],
+    cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), logit(op)[:, None],
             np.log(np.maximum(sc, 1e-7)), q / qn]
     data = np.concatenate(cols, 1).astype("<f4")
     names = surfel_attribute_names(f_rest)
-    header = "ply\nformat binary_little_endian 1.0\ncomment polgs surfels (3DGS layout)\n"
-    header += f"element vertex {N}\n" + "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    import trimesh
 
-    def write(tmp):
-        with open(tmp, "wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(data.tobytes())
-
-    write_atomic(Path(path), write)
+    cloud = trimesh.Trimesh(vertices=data[:, :3], faces=np.zeros((0, 3), np.int64), process=False)
+    for k, name in enumerate(names[6:], start=6):  # x y z and nx ny nz are trimesh's own columns
+        cloud.vertex_attributes[name] = data[:, k]
+    cloud.vertex_normals = data[:, 3:6]
+    ply = trimesh.exchange.ply.export_ply(cloud, encoding="binary", vertex_normal=True, include_attributes=True)
+    write_atomic(Path(path), lambda tmp: Path(tmp).write_bytes(ply))
 
 
 def read_ply_vertices(path: str | os.PathLike) -> dict[str, np.ndarray]:
-    """The `vertex` element of a binary little-endian PLY with scalar properties, as {name: [N]}."""
-    raw = Path(path).read_bytes()
-    end = raw.find(b"end_header\n")
-    if not raw.startswith(b"ply\n") or end < 0:
-        raise ValueError(f"{path} is not a PLY file")
-    lines = raw[:end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in lines:
-        raise ValueError(f"{path}: only binary little-endian PLY is read here")
-    types = {"float": "<f4", "float32": "<f4", "double": "<f8", "uchar": "u1", "uint8": "u1", "int": "<i4",
-             "int32": "<i4", "uint": "<u4", "short": "<i2", "ushort": "<u2", "char": "i1"}
-    n, fields, in_vertex = 0, [], False
-    for ln in lines:
-        p = ln.split()
-        if p[:2] == ["element", "vertex"]:
-            n, in_vertex = int(p[2]), True
-        elif p and p[0] == "element":
-            if in_vertex:
-                break
-        elif in_vertex and p[0] == "property":
-            if p[1] == "list":
-                raise ValueError(f"{path}: list properties in the vertex element are not supported")
-            fields.append((p[2], types[p[1]]))
-    arr = np.frombuffer(raw, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
-    return {name: np.array(arr[name]) for name, _ in fields}
+    """The `vertex` element of a PLY file (binary or ASCII, read by trimesh) as {property name: [N]}."""
+    import trimesh
+
+    try:
+        with open(path, "rb") as f:
+            elements = trimesh.exchange.ply.load_ply(f)["metadata"]["_ply_raw"]
+        data = elements["vertex"]["data"]
+    except (KeyError, ValueError, TypeError) as e:
+        raise ValueError(f"{path} is not a PLY file with a vertex element ({e})") from None
+    return {name: np.array(data[name]).reshape(len(data)) for name in data.dtype.names}
 
 
 def read_surfels_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
@@ -117,7 +102,7 @@ def read_surfels_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
         "xyz": st("x", "y", "z"),
         "normals": st("nx", "ny", "nz"),
         "rgb": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,
-        "opacity": 1 / (1 + np.exp(-v["opacity"].astype(np.float64))),
+        "opacity": expit(v["opacity"].astype(np.float64)),
         "scale": np.exp(st("scale_0", "scale_1", "scale_2")),
         "rotation": st("rot_0", "rot_1", "rot_2", "rot_3"),
     }
@@ -132,6 +117,7 @@ def write_mesh(
     faces: np.ndarray,  # [F, 3] int
     normals: np.ndarray | None = None,  # [V, 3]
     colors: np.ndarray | None = None,  # [V, 3] in [0, 1]
+    uv: np.ndarray | None = None,  # [V, 2] texture coordinates (PLY: properties s, t, which Mitsuba reads)
 ) -> None:
     """Write a triangle mesh as .ply (binary) or .obj (chosen by suffix), atomically, via trimesh."""
     import trimesh
@@ -149,11 +135,13 @@ def write_mesh(
         kw["vertex_normals"] = np.asarray(normals, np.float64)
     if colors is not None:
         kw["vertex_colors"] = np.round(np.clip(np.asarray(colors), 0, 1) * 255).astype(np.uint8)
+    if uv is not None:
+        kw["visual"] = trimesh.visual.TextureVisuals(uv=np.asarray(uv, np.float64))
     mesh = trimesh.Trimesh(vertices=vertices, faces=faces, process=False, **kw)
 
     def write(tmp):
         if kind == "ply":
-            data = mesh.export(file_type="ply", encoding="binary")
+            data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", vertex_normal=normals is not None)
         else:
             data = mesh.export(file_type="obj", include_normals=normals is not None,
                                include_color=colors is not None)
@@ -165,33 +153,12 @@ def write_mesh(
 # ---------------------------------------------------------------------------------------------- envmap
 
 
-def latlong_directions(height: int, width: int) -> np.ndarray:
-    """World directions [H, W, 3] of the pixel centres of a Mitsuba-layout lat-long image (module docstring)."""
-    v, u = np.mgrid[0:height, 0:width].astype(np.float64)
-    theta = np.pi * v / (height - 1)
-    phi = -2 * np.pi * (u + 0.5) / width
-    return np.stack([np.sin(theta) * np.cos(phi), np.sin(theta) * np.sin(phi), np.cos(theta)], -1)
-
-
-def direction_to_latlong(d: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
-    """Continuous pixel coordinates (u, v) (0-based, pixel centres at integers) of world directions."""
-    d = np.asarray(d, np.float64)
-    d = d / np.linalg.norm(d, axis=-1, keepdims=True)
-    theta = np.arccos(np.clip(d[..., 2], -1, 1))
-    phi = np.arctan2(d[..., 1], d[..., 0])
-    u = np.mod(-phi / (2 * np.pi), 1.0) * width - 0.5
-    v = theta / np.pi * (height - 1)
-    return u, v
-
-
 def mitsuba_envmap_image(image: np.ndarray, height: int | None = None) -> np.ndarray:
     """Resample a polgs lat-long image [H, W, 3] (polgs.latlong) into Mitsuba's layout [H', 2H', 3]
     (module docstring), to be loaded with envmap to_world = ENVMAP_TO_WORLD."""
-    from ..latlong import latlong_lookup
-
     img = np.asarray(image, np.float32)
     h = int(height or img.shape[0])
-    return latlong_lookup(img, latlong_directions(h, 2 * h))
+    return latlong_lookup(img, mitsuba_latlong_directions(height=h, width=2 * h, to_world=ENVMAP_TO_WORLD))
 
 
 def write_envmap_exr(path: str | os.PathLike, image: np.ndarray, half: bool = False) -> None:
