@@ -5,7 +5,7 @@ Why: the AoP pins the azimuth of the surface normal up to the 90° diffuse/specu
 a in the pixel's Stokes frame (x_m, y_m: docs/dataset-format.md), light reflected specularly is polarized
 perpendicular to the plane of incidence, so the normal lies in the plane spanned by the ray and
 e(AoP + 90°): n · e(AoP) = 0; light leaving the body diffusely is polarized in the plane of incidence:
-n · e(AoP + 90°) = 0 (docs/method.md, "AoP azimuth loss"). The loss per pixel is
+n · e(AoP + 90°) = 0 (docs/method.md, "The polarimetric model and terms beyond the official code"). The loss per pixel is
 
     specular branch: (n̂ · e)²,   diffuse branch: (n̂ · e⊥)²,   e = e(AoP), e⊥ = e(AoP + 90°),
 

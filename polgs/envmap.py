@@ -32,6 +32,7 @@ from typing import Literal
 import numpy as np
 
 from polgs._xp import is_drjit, xp
+from polgs.activation import expit, sigmoid
 
 Activation = Literal["sigmoid", "exp", "none"]
 
@@ -268,7 +269,7 @@ class EnvironmentCubemap:
         raw = self.texels.numpy().astype(np.float64).reshape(6, self.resolution, self.resolution, 3)
         if self.activation == "exp":
             return np.exp(raw)
-        return 1.0 / (1.0 + np.exp(-raw)) if self.activation == "sigmoid" else raw
+        return expit(raw) if self.activation == "sigmoid" else raw
 
     # -- lookup
     def padded(self):
@@ -312,7 +313,7 @@ class EnvironmentCubemap:
             return val
         if self.activation == "exp":
             return dr.exp(val)
-        return 1.0 / (1.0 + dr.exp(-val))
+        return sigmoid(val)
 
     def specular(self, ray_d, normal):
         """L_r = lookup(reflect(d, n)) for unit Array3f ray directions and normals [N]."""

@@ -1,6 +1,6 @@
 """Fresnel coefficients of a smooth dielectric and the degrees of polarization PolGS needs.
 
-Why: the PolGS pBRDF (DESIGN.md) weights the polarized part of the diffuse and the specular
+Why: the PolGS pBRDF (docs/conventions.md, "The pBRDF in the per-pixel frame") weights the polarized part of the diffuse and the specular
 Stokes vectors by rho_d and rho_s, functions of the angle between the normal and the view
 direction. These formulas are written once as generic array code (numpy float64 *or* Dr.Jit AD
 arrays, see `polgs._xp`) and expressed in cosines, so the pBRDF can pass n.o directly and never
@@ -16,9 +16,9 @@ Conventions
   (exitance) angle theta; the inside angle follows from Snell, sin(theta_in) = sin(theta) / eta.
   Transmitted light is polarized *parallel* to the plane of incidence (T_par > T_perp), so the
   signed ratio (T_perp - T_par) / (T_perp + T_par) is <= 0. `rho_d_cos` returns its magnitude
-  (T_par - T_perp) / (T_par + T_perp) >= 0, which is what DESIGN.md's diffuse Stokes vector
-  [1, rho_d cos 2phi, rho_d sin 2phi] with AoP = phi needs (DESIGN.md writes the signed ratio;
-  with that sign the AoP would be phi + 90 deg, contradicting the Mitsuba measurement it quotes).
+  (T_par - T_perp) / (T_par + T_perp) >= 0, which is what the diffuse Stokes vector
+  [1, rho_d cos 2phi, rho_d sin 2phi] with AoP = phi needs (docs/conventions.md, the pBRDF section's
+  "Sign note": with the signed ratio the AoP would be phi + 90 deg, contradicting Mitsuba's renders).
   The official PolGS code keeps the signed T_-/T_+ and compensates with its own frame signs.
 - rho_d is computed from the amplitude ratio (D_s^2 - D_p^2) / (D_s^2 + D_p^2), with
   D_s = cos(theta) + eta cos(theta_in), D_p = eta cos(theta) + cos(theta_in), which equals the

@@ -10,7 +10,7 @@ What the official PolGS train.py does (read, not copied), per term, with its wei
 | term | code | weight | active | here |
 | --- | --- | --- | --- | --- |
 | rgb | 0.8 L1 + 0.2 (1 - SSIM) on s0 | 1 | always | `rgb_loss` (`dssim` = 1 - SSIM, 3DGS's convention, not (1 - SSIM)/2) |
-| Stokes | L1(s1) + L1(s2), mean over all pixels | `stokes_l` 0.1 in run.bash (arguments default 0, the paper 1 per DESIGN.md) | iteration > 1000 (`initial_iterations`) | `stokes_loss` |
+| Stokes | L1(s1) + L1(s2), mean over all pixels | `stokes_l` 0.1 in run.bash (arguments default 0, the paper 1; docs/conventions.md, "The official PolGS code") | iteration > 1000 (`initial_iterations`) | `stokes_loss` |
 | mask | mean(opacity (1 - maxpool9(mask))) | 0.1 | always | `mask_loss` |
 | depth-normal | mean(1 - n . n(depth)) | (0.01 + 0.1 it/N) * 5 | always, ramps up | `depth_normal_loss` |
 | curvature | mean(L1 of the 4-neighbour Laplacian of n) | 0.005 | always | `curvature_loss` |

@@ -2,7 +2,7 @@
 
 Why: PolGS supervises geometry with the polarization state. Given the rasterized (blended) world
 normal, the pixel's ray, the diffuse colour C and the specular radiance L_r (looked up in the
-environment cubemap along the reflected ray), the pBRDF of DESIGN.md gives, per RGB channel,
+environment cubemap along the reflected ray), the pBRDF (docs/conventions.md, "The pBRDF in the per-pixel frame") gives, per RGB channel,
 
     s = C * [1, rho_d cos 2phi, rho_d sin 2phi] + L_r * [1, -rho_s cos 2phi, -rho_s sin 2phi]
 

@@ -8,7 +8,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # Files the lead is rewriting at the time of writing; their citations of the outside design file move to
 # docs/conventions.md with that edit. Remove a name here once it no longer cites that file.
-PENDING_DESIGN_CITATIONS = {"polgs/fresnel.py", "polgs/pbrdf.py", "polgs/losses.py", "docs/method.md"}
+PENDING_DESIGN_CITATIONS: set[str] = set()
 
 
 def _tracked_text_files():

@@ -227,7 +227,7 @@ def test_hdr_exp_activation_keeps_radiance_above_one(name):
     H, W = 32, 64
     from polgs.latlong import latlong_directions as polgs_dirs
 
-    d = polgs_dirs(W, H)
+    d = polgs_dirs(height=H, width=W)
     img = 0.2 + 50.0 * np.clip(d[..., 2:3], 0, 1) ** 4 * np.ones(3)
     em = E.EnvironmentCubemap.from_latlong(img, resolution=32, activation="exp")
     assert em.texel_values().max() > 40
