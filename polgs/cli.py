@@ -9,7 +9,7 @@ import sys
 import time
 from pathlib import Path
 
-from .config import FitConfig, add_config_arguments, config_from_args
+from .config import PRESETS, FitConfig, add_config_arguments, config_from_args, preset_config
 
 
 def cmd_fit(args) -> int:
@@ -17,7 +17,7 @@ def cmd_fit(args) -> int:
     from .outputs import write_outputs
 
     out = Path(args.output)
-    base = None
+    base = preset_config(args.preset)
     if args.resume and (out / "config.json").is_file():
         base = FitConfig.from_json(json.loads((out / "config.json").read_text()))
     cfg = config_from_args(args, base)
@@ -87,7 +87,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="dataset layout (default: detected)")
     f.add_argument("--stokes-frame", default=None, choices=["world_z", "camera", "ours"],
                    help="frame of a NeRSP/PANDORA dataset's Stokes (default world_z, as their code assumes)")
-    f.add_argument("--no-pol", action="store_true", help="train without L_pol (the paper's ablation)")
+    f.add_argument("--no-pol", action="store_true",
+                   help="train without the polarization terms (L_pol, AoP azimuth loss): the paper's ablation")
+    f.add_argument("--preset", choices=list(PRESETS), default="default",
+                   help="starting configuration that the other flags change: default (256² on 2 cores), fast "
+                        "(the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS "
+                        "code's model and 15k schedule) (default: default)")
     f.add_argument("--resume", action="store_true", help="continue from run/checkpoint.npz")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(f, skip=("resume", "use_pol"))

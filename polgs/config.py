@@ -1,7 +1,9 @@
 """Configuration of `polgs fit` as a dataclass: one documented field per knob, turned into CLI flags.
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
-published numbers) and the paper's value is named in the field's comment.
+published numbers) and the paper's value is named in the field's comment. The polarimetric model departs
+from both where it measured better (lobe, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
+docs/roundtrip.md); `PRESETS["official"]` restores the official code's choices.
 """
 
 from __future__ import annotations
@@ -23,8 +25,8 @@ class FitConfig:
     iterations: int = 8000  # training iterations (official: 15000 at 512²; ours is sized for 256² on 2 cores)
     seed: int = 0  # seeds the initialization, view order and densification: same seed, same run
     backend: Literal["auto", "llvm", "cuda"] = "auto"  # Dr.Jit backend
-    use_pol: bool = True  # supervise s1, s2 with L_pol (False: the paper's "w/o pol" ablation)
-    lambda_pol: float = 0.1  # weight of L_pol = L1(s1) + L1(s2) (official run script 0.1; paper 1.0)
+    use_pol: bool = True  # supervise with s1, s2: L_pol and the AoP azimuth loss (False: the "w/o pol" ablation)
+    lambda_pol: float = 0.1  # weight of L_pol (official run script 0.1 for the plain L1; paper 1.0)
     lambda_dssim: float = 0.2  # L_rgb = (1 - λ) L1 + λ DSSIM on s0
     lambda_mask: float = 0.1  # mask loss weight (official 0.1)
     lambda_dn: float = 5.0  # depth-normal consistency weight factor; schedule (0.01 + 0.1 t/T) × this
@@ -32,11 +34,11 @@ class FitConfig:
     lambda_opacity: float = 0.01  # per-surfel opacity regularizer pushing opacities to 0 or 1 (official 0.01)
     warmup: int = 1000  # iterations before L_pol and the specular lobe switch on (official 1000)
     eta: float | None = None  # refractive index of the pBRDF (None: the dataset's, else 1.5)
-    detach_pol_colors: bool = True  # s1/s2 use detached C and L_r, so L_pol moves geometry only (official)
-    lobe: Literal["official", "fresnel"] = "official"  # s0 = C + L_r (official) or C T+ + R+ E (Fresnel-weighted, HDR E)
+    detach_pol_colors: bool = False  # s1/s2 use detached C and L_r, so L_pol moves geometry only (official: True)
+    lobe: Literal["official", "fresnel"] = "fresnel"  # s0 = C T+ + R+ E (Fresnel-weighted, HDR E) or C + L_r (official)
     env_activation: Literal["auto", "sigmoid", "exp"] = "auto"  # cube-map activation (auto: exp for fresnel, else sigmoid)
-    pol_loss: Literal["l1", "normalized"] = "l1"  # L1(s1)+L1(s2) (official) or the same divided by GT s0 (DoP scale)
-    lambda_aop: float = 0.0  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware)
+    pol_loss: Literal["l1", "normalized"] = "normalized"  # L1(s1)+L1(s2) divided by GT s0 (DoP scale), or "l1" (official)
+    lambda_aop: float = 0.5  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware; 0: off)
     aop_branch: Literal["min", "pbrdf", "specular"] = "min"  # which AoP branch the azimuth loss enforces
     aop_dop_min: float = 0.02  # pixels with GT DoP below this carry no AoP (azimuth loss weight 0)
     lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
@@ -72,6 +74,24 @@ class FitConfig:
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(self.to_json(), indent=1))
+
+
+PRESETS: dict[str, dict] = {
+    # the default: sized for 256² images on 2 CPU cores
+    "default": {},
+    # the ablation loop: 128² images, 24 views, a few minutes a fit on 2 cores
+    "fast": {"iterations": 3000},
+    # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
+    "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
+                 "lambda_aop": 0.0, "detach_pol_colors": True},
+}
+
+
+def preset_config(name: str) -> "FitConfig":
+    """FitConfig of a named preset (PRESETS); user flags are applied on top of it."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
+    return FitConfig(**PRESETS[name])
 
 
 def _comments(cls) -> dict[str, str]:

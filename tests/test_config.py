@@ -8,11 +8,11 @@ from polgs.config import FitConfig, config_from_args
 
 def test_flags_parse_to_typed_fields_and_round_trip(tmp_path):
     a = build_parser().parse_args(["fit", "ds", "-o", "run", "--iterations", "7", "--eta", "1.6",
-                                   "--densify-stop", "300", "--no-detach-pol-colors", "--mesh", "poisson"])
+                                   "--densify-stop", "300", "--detach-pol-colors", "--mesh", "poisson"])
     cfg = config_from_args(a)
     assert cfg.iterations == 7 and cfg.eta == 1.6 and cfg.densify.stop == 300
-    assert cfg.detach_pol_colors is False and cfg.mesh == "poisson"
-    assert FitConfig().detach_pol_colors is True and FitConfig().densify.stop is None
+    assert cfg.detach_pol_colors is True and cfg.mesh == "poisson"
+    assert FitConfig().detach_pol_colors is False and FitConfig().densify.stop is None
     cfg.save(tmp_path / "c.json")
     back = FitConfig.from_json(json.loads((tmp_path / "c.json").read_text()))
     assert back == cfg
@@ -23,3 +23,17 @@ def test_unknown_config_keys_are_refused():
 
     with pytest.raises(ValueError, match="unknown config keys"):
         FitConfig.from_json({"iterations": 3, "bogus": 1})
+
+
+def test_presets_are_configs_and_flags_apply_on_top():
+    from polgs.config import PRESETS, preset_config
+
+    for name in PRESETS:
+        preset_config(name)  # every field of every preset is a FitConfig field
+    off = preset_config("official")
+    assert off.lobe == "official" and off.detach_pol_colors and off.lambda_aop == 0 and off.iterations == 15000
+    assert preset_config("fast").iterations == 3000 and preset_config("fast").lobe == "fresnel"
+    import pytest
+
+    with pytest.raises(ValueError, match="preset"):
+        preset_config("nope")
