@@ -4,6 +4,7 @@ tiled reference, and kernel compiles per step. A script, not a test:
     python bench/raster.py                    # 20k and 100k surfels at 256^2 and 512^2
     python bench/raster.py --quick            # 20k at 256^2 only
     python bench/raster.py --torch-steps 1    # fewer torch repetitions
+    python bench/raster.py --cull rect,ellipse --torch-steps 0   # tile culling before/after, one run
 
 Timing waits for the asynchronous Dr.Jit launches with dr.sync_thread().
 """
@@ -77,37 +78,44 @@ def compiles(hist) -> int:
     return sum(1 for k in hist if k["type"] == dr.KernelType.JIT and not k.get("cache_hit", 0))
 
 
-def bench_drjit(cam, xs, cots, steps: int):
-    m = B.ad()
-    fwd, bwd, full, comp, cpu = [], [], [], [], []
+def drjit_step(cam, xs, cots, cull: str):
+    """One timed forward + backward: (fwd s, bwd s, cpu s, compiles, entries)."""
+    for x in xs:
+        dr.clear_grad(x)
+    dr.kernel_history()  # clears the history
+    dr.sync_thread()
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    out = render(cam, *xs, cull=cull)
+    dr.eval(out.features, out.alpha, out.depth, out.normal)
+    dr.sync_thread()
+    t1 = time.perf_counter()
+    loss = (dr.sum(out.features * cots[0], axis=None) + dr.sum(out.alpha * cots[1], axis=None) +
+            dr.sum(out.depth * cots[2], axis=None) + dr.sum(out.normal * cots[3], axis=None))
+    dr.backward(loss)
+    g = [dr.grad(x) for x in xs]
+    dr.eval(*g)
+    dr.sync_thread()
+    t2 = time.perf_counter()
+    c2 = time.process_time()
+    return t1 - t0, t2 - t1, c2 - c0, compiles(dr.kernel_history()), out.meta.n_entries
+
+
+def bench_drjit(cam, xs, cots, steps: int, culls=("ellipse",)):
+    """Per cull mode: medians of `steps` steps after 2 warm-up steps; the modes alternate step by step
+    (round robin), so a change of the machine's load hits all of them alike."""
+    rec = {c: [] for c in culls}
     for it in range(steps + 2):
-        for x in xs:
-            dr.clear_grad(x)
-        dr.kernel_history()  # clears the history
-        dr.sync_thread()
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        out = render(cam, *xs)
-        dr.eval(out.features, out.alpha, out.depth, out.normal)
-        dr.sync_thread()
-        t1 = time.perf_counter()
-        loss = (dr.sum(out.features * cots[0], axis=None) + dr.sum(out.alpha * cots[1], axis=None) +
-                dr.sum(out.depth * cots[2], axis=None) + dr.sum(out.normal * cots[3], axis=None))
-        dr.backward(loss)
-        g = [dr.grad(x) for x in xs]
-        dr.eval(*g)
-        dr.sync_thread()
-        t2 = time.perf_counter()
-        c2 = time.process_time()
-        c = compiles(dr.kernel_history())
-        if it >= 2:  # warm-up: first step compiles, second may hit the disk cache
-            fwd.append(t1 - t0)
-            bwd.append(t2 - t1)
-            full.append(t2 - t0)
-            comp.append(c)
-            cpu.append(c2 - c0)
-    return (np.median(fwd) * 1e3, np.median(bwd) * 1e3, np.median(full) * 1e3, np.min(full) * 1e3,
-            np.median(cpu) * 1e3, max(comp), out.meta.n_entries)
+        for c in culls:
+            r = drjit_step(cam, xs, cots, c)
+            if it >= 2:  # warm-up: first step compiles, second may hit the disk cache
+                rec[c].append(r)
+    res = {}
+    for c, rs in rec.items():
+        f, b, cpu, comp, ent = (np.array(v) for v in zip(*rs))
+        res[c] = (np.median(f) * 1e3, np.median(b) * 1e3, np.median(f + b) * 1e3, np.min(f + b) * 1e3,
+                  np.median(cpu) * 1e3, int(comp.max()), int(ent[-1]))
+    return res
 
 
 def bench_torch(cam, arrays, cots_np, steps: int):
@@ -137,15 +145,21 @@ def main() -> None:
     ap.add_argument("--torch-steps", type=int, default=2, help="timed torch steps (0 = skip torch)")
     ap.add_argument("--torch-max-n", type=int, default=20000, help="skip the torch baseline above this N")
     ap.add_argument("--threads", type=int, default=0, help="Dr.Jit worker threads (0 = one per core)")
+    ap.add_argument("--cull", default="ellipse", help="comma-separated tile culling modes of bin_tiles, timed "
+                    "round robin in one run (e.g. rect,ellipse for a before/after ratio)")
+    ap.add_argument("--sizes", default=None, help="comma-separated N:res configurations (e.g. 20000:256,100000:512)")
     args = ap.parse_args()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     m = B.ad()
     if args.threads:
         dr.set_thread_count(args.threads)
     configs = [(20000, 256)] if args.quick else [(20000, 256), (20000, 512), (100000, 256), (100000, 512)]
+    if args.sizes:
+        configs = [tuple(int(v) for v in c.split(":")) for c in args.sizes.split(",")]
+    culls = tuple(args.cull.split(","))
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
           f" load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
-    print(f"{'N':>7} {'res':>5} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
+    print(f"{'N':>7} {'res':>5} {'cull':>7} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")
     for n, res in configs:
         cam, *arrs = sphere_scene(n, res)
@@ -155,12 +169,22 @@ def main() -> None:
         cots_np = [rng.normal(size=(res, res, C)), rng.normal(size=(res, res)), rng.normal(size=(res, res)),
                    rng.normal(size=(res, res, 3))]
         cots = [m.TensorXf(c.astype(np.float32)) for c in cots_np]
-        f, b, s, smin, cpu, comp, ent = bench_drjit(cam, xs, cots, args.steps)
-        line = f"{n:>7} {res:>5} {ent:>8} | {f:8.1f} {b:8.1f} {s:8.1f} {smin:8.1f} {cpu:8.1f} {comp:>13}"
+        results = bench_drjit(cam, xs, cots, args.steps, culls)
+        torch_t = None
         if args.torch_steps > 0 and n <= args.torch_max_n:
-            tf, tb, ts = bench_torch(cam, arrs, cots_np, args.torch_steps)
-            line += f" | {tf:9.0f} {tb:9.0f} {ts:10.0f} {ts / s:7.1f}x"
-        print(line, flush=True)
+            torch_t = bench_torch(cam, arrs, cots_np, args.torch_steps)
+        for c, (f, b, s, smin, cpu, comp, ent) in results.items():
+            line = f"{n:>7} {res:>5} {c:>7} {ent:>8} | {f:8.1f} {b:8.1f} {s:8.1f} {smin:8.1f} {cpu:8.1f} {comp:>13}"
+            if torch_t is not None:
+                tf, tb, ts = torch_t
+                line += f" | {tf:9.0f} {tb:9.0f} {ts:10.0f} {ts / s:7.1f}x"
+            print(line, flush=True)
+        if len(culls) > 1:
+            base = results[culls[0]]
+            print("        ratios to " + culls[0] + ": " + ", ".join(
+                f"{c}: entries {r[6] / base[6]:.2f} fwd {r[0] / base[0]:.2f} bwd {r[1] / base[1]:.2f} "
+                f"step {r[2] / base[2]:.2f} cpu {r[4] / base[4]:.2f}" for c, r in results.items() if c != culls[0]),
+                flush=True)
     print(f"load_avg at end={os.getloadavg()[0]:.2f}. step = forward + backward wall time (median), min step =\n"
           "fastest step, cpu ms = process CPU time per step summed over threads (robust to other load),\n"
           "compiles/step = kernels that missed Dr.Jit's kernel cache after two warm-up steps.")

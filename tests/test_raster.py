@@ -203,25 +203,76 @@ def test_project_matches_reference(backend):
     assert ((n * view).sum(1)[vis] < 0).all()
 
 
-def test_bin_tiles_lists(backend):
+@pytest.mark.parametrize("cull", ["rect", "ellipse"])
+def test_bin_tiles_lists(backend, cull):
     cam, *arrs = random_scene(6, n=40, width=29, height=19)
     cp = camera_params(cam)
     proj = project(cp, *to_drjit(*arrs)[:4])
-    bins = bin_tiles(proj, cp)
+    bins = bin_tiles(proj, cp, cull=cull)
     ids, start, end = bins.ids.numpy(), bins.start.numpy(), bins.end.numpy()
     xy, r, vis = proj.xy.numpy().T, proj.radius.numpy(), proj.visible.numpy()
+    a, b, c = np.asarray(proj.conic.numpy(), np.float64)
+    t2 = 2 * np.log(np.maximum(255 * arrs[3], 1.0))
     z = proj.depth.numpy()
     assert bins.n_tiles_x == 4 and bins.n_tiles_y == 3 and len(ids) == bins.n_entries
+    n_hit = 0
     for t in range(bins.n_tiles):
         tx, ty = t % bins.n_tiles_x, t // bins.n_tiles_x
         lst = bins.order.numpy()[ids[start[t]:end[t]]]
-        # brute force: visible surfels whose radius box meets the tile's pixel centres
         x0, x1 = 8 * tx, min(8 * tx + 7, cam.width - 1)
         y0, y1 = 8 * ty, min(8 * ty + 7, cam.height - 1)
-        hit = vis & (xy[:, 0] + r >= x0) & (xy[:, 0] - r <= x1) & (xy[:, 1] + r >= y0) & (xy[:, 1] - r <= y1)
-        assert set(lst.tolist()) == set(np.nonzero(hit)[0].tolist()), f"tile {t}"
+        if cull == "rect":  # brute force: visible surfels whose radius box meets the tile's pixel centres
+            hit = vis & (xy[:, 0] + r >= x0) & (xy[:, 0] - r <= x1) & (xy[:, 1] + r >= y0) & (xy[:, 1] - r <= y1)
+            assert set(lst.tolist()) == set(np.nonzero(hit)[0].tolist()), f"tile {t}"
+        else:
+            # every surfel with a pixel of alpha >= 1/255 in the tile is listed (float64, pixel by pixel) ...
+            py, px = np.mgrid[y0:y1 + 1, x0:x1 + 1].reshape(2, -1, 1)
+            dx, dy = xy[:, 0] - px, xy[:, 1] - py
+            q = a * dx * dx + 2 * b * dx * dy + c * dy * dy
+            hit = vis & (q <= t2).any(0)
+            assert set(np.nonzero(hit)[0].tolist()) <= set(lst.tolist()), f"tile {t} misses a contributor"
+            # ... and every listed one has its cut-off ellipse meet the tile (sampled 0.1 px finely)
+            sy, sx = np.mgrid[y0:y1 + 1e-9:0.1, x0:x1 + 1e-9:0.1].reshape(2, -1, 1)
+            dx, dy = xy[lst, 0] - sx, xy[lst, 1] - sy
+            qs = (a[lst] * dx * dx + 2 * b[lst] * dx * dy + c[lst] * dy * dy).min(0)
+            assert (qs <= t2[lst] * 1.01 + 0.05).all(), f"tile {t} lists a surfel whose ellipse misses it"
+            n_hit += hit.sum()
         assert len(lst) == len(set(lst.tolist()))
         assert (np.diff(z[lst]) >= 0).all(), f"tile {t} not depth sorted"
+    if cull == "ellipse":
+        assert n_hit > 0
+        rect = bin_tiles(proj, cp, cull="rect")
+        assert bins.n_entries < rect.n_entries, "the ellipse test culled nothing on a scene of tilted surfels"
+    with pytest.raises(ValueError, match="cull"):
+        bin_tiles(proj, cp, cull="circle")
+
+
+@pytest.mark.parametrize("seed", [0, 7])
+def test_culled_equals_unculled(backend, seed):
+    """Ellipse culling drops only (tile, surfel) pairs that no pixel uses: the images are bitwise the
+    ones of the square bound, the gradients equal up to float32 summation order; on elongated,
+    tilted surfels (the case the ellipse test is for) it drops a sizeable share of the pairs."""
+    scene = random_scene(seed, n=80, width=40, height=32, scale_px=5.0)
+    sc = list(scene)
+    sc[3] = sc[3] * np.array([1.0, 0.15])  # needle-like surfels
+    res = {}
+    m = B.ad()
+    rng = np.random.default_rng(seed)
+    cots = [m.TensorXf(rng.normal(size=s).astype(np.float32)) for s in ((32, 40, 3), (32, 40), (32, 40), (32, 40, 3))]
+    for cull in ("rect", "ellipse"):
+        xs = to_drjit(*sc[1:], grad=True)
+        out = render(sc[0], *xs, cull=cull)
+        loss = sum(dr.sum(c * o, axis=None) for c, o in zip(cots, (out.features, out.alpha, out.depth, out.normal)))
+        dr.backward(loss)
+        res[cull] = (_outputs(out), [dr.grad(x).numpy() for x in xs], out.meta.n_entries,
+                     out.meta.mean2d_grad_norm().numpy())
+    (fr, gr, er, dr_), (fe, ge, ee, de) = res["rect"], res["ellipse"]
+    for x, y in zip(fr, fe):
+        np.testing.assert_array_equal(x, y)
+    for x, y in zip(gr, ge):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6 * np.abs(x).max())
+    np.testing.assert_allclose(dr_, de, rtol=1e-5, atol=1e-6 * np.abs(dr_).max())
+    assert ee <= 0.85 * er, f"ellipse culling kept {ee} of {er} pairs"
 
 
 def test_stages_chain_equals_render(backend):

@@ -67,7 +67,9 @@ Sizes and camera values are passed with ``dr.opaque``, so a new camera or N does
 bucket compiles once). Keep parameters as Dr.Jit-owned arrays: arrays wrapping numpy memory can be
 unaligned, and Dr.Jit compiles alignment-specialized kernel variants for them.
 NaN/inf inputs raise ValueError; forward-mode AD (dr.forward) through the rasterizer is not
-implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units).
+implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units);
+``render(..., cull="ellipse")`` picks the tile culling of :func:`bin_tiles` ("rect": the older
+square around the screen radius; same images and gradients, more (tile, surfel) pairs).
 """
 
 from __future__ import annotations
@@ -224,7 +226,7 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
 
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
-           near: float = 0.2) -> RenderOutput:
+           near: float = 0.2, cull: str = "ellipse") -> RenderOutput:
     """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
     m = _b.ad()
     N, C = _validate(means, quats, scales, opacities, features)
@@ -240,7 +242,7 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
     # evaluate once: binning, packing and the AD graph all read these
     dr.eval(proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, proj.depth, proj.radius,
             proj.visible)
-    bins = bin_tiles(proj, cam)
+    bins = bin_tiles(proj, cam, cull)
     meta = RenderMeta(radii=proj.radius, visible=proj.visible, width=cam.width, height=cam.height,
                       n_entries=bins.n_entries, projected=proj, bins=bins)
     f, a, d, n = rasterize(proj, bins, cam, features, background, meta)

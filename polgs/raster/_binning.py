@@ -9,6 +9,12 @@ import drjit as dr
 from .. import backend as _b
 from ._project import TILE, CameraParams, Projected
 
+CULL_MODES = ("ellipse", "rect")
+# The ellipse test runs in float32 like the kernels: widen its threshold by this relative and absolute
+# margin so that rounding can never drop a tile in which some pixel has alpha >= 1/255.
+CULL_REL_MARGIN = 1e-3
+CULL_ABS_MARGIN = 1e-3
+
 
 @dataclass
 class Bins:
@@ -38,8 +44,33 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, (n - 1).bit_length())
 
 
-def bin_tiles(proj: Projected, cam: CameraParams) -> Bins:
-    """Sort visible surfels by depth and emit one (tile, surfel) entry per overlapped 8x8 tile."""
+def _ellipse_meets_tile(x, y, a, b, c, t2, tx, ty, cam):
+    """Does the ellipse (d^T [[a, b], [b, c]] d <= t2 around (x, y)) meet the rectangle spanned by the
+    pixel centres of tile (tx, ty) (clipped to the image)? Exact for a convex quadratic: zero inside,
+    else the minimum over the four edges, each a clamped 1D minimization."""
+    Fl = type(x)
+    X0 = Fl(tx * TILE) - x
+    X1 = Fl(dr.minimum(tx * TILE + (TILE - 1), cam.W - 1)) - x
+    Y0 = Fl(ty * TILE) - y
+    Y1 = Fl(dr.minimum(ty * TILE + (TILE - 1), cam.H - 1)) - y
+    inside = (X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0)
+    q = lambda dx, dy: a * dx * dx + 2.0 * b * dx * dy + c * dy * dy  # noqa: E731
+    ia, ic = 1.0 / a, 1.0 / c
+    best = dr.minimum(q(dr.clip(-b * Y0 * ia, X0, X1), Y0), q(dr.clip(-b * Y1 * ia, X0, X1), Y1))
+    best = dr.minimum(best, dr.minimum(q(X0, dr.clip(-b * X0 * ic, Y0, Y1)), q(X1, dr.clip(-b * X1 * ic, Y0, Y1))))
+    return inside | (best <= t2)
+
+
+def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins:
+    """Sort visible surfels by depth and emit one (tile, surfel) entry per overlapped 8x8 tile.
+
+    cull="ellipse" (default): a tile gets the surfel only if the surfel's cut-off ellipse (where
+    opacity * G = 1/255, the projected conic) meets the rectangle of the tile's pixel centres, and the
+    candidate tiles are those of the ellipse's bounding box. cull="rect": every tile of the square
+    [x - r, x + r] x [y - r, y + r] (r = proj.radius, the circle around the ellipse). Both hold every
+    (tile, surfel) pair with a pixel of alpha >= 1/255, so the images and gradients are the same."""
+    if cull not in CULL_MODES:
+        raise ValueError(f"polgs.raster.bin_tiles: cull must be one of {CULL_MODES}, got {cull!r}")
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
     ntx = (cam.width + TILE - 1) // TILE
@@ -53,48 +84,79 @@ def bin_tiles(proj: Projected, cam: CameraParams) -> Bins:
     x, y = dr.detach(proj.xy.x), dr.detach(proj.xy.y)
     r = dr.detach(proj.radius)
     vis = proj.visible
-    # Tiles whose pixel centres [8t, 8t+7] meet [x - r, x + r]: t from ceil((x-r-7)/8) to floor((x+r)/8).
+    ellipse = cull == "ellipse"
+    if ellipse:
+        a, b, c = dr.detach(proj.conic.x), dr.detach(proj.conic.y), dr.detach(proj.conic.z)
+        op = dr.detach(proj.opacity)
+        t2 = 2.0 * dr.log(dr.maximum(op * 255.0, 1.0)) * (1.0 + CULL_REL_MARGIN) + CULL_ABS_MARGIN
+        idet = 1.0 / dr.maximum(a * c - b * b, 1e-30)
+        rx, ry = dr.sqrt(t2 * c * idet), dr.sqrt(t2 * a * idet)  # bounding box of the ellipse
+    else:
+        rx = ry = r
+    # Tiles whose pixel centres [8t, 8t+7] meet [x - rx, x + rx]: t from ceil((x-rx-7)/8) to floor((x+rx)/8).
     ntx_f, nty_f = Fl(cam.ntx), Fl(U(cam.H + (TILE - 1)) // TILE)
     inv_t = 1.0 / TILE
-    tx0 = U(dr.clip(dr.ceil((x - r - (TILE - 1)) * inv_t), 0.0, ntx_f))
-    tx1 = U(dr.clip(dr.floor((x + r) * inv_t) + 1.0, 0.0, ntx_f))
-    ty0 = U(dr.clip(dr.ceil((y - r - (TILE - 1)) * inv_t), 0.0, nty_f))
-    ty1 = U(dr.clip(dr.floor((y + r) * inv_t) + 1.0, 0.0, nty_f))
+    tx0 = U(dr.clip(dr.ceil((x - rx - (TILE - 1)) * inv_t), 0.0, ntx_f))
+    tx1 = U(dr.clip(dr.floor((x + rx) * inv_t) + 1.0, 0.0, ntx_f))
+    ty0 = U(dr.clip(dr.ceil((y - ry - (TILE - 1)) * inv_t), 0.0, nty_f))
+    ty1 = U(dr.clip(dr.floor((y + ry) * inv_t) + 1.0, 0.0, nty_f))
     vis = vis & (tx1 > tx0) & (ty1 > ty0)
     wdt = dr.select(vis, tx1 - tx0, 0)
-    cnt = dr.select(vis, wdt * (ty1 - ty0), 0)
+    n_rect = dr.select(vis, wdt * (ty1 - ty0), 0)
     key = dr.select(vis, dr.detach(proj.depth), dr.inf)
     order = dr.argsort(key)
+    rank = dr.arange(U, N)
+    rank_of = dr.zeros(U, N)
+    dr.scatter(rank_of, rank, order)
+
+    # Walk each surfel's candidate rectangle row by row; `emit(cx, cy)` says whether the tile gets it.
+    if ellipse:
+        def emit(cx, cy):
+            return _ellipse_meets_tile(x, y, a, b, c, t2, cx, cy, cam)
+    else:
+        def emit(cx, cy):
+            return m.Bool(True)
+
+    def advance(cx, cy):
+        cx = cx + 1
+        wrap = cx >= tx1
+        return dr.select(wrap, tx0, cx), dr.select(wrap, cy + 1, cy)
+
+    if ellipse:
+        def count_body(j, cx, cy, k):
+            k = dr.select(emit(cx, cy), k + 1, k)
+            cx, cy = advance(cx, cy)
+            return j + 1, cx, cy, k
+
+        _, _, _, cnt = dr.while_loop(state=(dr.zeros(U, N), U(tx0), U(ty0), dr.zeros(U, N)),
+                                     cond=lambda j, cx, cy, k: j < n_rect, body=count_body)
+    else:
+        cnt = n_rect
     cnt_s = dr.gather(U, cnt, order)
-    offs = dr.prefix_sum(cnt_s)
+    offs_s = dr.prefix_sum(cnt_s)
     total = dr.sum(cnt_s)
-    dr.eval(offs, total)
+    offs = dr.zeros(U, N)
+    dr.scatter(offs, offs_s, order)  # exclusive offsets in depth-rank order, indexed by surfel
+    dr.eval(offs, total, rank_of)
     M = int(total[0])
     if M == 0:
         return empty
-    tx0s, tx1s = dr.gather(U, tx0, order), dr.gather(U, tx1, order)
-    ty0s = dr.gather(U, ty0, order)
     tile_of = dr.zeros(U, M)
     sid_of = dr.zeros(U, M)
 
-    # Emission: one lane per sorted surfel walks its tile rectangle row by row.
-    def cond(j, cx, cy):
-        return j < cnt_s
+    # Emission: one lane per surfel writes (tile, rank) at offs + k for each tile that gets it.
+    def body(j, cx, cy, k):
+        hit = emit(cx, cy)
+        pos = offs + k
+        dr.scatter(tile_of, cy * cam.ntx + cx, pos, active=hit)
+        dr.scatter(sid_of, rank_of, pos, active=hit)
+        cx, cy = advance(cx, cy)
+        return j + 1, cx, cy, dr.select(hit, k + 1, k)
 
-    def body(j, cx, cy):
-        pos = offs + j
-        dr.scatter(tile_of, cy * cam.ntx + cx, pos)
-        dr.scatter(sid_of, rank, pos)
-        cx = cx + 1
-        wrap = cx >= tx1s
-        cx = dr.select(wrap, tx0s, cx)
-        cy = dr.select(wrap, cy + 1, cy)
-        return j + 1, cx, cy
-
-    rank = dr.arange(U, N)
-    dr.while_loop(state=(dr.zeros(U, N), U(tx0s), U(ty0s)), cond=cond, body=body)
+    dr.while_loop(state=(dr.zeros(U, N), U(tx0), U(ty0), dr.zeros(U, N)), cond=lambda j, cx, cy, k: j < n_rect,
+                  body=body)
     dr.eval(tile_of, sid_of)
-    # Stable counting sort by tile keeps the depth order inside each tile.
+    # Stable counting sort by tile keeps the depth order inside each tile (positions grow with rank).
     perm = dr.detail.block_mkperm(tile_of, M, _next_pow2(ntiles))
     ids = dr.gather(U, sid_of, perm)
     tcount = dr.zeros(U, ntiles)
@@ -102,7 +164,4 @@ def bin_tiles(proj: Projected, cam: CameraParams) -> Bins:
     start = dr.prefix_sum(tcount)
     end = start + tcount
     dr.eval(ids, start, end)
-    rank_of = dr.zeros(U, N)
-    dr.scatter(rank_of, rank, order)
-    dr.eval(rank_of)
     return Bins(ids=ids, order=order, rank_of=rank_of, start=start, end=end, n_tiles_x=ntx, n_tiles_y=nty, n_entries=M)
