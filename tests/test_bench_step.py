@@ -1,0 +1,71 @@
+"""bench/step.py's staged step performs the same update as Trainer.step (so its stage table profiles
+the real computation), and its command line rejects bad input with one line."""
+
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from analytic_scene import make_sphere_dataset
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _bench_step():
+    spec = importlib.util.spec_from_file_location("bench_step", ROOT / "bench" / "step.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sphere-step")
+    make_sphere_dataset(root / "ds", n_views=3, size=32)
+    return root / "ds"
+
+
+def _capture_grads(tr):
+    """Record every parameter's gradient when the optimizer is about to use it."""
+    seen = []
+    step = tr.opt.step
+
+    def spy(*a, **k):
+        seen.append({n: np.asarray(dr.grad(p), np.float64) for n, p in tr.opt.params.items()})
+        return step(*a, **k)
+
+    tr.opt.step = spy
+    return seen
+
+
+def test_staged_step_equals_trainer_step(sphere, tmp_path):
+    """Same view, same gradients (Adam's eps=1e-15 turns rounding of near-zero gradients into visible
+    parameter differences, so the gradients are compared, relative to each group's norm)."""
+    bs = _bench_step()
+    kw = dict(hull_grid=32, env_resolution=8, warmup=2, iterations=20)
+    real = bs.make_trainer(sphere, 400, tmp_path / "a", **kw)
+    staged = bs.make_trainer(sphere, 400, tmp_path / "b", **kw)
+    gr, gs = _capture_grads(real), _capture_grads(staged)
+    S = bs.StageTimer()
+    for it in (0, 3, 4):  # before and after the warm-up (specular and L_pol switch on at 2)
+        real.step(it)
+        bs.staged_step(staged, it, S)
+    assert len(gr) == len(gs) == 3
+    for a, b in zip(gr, gs):
+        for k in a:  # (the environment gets no gradient before the warm-up ends)
+            assert np.linalg.norm(b[k] - a[k]) <= 1e-3 * np.linalg.norm(a[k]), k
+    for k in gr[-1]:
+        assert np.linalg.norm(gr[-1][k]) > 0, f"no gradient reached {k}: the comparison would be vacuous"
+    assert {"raster fwd", "raster bwd", "pBRDF + environment bwd", "loss: L_pol bwd", "optimizer (Adam, 6 groups)"} \
+        <= set(S.order)
+    assert all(len(S.rec[n]) == 3 for n in S.order if not n.startswith("loss: L_pol"))
+
+
+def test_cli_bad_dataset_one_line(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(tmp_path / "nope")],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "no dataset directory" in r.stderr and "Traceback" not in r.stderr
