@@ -6,6 +6,12 @@ splits large ones into two smaller ones sampled on their plane, and prunes trans
 Every `opacity_reset_every` steps it scales the opacities down (the official PolGS code multiplies them
 by 0.12 every 1000 iterations; 3DGS clamps them to 0.01 every 3000) so that surfels which are not needed
 fade and get pruned.
+
+Growth follows the data: given the training views, the strategy
+caps the count at `budget_per_pixel` surfels per observed mask pixel summed over the views, and
+scales the gradient threshold with the image size, `grad_threshold * grad_threshold_res / res`
+(res = sqrt(W H)): the NDC-scaled gradient of a surfel of a given size in pixels grows as the image
+shrinks, so a fixed threshold keeps splitting pixel-sized surfels on small images.
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ class DensifyConfig:
     opacity_reset_every: int = 1000
     opacity_reset_factor: float = 0.12
     max_surfels: int = 300000  # never grow beyond this (memory bound on small machines)
+    budget_per_pixel: float = 0.5  # never grow beyond this many surfels per mask pixel, summed over the views (0: off)
+    grad_threshold_res: float = 256.0  # image size sqrt(W*H) at which grad_threshold holds; scaled by this/size (0: off)
 
 
 @dataclass
@@ -43,15 +51,42 @@ class DensifyState:
     max_radius: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
-class Densifier:
-    """Strategy: `observe` after every backward pass, `step` once per iteration."""
+def surfel_budget(cfg: DensifyConfig, masks) -> int:
+    """Most surfels densification may grow to: budget_per_pixel x the mask pixels of all views
+    (masks: [H, W] bool arrays), never above max_surfels."""
+    if cfg.budget_per_pixel <= 0:
+        return int(cfg.max_surfels)
+    observed = sum(int(np.count_nonzero(mk)) for mk in masks)
+    return int(min(cfg.max_surfels, max(1, round(cfg.budget_per_pixel * observed))))
 
-    def __init__(self, cfg: DensifyConfig, extent: float, n: int, seed: int = 0):
+
+def scaled_grad_threshold(cfg: DensifyConfig, width: float, height: float) -> float:
+    """grad_threshold for images of width x height (unchanged at sqrt(W H) = grad_threshold_res)."""
+    if cfg.grad_threshold_res <= 0:
+        return float(cfg.grad_threshold)
+    return float(cfg.grad_threshold * cfg.grad_threshold_res / np.sqrt(float(width) * float(height)))
+
+
+class Densifier:
+    """Strategy: `observe` after every backward pass, `step` once per iteration.
+
+    views (polgs.views.TrainView list, optional): the training views. With them the count is capped by
+    :func:`surfel_budget` and the threshold scaled by :func:`scaled_grad_threshold` (mean image size);
+    without them only max_surfels and the unscaled grad_threshold apply."""
+
+    def __init__(self, cfg: DensifyConfig, extent: float, n: int, seed: int = 0, views=None):
         self.cfg = cfg
         self.extent = float(extent)
         self.rng = np.random.default_rng(seed)
         self.state = DensifyState(np.zeros(n), np.zeros(n), np.zeros(n))
         self.resets = 0
+        self.budget = int(cfg.max_surfels)
+        self.grad_threshold = float(cfg.grad_threshold)
+        if views is not None and len(views) > 0:
+            self.budget = surfel_budget(cfg, [v.mask for v in views])
+            w = np.mean([v.camera.width for v in views])
+            h = np.mean([v.camera.height for v in views])
+            self.grad_threshold = scaled_grad_threshold(cfg, w, h)
 
     def observe(self, grad2d_norm: np.ndarray, radii: np.ndarray) -> None:
         """Accumulate the gradient statistics of one rendered view (visible = radius > 0)."""
@@ -81,8 +116,8 @@ class Densifier:
         grads = np.where(s.count > 0, s.grad_accum / np.maximum(s.count, 1), 0.0)
         scales = np.exp(h["log_scales"])
         big = scales.max(1) > c.percent_dense * self.extent
-        hot = grads >= c.grad_threshold
-        room = max(c.max_surfels - n, 0)
+        hot = grads >= self.grad_threshold
+        room = max(self.budget - n, 0)
         clone = np.nonzero(hot & ~big)[0]
         split = np.nonzero(hot & big)[0]
         if len(clone) + len(split) > room:  # keep the hottest within the budget
