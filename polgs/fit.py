@@ -149,7 +149,7 @@ class Trainer:
                "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env}
         self.opt = Adam(params, lrs, {**GROUPS, "envmap": 3})
         self.model.params = self.opt.params
-        self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed)
+        self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
         self.start_it = 0
         self.order: list[int] = []
         self.log_path = self.out / "log.jsonl"
