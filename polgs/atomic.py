@@ -47,3 +47,31 @@ def save_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
             np.savez(f, **arrays)
 
     write_atomic(path, write)
+
+
+def strict_json(data):
+    """`data` with every non-finite float (NaN, ±inf) replaced by None, so it serializes as strict JSON
+    (RFC 8259 has no NaN/Infinity; Python's json writes them by default and other readers refuse them)."""
+    import math
+
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if isinstance(data, dict):
+        return {k: strict_json(v) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [strict_json(v) for v in data]
+    if hasattr(data, "item") and getattr(data, "ndim", None) == 0:  # numpy scalars
+        return strict_json(data.item())
+    return data
+
+
+def write_json_atomic(path: str | os.PathLike, data, indent: int | None = 1) -> None:
+    """Strict JSON (non-finite floats written as null, see strict_json) to `path`, atomically."""
+    import json
+
+    text = json.dumps(strict_json(data), indent=indent, allow_nan=False)
+
+    def write(tmp: Path) -> None:
+        tmp.write_text(text)
+
+    write_atomic(path, write)

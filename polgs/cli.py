@@ -4,41 +4,106 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
-from .config import FitConfig, add_config_arguments, config_from_args
+from . import __version__
+from .atomic import write_json_atomic
+from .config import FitConfig, add_config_arguments, config_from_args, validate
+from .dataset import DatasetError
+
+
+class UsageError(ValueError):
+    """A bad option or option value (exit status 2, as argparse's own errors)."""
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line on stderr, not usage + message
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _fit_config(args) -> FitConfig:
+    """The FitConfig of this fit: flags on top of the defaults, or (--resume) on top of the config the
+    checkpoint was trained with (config.json when the checkpoint predates storing it)."""
+    from .runinfo import checkpoint_meta
+
+    out = Path(args.output)
+    base = None
+    if args.resume:
+        ck = out / "checkpoint.npz"
+        if not ck.is_file():
+            raise FileNotFoundError(f"--resume: no checkpoint at {ck}")
+        meta = checkpoint_meta(ck)
+        src, d = (ck, meta.get("config")) if isinstance(meta.get("config"), dict) else (out / "config.json", None)
+        if d is None and src.is_file():
+            try:
+                d = json.loads(src.read_text())
+            except json.JSONDecodeError as e:
+                raise DatasetError(f"{src} is not valid JSON: {e}") from None
+        if d is not None:
+            if not isinstance(d, dict):
+                raise DatasetError(f"{src}: the config must be a JSON object")
+            try:
+                base = FitConfig.from_json(d)
+            except (TypeError, ValueError) as e:
+                raise DatasetError(f"{src}: {e}") from None
+    try:
+        cfg = config_from_args(args, base)
+        cfg.resume = bool(args.resume)
+        if args.no_pol:
+            cfg.use_pol = False
+        return validate(cfg)
+    except ValueError as e:
+        raise UsageError(str(e)) from None
+
+
+def _check_optional_dependencies(cfg: FitConfig) -> None:
+    """Fail at the start, not after the whole schedule, when an output needs a missing package."""
+    if cfg.mesh != "none":
+        from .mesh import _o3d
+
+        try:
+            _o3d()
+        except RuntimeError as e:
+            raise UsageError(f"--mesh {cfg.mesh}: {e}; or pass --mesh none") from None
 
 
 def cmd_fit(args) -> int:
+    from . import runinfo
     from .fit import Trainer
     from .outputs import write_outputs
 
     out = Path(args.output)
-    base = None
-    if args.resume and (out / "config.json").is_file():
-        base = FitConfig.from_json(json.loads((out / "config.json").read_text()))
-    cfg = config_from_args(args, base)
-    cfg.resume = bool(args.resume)
-    if args.no_pol:
-        cfg.use_pol = False
+    cfg = _fit_config(args)
+    _check_optional_dependencies(cfg)
+    if not args.resume:
+        runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder")
+    elif args.force:
+        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
     ds = _open(args.dataset, args.format, args.stokes_frame)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)
-    cfg.save(out / "config.json")
+    if args.resume:  # refuse another dataset's checkpoint before anything in the run folder changes
+        _, meta = runinfo.open_checkpoint(out / "checkpoint.npz", trainer.dataset_fp)
+        runinfo.trim_log(out / "log.jsonl", int(meta["iteration"]))
+    runinfo.write_run_record(out, trainer.dataset_fp)
+    write_json_atomic(out / "config.json", cfg.to_json())
     print(f"polgs fit: {len(trainer.views)} views {trainer.views[0].camera.width}x"
           f"{trainer.views[0].camera.height}, {trainer.model.n} surfels from the visual hull, "
           f"Dr.Jit backend {trainer.backend}", file=sys.stderr)
     trainer.run()
     t_train = time.perf_counter() - t0
     info = write_outputs(trainer, out, log=lambda s: print(s, file=sys.stderr))
+    runinfo.write_run_record(out, trainer.dataset_fp, runinfo.render_hashes(out, [v.name for v in trainer.views]))
     import resource
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
     info.update({"train_seconds": t_train, "iterations": trainer.iterations_done, "peak_rss_mb": peak_mb})
-    (out / "fit_summary.json").write_text(json.dumps(info, indent=1))
+    write_json_atomic(out / "fit_summary.json", info)
     print(f"polgs fit: done in {t_train:.0f} s; {info['surfels']} surfels; outputs in {out}", file=sys.stderr)
     return 0
 
@@ -55,7 +120,14 @@ def _open(path: str, fmt: str | None, stokes_frame: str | None):
 def cmd_convert(args) -> int:
     from .interop import save_as_polgs, write_nersp, write_pandora
 
+    from .runinfo import prepare_output
+
+    if args.exposure <= 0 or not math.isfinite(args.exposure):
+        raise UsageError(f"--exposure must be a positive number, got {args.exposure}")
+    if Path(args.output).resolve() == Path(args.input).resolve():
+        raise UsageError(f"the output folder {args.output} is the input folder; convert into a new folder")
     ds = _open(args.input, args.format, args.stokes_frame)
+    prepare_output(args.output, args.force, inputs=(args.input,))
     if args.to == "polgs":
         save_as_polgs(ds, args.output)
     elif args.to == "nersp":
@@ -69,8 +141,13 @@ def cmd_convert(args) -> int:
 def cmd_eval(args) -> int:
     from .dataset import load_dataset
     from .evaluate import evaluate
+    from .runinfo import check_run_against
 
-    m = evaluate(args.run, load_dataset(args.gt), n_points=args.points)
+    if args.points < 1:
+        raise UsageError(f"--points must be at least 1, got {args.points}")
+    gt = load_dataset(args.gt)
+    check_run_against(args.run, gt)
+    m = evaluate(args.run, gt, n_points=args.points)
     keys = ("normal_mae_deg", "chamfer", "chamfer_rel", "psnr_s0", "aop_err_deg", "dop_err")
     print("  ".join(f"{k}={m[k]:.4g}" for k in keys if isinstance(m.get(k), float)))
     print(f"polgs eval: wrote {Path(args.run) / 'metrics.json'}", file=sys.stderr)
@@ -78,8 +155,9 @@ def cmd_eval(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="polgs", description=__doc__)
-    sub = p.add_subparsers(dest="command", required=True)
+    p = _Parser(prog="polgs", description=__doc__)
+    p.add_argument("--version", action="version", version=f"polgs {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     f = sub.add_parser("fit", help="reconstruct a dataset with PolGS")
     f.add_argument("dataset", help="dataset folder (polgs format, or a foreign layout with --format)")
     f.add_argument("-o", "--output", required=True, help="run folder for the outputs")
@@ -88,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--stokes-frame", default=None, choices=["world_z", "camera", "ours"],
                    help="frame of a NeRSP/PANDORA dataset's Stokes (default world_z, as their code assumes)")
     f.add_argument("--no-pol", action="store_true", help="train without L_pol (the paper's ablation)")
-    f.add_argument("--resume", action="store_true", help="continue from run/checkpoint.npz")
+    f.add_argument("--resume", action="store_true",
+                   help="continue from run/checkpoint.npz (with the checkpoint's config; flags given override it)")
+    f.add_argument("--force", action="store_true", help="empty a non-empty run folder first (default: refuse it)")
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     add_config_arguments(f, skip=("resume", "use_pol"))
     f.set_defaults(func=cmd_fit)
@@ -103,6 +183,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--flavor", default="both", choices=["both", "nersp", "polgs"],
                    help="folder names: NeRSP's, the official PolGS loader's, or both")
     c.add_argument("--exposure", type=float, default=1.0, help="multiply the written Stokes (keep s0 <~ 1 for PolGS)")
+    c.add_argument("--force", action="store_true", help="empty a non-empty output folder first (default: refuse it)")
     c.set_defaults(func=cmd_convert)
     e = sub.add_parser("eval", help="metrics of a run against the dataset's ground truth")
     e.add_argument("run", help="output folder of `polgs fit`")
@@ -112,19 +193,59 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _os_error(e: OSError) -> str:
+    import errno
+
+    where = f"{e.filename}: " if e.filename else ""
+    msg = f"{where}{e.strerror or e}"
+    if e.errno == errno.ENOSPC:
+        msg += (" (every output is written to a temporary sibling and renamed, so a file needs its own size "
+                "free again while it is replaced: a checkpoint needs twice its size)")
+    return msg
+
+
 def main(argv=None) -> int:
+    """Every failure is one line on stderr: exit 2 for bad options, 1 for bad input or a failed fit,
+    130 for Ctrl-C. POLGS_DEBUG=1 shows tracebacks."""
     from .backend import BackendError
-    from .dataset import DatasetError
-    from .fit import TrainingError
+    from .fit import TrainingError, TrainingInterrupted
 
     args = build_parser().parse_args(argv)
+    prefix = f"polgs {args.command}"
+    debug = bool(os.environ.get("POLGS_DEBUG"))
     try:
         return args.func(args)
-    except (DatasetError, TrainingError, BackendError, FileNotFoundError, ValueError) as e:
-        if os.environ.get("POLGS_DEBUG"):
+    except UsageError as e:
+        if debug:
             raise
-        print(f"polgs {args.command}: error: {e}", file=sys.stderr)
+        print(f"{prefix}: error: {e}", file=sys.stderr)
+        return 2
+    except TrainingInterrupted as e:
+        print(f"{prefix}: {e}", file=sys.stderr)
+        return 130
+    except KeyboardInterrupt:
+        print(f"{prefix}: interrupted", file=sys.stderr)
+        return 130
+    except (DatasetError, TrainingError, BackendError, FileNotFoundError, ValueError) as e:
+        if debug:
+            raise
+        print(f"{prefix}: error: {_one_line(e)}", file=sys.stderr)
         return 1
+    except OSError as e:  # unwritable or full disk, read-only folder, ...
+        if debug:
+            raise
+        print(f"{prefix}: error: {_one_line(_os_error(e))}", file=sys.stderr)
+        return 1
+    except Exception as e:  # a bug or an unforeseen environment problem: still one line by default
+        if debug:
+            raise
+        print(f"{prefix}: internal error: {type(e).__name__}: {_one_line(e)} (POLGS_DEBUG=1 shows the "
+              "traceback)", file=sys.stderr)
+        return 1
+
+
+def _one_line(e) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
 
 
 if __name__ == "__main__":

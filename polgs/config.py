@@ -60,7 +60,7 @@ class FitConfig:
         unknown = set(d) - known
         if unknown:
             raise ValueError(f"unknown config keys: {sorted(unknown)}")
-        return FitConfig(**d, densify=dens)
+        return validate(FitConfig(**d, densify=dens))
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(self.to_json(), indent=1))
@@ -117,4 +117,77 @@ def config_from_args(args: argparse.Namespace, base: FitConfig | None = None) ->
         v = getattr(args, "densify_" + f.name, None)
         if v is not None:
             setattr(cfg.densify, f.name, v)
+    return validate(cfg)
+
+
+# ------------------------------------------------------------------------------------ validation
+# One rule per field of FitConfig and DensifyConfig, checked when a config is built (config_from_args,
+# FitConfig.from_json); tests/test_config.py checks that every field has one.
+def _int(lo=None, hi=None, none=False):
+    return ("int", lo, hi, none)
+
+
+def _num(lo=None, hi=None, lo_open=False, none=False):
+    return ("float", lo, hi, none, lo_open)
+
+
+RULES: dict[str, tuple] = {
+    "iterations": _int(1), "seed": _int(0), "backend": ("choice",), "use_pol": ("bool",),
+    "lambda_pol": _num(0), "lambda_dssim": _num(0, 1), "lambda_mask": _num(0), "lambda_dn": _num(0),
+    "lambda_curv": _num(0), "lambda_opacity": _num(0), "warmup": _int(0), "eta": _num(1, 10, lo_open=True, none=True),
+    "detach_pol_colors": ("bool",), "n_init": _int(16), "hull_grid": _int(8, 1024), "env_resolution": _int(2, 4096),
+    "lr_means": _num(0, lo_open=True), "lr_quats": _num(0), "lr_scales": _num(0), "lr_opacity": _num(0),
+    "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),
+    "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1), "log_every": _int(1), "resume": ("bool",),
+}
+DENSIFY_RULES: dict[str, tuple] = {
+    "start": _int(0), "stop": _int(0, none=True), "interval": _int(1), "grad_threshold": _num(0),
+    "percent_dense": _num(0, lo_open=True), "min_opacity": _num(0, 1), "max_screen_radius": _num(0, lo_open=True),
+    "max_world_scale": _num(0, lo_open=True), "opacity_reset_every": _int(1),
+    "opacity_reset_factor": _num(0, 1, lo_open=True), "max_surfels": _int(1),
+}
+
+
+def _check(obj, name: str, rule: tuple, flag: str) -> None:
+    import math
+    import typing
+
+    v = getattr(obj, name)
+    where = f"{flag} ({name})"
+    kind = rule[0]
+    if kind == "choice":
+        choices = typing.get_args(typing.get_type_hints(type(obj))[name])
+        if v not in choices:
+            raise ValueError(f"{where} must be one of {', '.join(map(str, choices))}, got {v!r}")
+        return
+    if kind == "bool":
+        if not isinstance(v, bool):
+            raise ValueError(f"{where} must be true or false, got {v!r}")
+        return
+    if kind == "densify":
+        if not isinstance(v, DensifyConfig):
+            raise ValueError(f"{where} must be a DensifyConfig")
+        return
+    lo, hi, none = rule[1], rule[2], rule[3]
+    if v is None:
+        if none:
+            return
+        raise ValueError(f"{where} must be set")
+    if kind == "int" and (isinstance(v, bool) or not isinstance(v, int)):
+        raise ValueError(f"{where} must be an integer, got {v!r}")
+    if kind == "float" and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
+        raise ValueError(f"{where} must be a finite number, got {v!r}")
+    lo_open = kind == "float" and rule[4]
+    if lo is not None and (v <= lo if lo_open else v < lo):
+        raise ValueError(f"{where} must be {'greater than' if lo_open else 'at least'} {lo}, got {v}")
+    if hi is not None and v > hi:
+        raise ValueError(f"{where} must be at most {hi}, got {v}")
+
+
+def validate(cfg: FitConfig) -> FitConfig:
+    """Check every field of `cfg` (and cfg.densify); ValueError naming the flag and the key otherwise."""
+    for f in fields(FitConfig):
+        _check(cfg, f.name, RULES[f.name], "--" + f.name.replace("_", "-"))
+    for f in fields(DensifyConfig):
+        _check(cfg.densify, f.name, DENSIFY_RULES[f.name], "--densify-" + f.name.replace("_", "-"))
     return cfg

@@ -73,7 +73,20 @@ def _load_png(path: Path) -> np.ndarray:
 
     if not path.is_file():
         raise DatasetError(f"missing image {path}")
-    return np.asarray(Image.open(path))
+    try:
+        with Image.open(path) as im:
+            return np.asarray(im)
+    except Exception as e:  # truncated or garbage file: PIL raises OSError / SyntaxError / ValueError
+        raise DatasetError(f"{path} is not a readable PNG image ({' '.join(str(e).split()) or type(e).__name__})") \
+            from None
+
+
+def _finite(a: np.ndarray, path: Path, what: str) -> np.ndarray:
+    """`a` when every value is finite; DatasetError naming the file otherwise."""
+    bad = int(np.size(a) - np.count_nonzero(np.isfinite(a)))
+    if bad:
+        raise DatasetError(f"{path}: {bad} ground-truth {what} values are NaN or inf")
+    return a
 
 
 @dataclass
@@ -96,13 +109,46 @@ class View:
 
     @staticmethod
     def from_json(d: dict) -> "View":
+        """A view from its JSON record; DatasetError naming the view and the field that is wrong."""
+        if not isinstance(d, dict):
+            raise DatasetError(f"a view record must be a JSON object, got {type(d).__name__}")
+        name = d.get("name", "?")
+        missing = [k for k in ("name", "K", "w2c", "width", "height", "files") if k not in d]
+        if missing:
+            raise DatasetError(f"view {name}: record lacks field{'s' if len(missing) > 1 else ''} "
+                               f"{', '.join(map(repr, missing))}")
+
+        def field_(key, conv, what):
+            try:
+                return conv(d[key])
+            except (TypeError, ValueError):
+                raise DatasetError(f"view {name}: field {key!r} must be {what}, got {d[key]!r:.60}") from None
+
+        def integer(x):
+            if isinstance(x, bool) or not isinstance(x, int):
+                raise TypeError
+            return x
+
+        def matrix(n):
+            return lambda x: np.array(x, dtype=np.float64).reshape(n, n)
+
+        K = field_("K", matrix(3), "a 3x3 matrix of numbers")
+        w2c = field_("w2c", matrix(4), "a 4x4 matrix of numbers")
+        W = field_("width", integer, "an integer")
+        H = field_("height", integer, "an integer")
+        def obj(x):
+            if not isinstance(x, dict):
+                raise TypeError
+            return dict(x)
+
+        files = field_("files", obj, "an object")
+        if not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
+            raise DatasetError(f"view {name}: field 'files' must map kinds to relative paths (strings)")
         try:
-            cam = Camera(np.array(d["K"]), np.array(d["w2c"]), int(d["width"]), int(d["height"]))
-            return View(name=str(d["name"]), camera=cam, files=dict(d["files"]))
-        except KeyError as e:
-            raise DatasetError(f"view record lacks field {e}") from None
+            cam = Camera(K, w2c, W, H)
         except ValueError as e:
-            raise DatasetError(f"view {d.get('name', '?')}: {e}") from None
+            raise DatasetError(f"view {name}: {e}") from None
+        return View(name=str(d["name"]), camera=cam, files=files)
 
 
 class MetaProperties:
@@ -178,12 +224,19 @@ class Dataset(MetaProperties):
     def normal(self, i: int) -> np.ndarray:
         """Ground-truth world-space unit normals [H, W, 3] (zero outside the mask)."""
         path = self._path(self.views[i], "normal")
-        return stack_channels(read_exr(path), ["N.X", "N.Y", "N.Z"], str(path))
+        try:
+            n = stack_channels(read_exr(path), ["N.X", "N.Y", "N.Z"], str(path))
+        except KeyError as e:
+            raise DatasetError(str(e).strip('"')) from None
+        return _finite(n, path, "normals")
 
     def depth(self, i: int) -> np.ndarray:
         """Ground-truth camera z-depth [H, W] (0 outside the mask)."""
         path = self._path(self.views[i], "depth")
-        return read_exr(path)["Z"]
+        ch = read_exr(path)
+        if "Z" not in ch:
+            raise DatasetError(f"{path} lacks channel 'Z' (has {sorted(ch)})")
+        return _finite(ch["Z"], path, "depth")
 
     def image(self, i: int, kind: str) -> np.ndarray:
         """An extra image of a view by kind (e.g. 'diffuse', 'specular' Stokes; 'polarizer' I_a)."""
@@ -224,15 +277,31 @@ def load_dataset(root: str | os.PathLike) -> Dataset:
         raise DatasetError(f"{root} is not a polgs dataset (no dataset.json)")
     try:
         meta = json.loads(meta_path.read_text())
-    except json.JSONDecodeError as e:
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
         raise DatasetError(f"{meta_path} is not valid JSON: {e}") from None
+    if not isinstance(meta, dict):
+        raise DatasetError(f"{meta_path} must hold a JSON object, got a {type(meta).__name__}")
     if meta.get("format") != FORMAT_NAME:
         raise DatasetError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
-    if int(meta.get("version", -1)) > FORMAT_VERSION:
+    version = meta.get("version", -1)
+    if isinstance(version, bool) or not isinstance(version, int):
+        raise DatasetError(f"{meta_path}: key 'version' must be an integer, got {version!r}")
+    if version > FORMAT_VERSION:
         raise DatasetError(f"{meta_path}: format version {meta['version']} is newer than this polgs reads")
-    views = [View.from_json(v) for v in meta.get("views", [])]
+    for key in ("width", "height"):
+        if key in meta and (isinstance(meta[key], bool) or not isinstance(meta[key], int) or meta[key] < 1):
+            raise DatasetError(f"{meta_path}: key {key!r} must be a positive integer, got {meta[key]!r}")
+    if not isinstance(meta.get("views", []), list):
+        raise DatasetError(f"{meta_path}: key 'views' must be a list")
+    try:
+        views = [View.from_json(v) for v in meta.get("views", [])]
+    except DatasetError as e:
+        raise DatasetError(f"{meta_path}: {e}") from None
     if not views:
         raise DatasetError(f"{meta_path} lists no views")
+    names = [v.name for v in views]
+    if len(set(names)) != len(names):
+        raise DatasetError(f"{meta_path}: view names repeat")
     return Dataset(root=root, meta=meta, views=views)
 
 

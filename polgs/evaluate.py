@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics as M
+from .atomic import write_json_atomic
 from .dataset import Dataset, DatasetError
 from .outputs import read_render
 
@@ -86,7 +87,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         out["chamfer"] = None
         out["chamfer_note"] = "no mesh.ply in the run or no GT mesh in the dataset"
     out["per_view"] = per_view
-    (run_dir / "metrics.json").write_text(json.dumps(out, indent=1))
+    write_json_atomic(run_dir / "metrics.json", out)  # strict JSON: NaN/inf (e.g. PSNR of a perfect s0) -> null
     if tiles:
         Image.fromarray(np.concatenate(tiles, 0)).save(eval_dir / "summary.png")
     _summary_html(eval_dir / "summary.html", out)

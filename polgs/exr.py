@@ -35,8 +35,13 @@ def read_exr(path: str | os.PathLike) -> dict[str, np.ndarray]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no EXR file at {path}")
-    f = OpenEXR.File(str(path), separate_channels=True)
-    return {k: np.asarray(v.pixels, dtype=np.float32) for k, v in f.channels().items()}
+    try:
+        f = OpenEXR.File(str(path), separate_channels=True)
+        return {k: np.asarray(v.pixels, dtype=np.float32) for k, v in f.channels().items()}
+    except Exception as e:  # OpenEXR raises RuntimeError/ValueError with messages like "Invalid part index"
+        detail = " ".join(str(e).split()) or type(e).__name__
+        size = path.stat().st_size
+        raise ValueError(f"{path} is not a readable EXR image ({'empty file' if size == 0 else detail})") from None
 
 
 def stack_channels(channels: dict[str, np.ndarray], names: list[str], path: str = "") -> np.ndarray:

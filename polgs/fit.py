@@ -24,7 +24,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from . import backend
+from . import backend, runinfo
 from .config import FitConfig
 from .densify import Densifier, DensifyState
 from .atomic import save_npz_atomic
@@ -36,6 +36,10 @@ from .views import DeviceView, load_views, scene_extent, to_device
 
 class TrainingError(RuntimeError):
     """Training cannot go on (NaN loss, empty model); the message names the iteration."""
+
+
+class TrainingInterrupted(TrainingError):
+    """Ctrl-C / SIGTERM: the checkpoint was written; the message says how to resume."""
 
 
 @dataclass
@@ -103,6 +107,7 @@ class Trainer:
         self.out.mkdir(parents=True, exist_ok=True)
         self.backend = backend.set_backend(cfg.backend)
         self.views = load_views(dataset)  # validates everything before training starts
+        self.dataset_fp = runinfo.fingerprint_views(self.views, dataset)  # stored in checkpoints
         self.eta = cfg.eta if cfg.eta is not None else float(getattr(dataset, "ior", 1.5))
         self.dev: list[DeviceView] = [to_device(v) for v in self.views]
         cams = [v.camera for v in self.views]
@@ -230,7 +235,7 @@ class Trainer:
                 raise TrainingError(f"refusing to write a checkpoint with NaN/inf in {k} (iteration {it})")
         meta = {"iteration": it, "order": [int(i) for i in self.order],
                 "rng": self.rng.bit_generator.state, "densify_rng": self.densifier.rng.bit_generator.state,
-                "config": self.cfg.to_json()}
+                "config": self.cfg.to_json(), "dataset": self.dataset_fp}
         arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
         path = self.out / "checkpoint.npz"
         save_npz_atomic(path, arrays)
@@ -238,10 +243,7 @@ class Trainer:
 
     def load_checkpoint(self, path: Path | None = None) -> int:
         path = path or self.out / "checkpoint.npz"
-        if not path.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {path}")
-        data = np.load(path)
-        meta = json.loads(bytes(data["meta"]).decode())
+        data, meta = runinfo.open_checkpoint(path, self.dataset_fp)  # refuses another dataset's checkpoint
         host = {k: data[f"model.{k}"] for k in GROUPS}
         self.model.load_host(host)
         env = backend.device(data["envmap"])
@@ -302,7 +304,7 @@ class Trainer:
             self.save_checkpoint(it)
         except KeyboardInterrupt:
             self.save_checkpoint(it)
-            raise TrainingError(f"interrupted at iteration {it}; checkpoint written to "
+            raise TrainingInterrupted(f"interrupted at iteration {it}; checkpoint written to "
                                 f"{self.out / 'checkpoint.npz'}; rerun with --resume to continue") from None
         finally:
             if bar is not None:

@@ -51,7 +51,9 @@ def load_views(dataset, scale: float = 1.0) -> list[TrainView]:
         out.append(TrainView(v.name, cam, s, m))
         centres.append(cam.center)
     centres = np.array(centres)
-    if len(out) > 1 and np.ptp(centres, axis=0).max() < 1e-9:
+    if len(out) < 2:
+        raise DatasetError(f"the dataset has {len(out)} view; a reconstruction needs at least 2 (parallax)")
+    if np.ptp(centres, axis=0).max() < 1e-9:
         raise DatasetError("all cameras sit at the same point: no parallax to reconstruct from")
     return out
 

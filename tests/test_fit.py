@@ -129,7 +129,7 @@ def test_ctrl_c_leaves_a_checkpoint_and_resume_finishes(sphere, tmp_path):
         time.sleep(0.2)
     p.send_signal(signal.SIGINT)
     _, err = p.communicate(timeout=120)
-    assert p.returncode == 1 and "rerun with --resume" in err, err
+    assert p.returncode == 130 and "rerun with --resume" in err, err  # 130: the shell convention for Ctrl-C
     ck = np.load(run / "checkpoint.npz")
     done = json.loads(bytes(ck["meta"]).decode())["iteration"]
     assert done >= 3

@@ -26,16 +26,21 @@ def test_hdr_reads_hand_written_bytes(tmp_path):
                                [[[1.0, 0.5, 0.25], [0, 0, 0]], [[255, 1, 0], [0.75, 0.75, 0.75]]])
 
 
-def test_hdr_rle_roundtrip_and_mitsuba_agrees(tmp_path):
+@pytest.mark.parametrize("width", [40, 256, 612, 2448])  # 612 and 2448: the widths of real PANDORA data
+def test_hdr_rle_roundtrip_and_mitsuba_agrees(tmp_path, width):
     rng = np.random.default_rng(1)
-    img = (rng.random((6, 40, 3)) * rng.choice([1e-3, 1.0, 300.0], size=(6, 40, 1))).astype(np.float32)
+    img = (rng.random((4, width, 3)) * rng.choice([1e-3, 1.0, 300.0], size=(4, width, 1))).astype(np.float32)
     img[2, 5:30] = [0.2, 0.3, 0.4]  # runs
     write_hdr(tmp_path / "b.hdr", img)
     back = read_hdr(tmp_path / "b.hdr")
+    assert back.shape == img.shape
     assert (np.abs(back - img) <= img.max(-1, keepdims=True) * 2.0**-8).all()
     mi = pytest.importorskip("mitsuba")
     mi.set_variant("scalar_rgb")
     np.testing.assert_array_equal(np.array(mi.Bitmap(str(tmp_path / "b.hdr"))), back)
+    # and a file from an independent encoder (Mitsuba's RLE writer) decodes to what Mitsuba reads
+    mi.Bitmap(img).write(str(tmp_path / "m.hdr"))
+    np.testing.assert_array_equal(read_hdr(tmp_path / "m.hdr"), np.array(mi.Bitmap(str(tmp_path / "m.hdr"))))
 
 
 def test_roundtrip(tmp_path):

@@ -210,7 +210,8 @@ def read_hdr(path: str | os.PathLike) -> np.ndarray:
     out = np.zeros((H, W, 4), np.uint8)
     pos = 0
     for y in range(H):
-        if 8 <= W < 32768 and data[pos] == 2 and data[pos + 1] == 2 and (data[pos + 2] << 8 | data[pos + 3]) == W:
+        # int(): data is uint8, and NumPy 2 keeps uint8 << 8 in uint8 (it overflows to 0 for W >= 256)
+        if 8 <= W < 32768 and data[pos] == 2 and data[pos + 1] == 2 and (int(data[pos + 2]) << 8 | int(data[pos + 3])) == W:
             pos += 4
             for c in range(4):
                 x = 0
