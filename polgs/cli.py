@@ -78,12 +78,12 @@ def cmd_fit(args) -> int:
     from .outputs import write_outputs
 
     out = Path(args.output)
+    if args.resume and args.force:
+        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
     cfg = _fit_config(args)
     _check_optional_dependencies(cfg)
     if not args.resume:
         runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder")
-    elif args.force:
-        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
     ds = _open(args.dataset, args.format, args.stokes_frame)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)

@@ -168,6 +168,14 @@ def _check_config(root: Path, config: dict) -> None:
         _dump_json_atomic(path, config)
 
 
+def _has_content(folder: Path) -> bool:
+    """Anything in `folder` besides an empty views/ (which a first run creates before its polsynth.json)."""
+    for p in folder.iterdir():
+        if not (p.name == "views" and p.is_dir() and not any(p.iterdir())):
+            return True
+    return False
+
+
 def _view_seed(seed: int, i: int) -> int:
     return (seed * 1000003 + i * 7919 + 1) % (1 << 32)
 
@@ -185,6 +193,9 @@ def cmd_render(args) -> int:
     out = Path(args.output)
     if out.exists() and not out.is_dir():
         raise CliError(f"output path {out} exists and is not a folder")
+    if out.is_dir() and not (out / CONFIG_FILE).is_file() and _has_content(out):
+        raise CliError(f"{out} is not empty and holds no {CONFIG_FILE}, so it is not a polsynth render to resume; "
+                       "use a new output folder")
     scene_path = Path(args.scene)
     t0 = time.time()
     loaded = load_scene(scene_path, args.variant)
