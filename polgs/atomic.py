@@ -75,3 +75,23 @@ def write_json_atomic(path: str | os.PathLike, data, indent: int | None = 1) -> 
         tmp.write_text(text)
 
     write_atomic(path, write)
+
+
+def clean_stale_parts(folder: str | os.PathLike, min_age_s: float = 0.0) -> int:
+    """Remove the temporary siblings (`.NAME.XXXX.SUFFIX.part`) that killed writes left under `folder`,
+    those last modified at least `min_age_s` ago (another process may be writing the newer ones).
+    Returns how many were removed."""
+    import time
+
+    folder = Path(folder)
+    if not folder.is_dir():
+        return 0
+    now, n = time.time(), 0
+    for p in folder.rglob(".*.part"):
+        try:
+            if p.is_file() and now - p.stat().st_mtime >= min_age_s:
+                p.unlink()
+                n += 1
+        except FileNotFoundError:  # finished (renamed) meanwhile
+            pass
+    return n

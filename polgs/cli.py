@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 
 from . import __version__
-from .atomic import write_json_atomic
+from .atomic import clean_stale_parts, write_json_atomic
 from .config import FitConfig, add_config_arguments, config_from_args, validate
 from .dataset import DatasetError
 
@@ -90,6 +90,7 @@ def cmd_fit(args) -> int:
     if args.resume:  # refuse another dataset's checkpoint before anything in the run folder changes
         _, meta = runinfo.open_checkpoint(out / "checkpoint.npz", trainer.dataset_fp)
         runinfo.trim_log(out / "log.jsonl", int(meta["iteration"]))
+        clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
     runinfo.write_run_record(out, trainer.dataset_fp)
     write_json_atomic(out / "config.json", cfg.to_json())
     print(f"polgs fit: {len(trainer.views)} views {trainer.views[0].camera.width}x"

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from .camera import Camera
-from .atomic import save_npz_atomic, write_atomic
+from .atomic import clean_stale_parts, save_npz_atomic, write_atomic
 from .exr import read_exr, stack_channels, write_exr
 
 FORMAT_NAME = "polgs-dataset"
@@ -79,6 +79,16 @@ def _load_png(path: Path) -> np.ndarray:
     except Exception as e:  # truncated or garbage file: PIL raises OSError / SyntaxError / ValueError
         raise DatasetError(f"{path} is not a readable PNG image ({' '.join(str(e).split()) or type(e).__name__})") \
             from None
+
+
+def _sha256(path: Path) -> str:
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _finite(a: np.ndarray, path: Path, what: str) -> np.ndarray:
@@ -322,20 +332,34 @@ class DatasetWriter:
             probe.unlink()
         except OSError as e:
             raise DatasetError(f"cannot write to output folder {self.root}: {e.strerror or e}") from None
+        # debris of killed writes; an hour old, so a shard writing into the same folder keeps its own
+        clean_stale_parts(self.root, min_age_s=3600)
 
     def marker(self, name: str) -> Path:
         return self.root / "views" / f"{name}.json"
 
     def is_done(self, name: str) -> bool:
-        """True when view `name` was completely written (its marker exists and parses)."""
+        """True when view `name` was completely written: its marker parses and every file it lists has the
+        size and SHA-256 recorded in it (a file deleted, truncated or replaced since makes the view undone)."""
         p = self.marker(name)
         if not p.is_file():
             return False
         try:
-            View.from_json(json.loads(p.read_text()))
-            return True
-        except (json.JSONDecodeError, DatasetError):
+            rec = json.loads(p.read_text())
+            view = View.from_json(rec)
+        except (json.JSONDecodeError, UnicodeDecodeError, DatasetError):
             return False
+        sums = rec.get("files_sha256")
+        if not isinstance(sums, dict):  # a marker of an older polgs: the files must at least exist
+            return all((self.root / f).is_file() for f in view.files.values())
+        for kind, rel in view.files.items():
+            f = self.root / rel
+            want = sums.get(kind)
+            if not isinstance(want, list) or len(want) != 2 or not f.is_file() or f.stat().st_size != want[0]:
+                return False
+            if _sha256(f) != want[1]:
+                return False
+        return True
 
     def write_view(
         self,
@@ -377,7 +401,8 @@ class DatasetWriter:
             files[f"preview_{kind}"] = f"preview/{name}_{kind}.png"
             _save_png_atomic(self.root / files[f"preview_{kind}"], img)
         view = View(name=name, camera=camera, files=files)
-        _dump_json_atomic(self.marker(name), view.to_json())
+        sums = {k: [(self.root / f).stat().st_size, _sha256(self.root / f)] for k, f in files.items()}
+        _dump_json_atomic(self.marker(name), {**view.to_json(), "files_sha256": sums})
         return view
 
     def finished_views(self, names: list[str]) -> list[View]:

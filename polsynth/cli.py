@@ -28,8 +28,9 @@ from . import __version__
 DEFAULT_VARIANT = "llvm_ad_spectral_polarized"
 CONFIG_FILE = "polsynth.json"
 # settings that must agree between runs writing into one folder (resume, shards)
-_PINNED = ("scene_sha256", "variant", "width", "height", "spp", "seed", "max_depth", "split", "camera",
-           "n_views", "camera_source", "elevation", "fov", "cameras_sha256")
+_PINNED = ("scene_sha256", "scene_files_sha256", "variant", "width", "height", "spp", "seed", "max_depth", "split",
+           "camera", "sensor_model", "mosaic", "n_views", "camera_source", "elevation", "fov", "cameras_sha256")
+MAX_VIEWS = 10000  # orbit rig views (a dataset of more views than this is a typo, not a plan)
 
 
 class CliError(RuntimeError):
@@ -128,8 +129,10 @@ def _plan_cameras(args, loaded) -> Plan:
         W, H = args.width or W0, args.height or H0
         return Plan([camera_from_mitsuba(s.to_world, s.x_fov, s.ppx, s.ppy, W, H) for s in loaded.sensors], "xml")
     n = 24 if args.views is None else args.views
-    if n < 1:
-        raise CliError("--views must be at least 1")
+    if not 1 <= n <= MAX_VIEWS:
+        raise CliError(f"--views must be in 1..{MAX_VIEWS}, got {n}")
+    if not 0 < args.fov < 180:
+        raise CliError(f"--fov must be in (0, 180) degrees, got {args.fov}")
     lo, hi = _range(args.elevation, "--elevation")
     try:
         cams = orbit_cameras(n, loaded.bbox, args.width or 256, args.height or 256, args.fov, (lo, hi))
@@ -142,9 +145,14 @@ def _sensor_model(args):
     from .sensor import SensorModel
 
     if args.camera != "sensor":
+        given = [f for f, v in (("--mosaic", args.mosaic), ("--exposure", args.exposure), ("--gain", args.gain))
+                 if v not in (None, False)]
+        if given:
+            raise CliError(f"{', '.join(given)} only apply to --camera sensor")
         return None
     try:
-        return SensorModel(full_well=args.full_well, exposure=args.exposure or args.full_well,
+        exposure = args.full_well if args.exposure is None else args.exposure  # 0 is an error, not "default"
+        return SensorModel(full_well=args.full_well, exposure=exposure,
                            read_noise=args.read_noise, bits=args.bits, gain=args.gain)
     except ValueError as e:
         raise CliError(str(e)) from None
@@ -174,6 +182,23 @@ def _has_content(folder: Path) -> bool:
         if not (p.name == "views" and p.is_dir() and not any(p.iterdir())):
             return True
     return False
+
+
+def scene_files_sha256(loaded) -> dict[str, str]:
+    """SHA-256 of every file the scene XML references (meshes, envmaps, textures), by its path in the XML."""
+    out = {}
+    for el in loaded.tree.getroot().iter("string"):
+        v = el.get("value")
+        if el.get("name") != "filename" or not v or "$" in v:
+            continue
+        p = Path(v) if Path(v).is_absolute() else loaded.path.parent / v
+        if p.is_file():
+            h = hashlib.sha256()
+            with open(p, "rb") as f:
+                for chunk in iter(lambda: f.read(1 << 20), b""):
+                    h.update(chunk)
+            out[v] = h.hexdigest()
+    return dict(sorted(out.items()))
 
 
 def _view_seed(seed: int, i: int) -> int:
@@ -212,6 +237,7 @@ def cmd_render(args) -> int:
                               .round(9).tobytes()).hexdigest()
     config = {
         "scene": str(loaded.path), "scene_sha256": hashlib.sha256(loaded.path.read_bytes()).hexdigest(),
+        "scene_files_sha256": scene_files_sha256(loaded),
         "variant": args.variant, "width": W, "height": H, "spp": args.spp, "seed": args.seed,
         "max_depth": args.max_depth, "split": bool(args.split), "camera": args.camera,
         "sensor_model": model.to_json() if model else None, "mosaic": bool(args.mosaic),

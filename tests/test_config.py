@@ -23,3 +23,25 @@ def test_unknown_config_keys_are_refused():
 
     with pytest.raises(ValueError, match="unknown config keys"):
         FitConfig.from_json({"iterations": 3, "bogus": 1})
+
+
+def test_every_field_has_a_validation_rule_and_defaults_pass():
+    from dataclasses import fields
+
+    from polgs.config import DENSIFY_RULES, RULES, validate
+    from polgs.densify import DensifyConfig
+
+    assert {f.name for f in fields(FitConfig)} == set(RULES)
+    assert {f.name for f in fields(DensifyConfig)} == set(DENSIFY_RULES)
+    validate(FitConfig())
+
+
+def test_config_json_values_are_validated_naming_the_key():
+    import pytest
+
+    for d, needle in (({"iterations": 0}, "iterations"), ({"mesh": "voxels"}, "mesh"),
+                      ({"use_pol": "yes"}, "use_pol"), ({"lambda_dssim": 2.0}, "lambda_dssim"),
+                      ({"densify": {"opacity_reset_factor": 0}}, "opacity_reset_factor"),
+                      ({"n_init": 3.5}, "n_init")):
+        with pytest.raises(ValueError, match=needle):
+            FitConfig.from_json(d)
