@@ -127,6 +127,8 @@ def cmd_convert(args) -> int:
         raise UsageError(f"--exposure must be a positive number, got {args.exposure}")
     if Path(args.output).resolve() == Path(args.input).resolve():
         raise UsageError(f"the output folder {args.output} is the input folder; convert into a new folder")
+    if args.flavor == "pandora" and args.to != "pandora":
+        raise UsageError("--flavor pandora needs --to pandora")
     ds = _open(args.input, args.format, args.stokes_frame)
     prepare_output(args.output, args.force, inputs=(args.input,))
     if args.to == "polgs":
@@ -181,8 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="input layout (default: detected)")
     c.add_argument("--stokes-frame", default=None, choices=["world_z", "camera", "ours"],
                    help="frame of a NeRSP/PANDORA input's Stokes (default world_z)")
-    c.add_argument("--flavor", default="both", choices=["both", "nersp", "polgs"],
-                   help="folder names: NeRSP's, the official PolGS loader's, or both")
+    c.add_argument("--flavor", default="both", choices=["both", "nersp", "polgs", "pandora"],
+                   help="folder names: NeRSP's, the official PolGS loader's, or both; pandora (with --to pandora): "
+                   "what PANDORA's own loader reads")
     c.add_argument("--exposure", type=float, default=1.0, help="multiply the written Stokes (keep s0 <~ 1 for PolGS)")
     c.add_argument("--force", action="store_true", help="empty a non-empty output folder first (default: refuse it)")
     c.set_defaults(func=cmd_convert)

@@ -188,8 +188,12 @@ def test_perfect_s0_gives_null_psnr_in_strict_json(data, run_a, tmp_path):
 
 # ------------------------------------------------------------------------------------ convert (item 1)
 def test_convert_refuses_a_non_empty_target_and_itself(data, tmp_path):
+    from polgs.dataset import load_dataset
+
     out = tmp_path / "X"
     assert polgs("convert", data / "A", out, "--to", "polgs").returncode == 0
+    x = load_dataset(out)  # depth and the GT mesh go along
+    assert x.mesh_path.is_file() and (x.depth(1) == load_dataset(data / "A").depth(1)).all()
     one_line_error(polgs("convert", data / "B", out, "--to", "polgs"), 1, str(out), "not empty")
     for to in ("nersp", "pandora"):
         one_line_error(polgs("convert", data / "B", out, "--to", to), 1, "not empty")

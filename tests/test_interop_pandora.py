@@ -99,3 +99,59 @@ def test_errors(tmp_path):
     (out / "images_stokes" / "02_s0p2.hdr").unlink()
     with pytest.raises(DatasetError, match="02_s0p2"):
         read_pandora(out).stokes(1)
+
+
+def _pandora_official_layout(root):
+    """What PANDORA's own loader (dataio/Ours.py, processed data, no COLMAP step) reads, step by step as its
+    code does: images/*.png sorted; mask/ non-empty; cameras.npz and pts3d.npz['pts3d']; the views are the
+    sorted suffixes of the scale_mat_* keys; P = world_mat @ scale_mat; images_stokes/{int(name):02d}_s0.hdr,
+    _s0p1, _s0p2 halved (s1 = s0p1/2 - s0/2); mask/{int(name):02d}.png alpha > 0.5."""
+    from polgs.dataset import decompose_projection
+    from polgs.interop.codecs import read_png
+
+    image_paths = sorted((root / "images").glob("*.png"))
+    assert (root / "mask").is_dir() and any((root / "mask").iterdir())
+    cams = np.load(root / "cameras.npz")
+    pts3d = np.load(root / "pts3d.npz")["pts3d"]
+    names = sorted(k[10:] for k in cams.files if k.startswith("scale_mat_"))
+    assert len(names) == len(image_paths)
+    views = []
+    for name, img in zip(names, image_paths):
+        P = (cams[f"world_mat_{name}"] @ cams[f"scale_mat_{name}"])[:3, :4]
+        K, R, t = decompose_projection(P)
+        hdr = {k: read_hdr(root / "images_stokes" / f"{int(name):02d}_{k}.hdr") for k in ("s0", "s0p1", "s0p2")}
+        s0 = 0.5 * hdr["s0"]
+        alpha = read_png(root / "mask" / f"{int(name):02d}.png")[..., 3]
+        views.append({"K": K, "centre": -R.T @ t, "s": [s0, 0.5 * hdr["s0p1"] - s0, 0.5 * hdr["s0p2"] - s0],
+                      "mask": alpha / 255.0 > 0.5, "image_hw": read_png(img).shape[:2],
+                      "scale_mat": cams[f"scale_mat_{name}"]})
+    return views, pts3d
+
+
+def test_pandora_flavor_is_what_the_official_loader_reads(tmp_path):
+    """`polgs convert --to pandora --flavor pandora` at 153x128 (= 2448x2048 / 16, PANDORA's downscale 16)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from polgs.interop.frames import to_frame, world_z_axis
+
+    ds = make_dataset(tmp_path / "ds", W=153, H=128)
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-m", "polgs.cli", "convert", str(tmp_path / "ds"), str(tmp_path / "pan"),
+                        "--to", "pandora", "--flavor", "pandora"], capture_output=True, text=True, cwd=root)
+    assert r.returncode == 0, r.stderr
+    views, pts3d = _pandora_official_layout(tmp_path / "pan")
+    assert len(views) == len(ds) and pts3d.ndim == 2 and pts3d.shape[1] == 3
+    for i, v in enumerate(views):
+        cam = ds.views[i].camera
+        S = v["scale_mat"]
+        assert v["image_hw"] == (128, 153)  # PANDORA's scale_int = rgb_H / (2048 / 16) = 1
+        np.testing.assert_allclose(v["K"], cam.K, atol=1e-6)
+        np.testing.assert_allclose(S[:3, :3] @ v["centre"] + S[:3, 3], cam.center, atol=1e-6)
+        assert (v["mask"] == ds.mask(i)).all()
+        want = 0.5 * to_frame(ds.stokes(i), cam, "world_z", world_z_axis(S))[:3]
+        tol = 3 * 2.0**-8 * want[0].max(-1, keepdims=True) + 1e-7
+        assert all((np.abs(v["s"][k] - want[k]) <= tol).all() for k in range(3))
+    back = read_pandora(tmp_path / "pan")  # and our reader takes it too
+    assert [b.camera.width for b in back.views] == [153] * len(ds) and (back.mask(2) == ds.mask(2)).all()

@@ -113,13 +113,21 @@ def has_kind(ds, i: int, kind: str) -> bool:
 
 def save_as_polgs(ds, out: str | os.PathLike, meta: dict | None = None) -> Dataset:
     """Write any DatasetLike as a polgs dataset (format v1) through DatasetWriter; returns it loaded."""
+    import shutil
+
     w = DatasetWriter(Path(out), colors=tuple(ds.colors))
     names = []
     for i, v in enumerate(ds.views):
         nrm = ds.normal(i) if has_kind(ds, i, "normal") else None
-        w.write_view(v.name, v.camera, ds.stokes(i), ds.mask(i), normal=nrm)
+        depth = ds.depth(i) if has_kind(ds, i, "depth") else None
+        w.write_view(v.name, v.camera, ds.stokes(i), ds.mask(i), normal=nrm, depth=depth)
         names.append(v.name)
-    keep = {k: ds.meta[k] for k in ("bbox", "material", "source") if k in ds.meta}
+    keep = {k: ds.meta[k] for k in ("bbox", "material", "source", "envmap_convention") if k in ds.meta}
+    for key, name in (("mesh", "mesh.ply"), ("envmap", "envmap.exr")):  # GT mesh / environment go along
+        src = getattr(ds, f"{key}_path", None)
+        if src is not None and Path(src).is_file():
+            shutil.copyfile(src, w.root / name)
+            keep[key] = name
     return w.finalize(names, {**keep, **(meta or {})})
 
 

@@ -16,8 +16,12 @@ Folder names by loader:
              cameras.npz world_mat_0.. (0-based)
     PolGS    train/ (view count), train_images_stokes/, train_input_azimuth_maps/ (alpha = mask),
              cameras.npz world_mat_01.. or world_mat_0..
-The reader takes any of these. The writer writes the NeRSP and PolGS names (flavor 'both'); PANDORA's
-own loader also hard-codes its 2048x2448 sensor size and needs COLMAP points, so it is not a target.
+The reader takes any of these. The writer writes the NeRSP and PolGS names (flavor 'both', default), or
+what PANDORA's own loader reads (flavor 'pandora': images/NN.png, mask/NN.png RGBA, 1-based cameras.npz
+keys world_mat_NN / scale_mat_NN, pts3d.npz) — one cameras.npz cannot serve both, since PANDORA takes every
+scale_mat_* key as a view and NeRSP needs world_mat_0... PANDORA's loader hard-codes its 2048x2448
+sensor: it reads an export at the right size only when W x H = 2448/d x 2048/d with `downscale: d`
+(docs/interop.md); the writer warns otherwise.
 The Stokes are in the `world_z` frame the three renderers assume (frames.py); PANDORA's real captures
 come straight from the sensor (polanalyser), i.e. the `camera` frame, which agrees with world_z only for
 level, unrolled cameras in a z-up world — pass frame='camera' to read such data as measured.
@@ -148,7 +152,28 @@ def _link_or_copy(src: Path, dst: Path) -> None:
         shutil.copyfile(src, dst)
 
 
-Flavor = Literal["both", "nersp", "polgs"]
+Flavor = Literal["both", "nersp", "polgs", "pandora"]
+PANDORA_SENSOR = (2448, 2048)  # W, H that PANDORA dataio/Ours.py assumes (raw_H, raw_W = 2048, 2448)
+
+
+def _object_points(ds, n_max: int = 20000) -> np.ndarray:
+    """Points on the object for PANDORA's pts3d.npz: GT depth back-projected when the dataset has it,
+    else the corners of its bounding box (PANDORA keeps them as `pts3d`; its COLMAP branch centres on them)."""
+    from ..mesh import backproject
+    from .memory import has_kind
+
+    pts = [backproject(ds.depth(i), np.asarray(ds.mask(i), bool), v.camera)
+           for i, v in enumerate(ds.views) if has_kind(ds, i, "depth")]
+    pts = np.concatenate(pts) if pts else np.zeros((0, 3))
+    if len(pts) == 0:
+        bbox = ds.meta.get("bbox")
+        if bbox is None:
+            return np.zeros((1, 3), np.float32)
+        lo, hi = (np.asarray(b, float) for b in bbox)
+        pts = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    if len(pts) > n_max:
+        pts = pts[np.random.default_rng(0).choice(len(pts), n_max, replace=False)]
+    return pts.astype(np.float32)
 
 
 def write_pandora(
@@ -169,14 +194,22 @@ def write_pandora(
     if frame not in FRAMES:
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     cams = [v.camera for v in ds.views]
-    if any(not np.allclose(c.K, cams[0].K) for c in cams):
+    if flavor != "pandora" and any(not np.allclose(c.K, cams[0].K) for c in cams):
         warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
     S = scale_mat_for(cams, bbox if bbox is not None else ds.meta.get("bbox"))
     z = world_z_axis(S)
-    sdirs = {"both": STOKES_DIRS, "nersp": ("images_stokes",), "polgs": ("train_images_stokes",)}[flavor]
-    img_dirs = {"both": ("image", "train"), "nersp": ("image",), "polgs": ("train",)}[flavor]
+    if flavor not in ("both", "nersp", "polgs", "pandora"):
+        raise ValueError(f"flavor must be both, nersp, polgs or pandora, got {flavor!r}")
+    own = flavor == "pandora"  # PANDORA's loader: 1-based names everywhere
+    W, H = ds.views[0].camera.width, ds.views[0].camera.height
+    if own and (PANDORA_SENSOR[0] * H != PANDORA_SENSOR[1] * W or PANDORA_SENSOR[1] % H):
+        warnings.warn(f"PANDORA's loader assumes {PANDORA_SENSOR[0]}x{PANDORA_SENSOR[1]} / downscale; a "
+                      f"{W}x{H} export is read at the right size only if {W}x{H} is that for an integer downscale")
+    sdirs = {"both": STOKES_DIRS, "nersp": ("images_stokes",), "polgs": ("train_images_stokes",),
+             "pandora": ("images_stokes",)}[flavor]
+    img_dirs = {"both": ("image", "train"), "nersp": ("image",), "polgs": ("train",), "pandora": ("images",)}[flavor]
     az_dirs = {"both": ("input_azimuth_maps", "train_input_azimuth_maps"), "nersp": ("input_azimuth_maps",),
-               "polgs": ("train_input_azimuth_maps",)}[flavor]
+               "polgs": ("train_input_azimuth_maps",), "pandora": ()}[flavor]
     arrays, clamped, degenerate, white = {}, 0, 0, None
     for i, v in enumerate(ds.views):
         nn, stem = f"{i + 1:02d}", f"{i:04d}"
@@ -189,24 +222,31 @@ def write_pandora(
             for d in sdirs[1:]:
                 _link_or_copy(out / sdirs[0] / f"{nn}_{kind}.hdr", out / d / f"{nn}_{kind}.hdr")
         mask = np.asarray(ds.mask(i), bool)
-        az = azimuth_map(ds, i, s_ours)
-        a16 = np.round(np.where(mask, az, 0.0) / np.pi * 65535).astype(np.uint16)
-        rgba = np.stack([a16, a16, a16, np.where(mask, 65535, 0).astype(np.uint16)], -1)
-        for d in az_dirs:
-            write_png(out / d / f"{stem}.png", rgba)
+        if az_dirs:
+            az = azimuth_map(ds, i, s_ours)
+            a16 = np.round(np.where(mask, az, 0.0) / np.pi * 65535).astype(np.uint16)
+            rgba = np.stack([a16, a16, a16, np.where(mask, 65535, 0).astype(np.uint16)], -1)
+            for d in az_dirs:
+                write_png(out / d / f"{stem}.png", rgba)
         if white is None:
             inside = s[0][mask]
             white = float(np.percentile(inside, 99)) if inside.size else 1.0
         for d in img_dirs:
-            write_png(out / d / f"{stem}.png", preview_u8(s[0], white))
+            write_png(out / d / f"{nn if own else stem}.png", preview_u8(s[0], white))
+        if own:  # PANDORA reads the alpha of mask/NN.png (> 0.5)
+            a8 = np.where(mask, 255, 0).astype(np.uint8)
+            write_png(out / "mask" / f"{nn}.png", np.stack([a8, a8, a8, a8], -1))
         if frame == "world_z":
             degenerate += int(rotation_to_frame(v.camera, frame, z)[1][mask].sum())
-        arrays[f"world_mat_{i}"] = world_mat(v.camera)
-        arrays[f"scale_mat_{i}"] = S
+        key = nn if own else str(i)
+        arrays[f"world_mat_{key}"] = world_mat(v.camera)
+        arrays[f"scale_mat_{key}"] = S
     save_npz(out / "cameras.npz", arrays)
+    if own:
+        save_npz(out / "pts3d.npz", {"pts3d": _object_points(ds)})
     save_json(out / "polgs_export.json", {
         "written_by": "polgs.interop.write_pandora", "layout": LAYOUT, "stokes_frame": frame,
-        "world_z_axis": z.tolist(), "exposure": exposure, "views": [v.name for v in ds.views],
+        "flavor": flavor, "world_z_axis": z.tolist(), "exposure": exposure, "views": [v.name for v in ds.views],
         "clamped_negative_values": clamped, "degenerate_frame_pixels": degenerate,
         "note": "s0p1 = s0 + s1, s0p2 = s0 + s2 (standard Stokes; the loaders halve them)",
     })
