@@ -137,3 +137,38 @@ def test_clear_errors(tmp_path):
         read_nersp(tmp_path / "f")
     with pytest.raises(DatasetError, match="not a NeRSP layout"):
         read_nersp(tmp_path)
+
+
+def test_rmvp3d_npz_layout_is_detected_and_read_through_the_cli(tmp_path):
+    """RMVP3D as released: images_stokes/NNNN.npz with S0, S1, S2 (PolGS issue #3), PANDORA's frame."""
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from polgs.dataset import load_dataset
+    from polgs.interop import detect_layout
+
+    ds = make_dataset(tmp_path / "ds")
+    out = write_nersp(ds, tmp_path / "rmvp3d")
+    (out / "images_stokes").mkdir()
+    for stem in sorted(p.stem for p in (out / "s0").glob("*.npy")):
+        np.savez(out / "images_stokes" / f"{stem}.npz", **{f"S{k}": np.load(out / f"s{k}" / f"{stem}.npy")
+                                                           for k in range(3)})
+    for k in range(3):
+        shutil.rmtree(out / f"s{k}")
+    assert detect_layout(out) == "nersp"
+    root = Path(__file__).resolve().parents[1]
+    r = subprocess.run([sys.executable, "-m", "polgs.cli", "convert", str(out), str(tmp_path / "back"), "--to", "polgs"],
+                       capture_output=True, text=True, cwd=root)
+    assert r.returncode == 0, r.stderr
+    back = load_dataset(tmp_path / "back")
+    assert len(back) == len(ds)
+    for i in range(len(ds)):
+        want = ds.stokes(i)
+        np.testing.assert_allclose(back.stokes(i)[:3], want[:3], atol=2e-6)
+        assert (back.mask(i) == ds.mask(i)).all()
+    np.savez(out / "images_stokes" / "0001.npz", S0=np.zeros((12, 16, 3)))  # a damaged file: one line
+    r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", str(out), "-o", str(tmp_path / "run"), "--quiet"],
+                       capture_output=True, text=True, cwd=root)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "0001.npz lacks ['S1', 'S2']" in r.stderr, r.stderr

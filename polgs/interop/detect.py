@@ -23,7 +23,7 @@ LAYOUTS = ("polgs", "nersp", "pandora", "raw")
 
 _NEEDS = {
     "polgs": "dataset.json (polgs format v1)",
-    "nersp": "s0/, s1/, s2/ with NNNN.npy and cameras.npz",
+    "nersp": "s0/, s1/, s2/ with NNNN.npy (or RMVP3D's images_stokes/NNNN.npz) and cameras.npz",
     "pandora": "images_stokes/ or train_images_stokes/ with NN_s0.hdr, NN_s0p1.hdr, NN_s0p2.hdr and cameras.npz",
     "raw": "raw/ with mosaic .png/.npy frames and cameras.npz",
 }

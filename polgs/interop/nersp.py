@@ -15,6 +15,11 @@ the standard Stokes vector (s0 = total intensity), unscaled. NeRSP takes K from 
 The Stokes are in the `world_z` frame (see frames.py); the azimuth map is the image-plane azimuth of the
 normal, clockwise from image right (NeRSP's README; its tangent r1 sin a - r2 cos a).
 polgs extension (ignored by both loaders): normal/0000.npy world normals [H, W, 3]; polgs_export.json.
+
+RMVP3D as released stores the Stokes as images_stokes/0000.npz with keys S0, S1, S2 (each [H, W, 3])
+instead of s0/ s1/ s2/ (PolGS issue #3); the reader takes that too. Its maintainers state there that
+RMVP3D's coordinate system is PANDORA's and that it is read with PolGS's readREALWORLD (no SMVP3D camera
+rotation), so it gets the same Stokes frame as PANDORA data: `world_z` by default (docs/interop.md).
 """
 
 from __future__ import annotations
@@ -49,10 +54,37 @@ LAYOUT = "nersp"
 Flavor = Literal["both", "nersp", "polgs"]
 
 
+RMVP3D_DIR = "images_stokes"  # RMVP3D: images_stokes/NNNN.npz with S0, S1, S2
+
+
+def _npz_stems(root: Path) -> list[str]:
+    d = root / RMVP3D_DIR
+    if not d.is_dir():
+        return []
+    stems = int_stems(d, ".npz")
+    return [s for s in stems if s.isdigit()]
+
+
 def is_nersp(root: Path) -> bool:
-    return (root / "s0").is_dir() and (root / "s1").is_dir() and (root / "s2").is_dir() and any(
+    npy = (root / "s0").is_dir() and (root / "s1").is_dir() and (root / "s2").is_dir() and any(
         (root / "s0").glob("*.npy")
     )
+    return npy or bool(_npz_stems(root))
+
+
+def _load_npz_stokes(root: Path, stem: str) -> list[np.ndarray]:
+    path = root / RMVP3D_DIR / f"{stem}.npz"
+    try:
+        with np.load(path) as z:
+            missing = [k for k in ("S0", "S1", "S2") if k not in z.files]
+            if missing:
+                raise DatasetError(f"{path} lacks {missing} (has {sorted(z.files)})")
+            comps = [z[k].astype(np.float32) for k in ("S0", "S1", "S2")]
+    except DatasetError:
+        raise
+    except Exception as e:  # truncated or not an npz
+        raise DatasetError(f"{path} is not a readable .npz ({type(e).__name__}: {e})") from None
+    return [c[..., None] if c.ndim == 2 else c for c in comps]
 
 
 def _load_npy(path: Path) -> np.ndarray:
@@ -62,8 +94,8 @@ def _load_npy(path: Path) -> np.ndarray:
     return a[..., None] if a.ndim == 2 else a
 
 
-def _load_stokes(root: Path, stem: str, camera, frame: Frame, z_axis, scale: float) -> np.ndarray:
-    comps = [_load_npy(root / f"s{k}" / f"{stem}.npy") for k in range(3)]
+def _load_stokes(root: Path, stem: str, camera, frame: Frame, z_axis, scale: float, npz: bool = False) -> np.ndarray:
+    comps = _load_npz_stokes(root, stem) if npz else [_load_npy(root / f"s{k}" / f"{stem}.npy") for k in range(3)]
     shapes = {c.shape for c in comps}
     if len(shapes) != 1:
         raise DatasetError(f"{root}: s0/s1/s2 of view {stem} differ in shape: {sorted(shapes)}")
@@ -98,9 +130,11 @@ def read_nersp(root: str | os.PathLike, frame: Frame = "world_z", scale: float =
     if frame not in FRAMES:
         raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
     if not is_nersp(root):
-        raise DatasetError(f"{root} is not a NeRSP layout (needs s0/, s1/, s2/ with .npy files)")
-    stems = int_stems(root / "s0", ".npy")
-    first = _load_npy(root / "s0" / f"{stems[0]}.npy")
+        raise DatasetError(f"{root} is not a NeRSP layout (needs s0/, s1/, s2/ with .npy files, or RMVP3D's "
+                           f"{RMVP3D_DIR}/NNNN.npz)")
+    npz = not (root / "s0").is_dir()
+    stems = _npz_stems(root) if npz else int_stems(root / "s0", ".npy")
+    first = _load_npz_stokes(root, stems[0])[0] if npz else _load_npy(root / "s0" / f"{stems[0]}.npy")
     H, W, C = first.shape
     names, cams, scales = read_cameras_npz(root / "cameras.npz", W, H)
     if len(cams) < len(stems):
@@ -123,14 +157,15 @@ def read_nersp(root: str | os.PathLike, frame: Frame = "world_z", scale: float =
         cam, S = cams[i], scales[i]
         z = world_z_axis(S)
         loaders = {
-            "stokes": partial(_load_stokes, root, stem, cam, frame, z, scale),
+            "stokes": partial(_load_stokes, root, stem, cam, frame, z, scale, npz),
             "mask": partial(_load_alpha_mask, mask_paths[i], H, W),
         }
         if (root / "normal" / f"{stem}.npy").is_file():
             loaders["normal"] = partial(_load_normal, root / "normal" / f"{stem}.npy")
         views.append(MemoryView(name=stem, camera=cam, loaders=loaders))
     meta = {
-        "source": {"layout": LAYOUT, "path": str(root), "stokes_frame": frame, "scale": scale},
+        "source": {"layout": LAYOUT, "variant": "rmvp3d-npz" if npz else "npy", "path": str(root),
+                   "stokes_frame": frame, "scale": scale},
         "colors": list(RGB) if C == 3 else ["Y"] if C == 1 else [f"C{j}" for j in range(C)],
         "scale_mat": scales[0].tolist(),
         "bbox": bbox_from_scale_mat(scales[0]),
