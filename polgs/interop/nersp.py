@@ -13,7 +13,7 @@ PolGS scene/dataset_readers.py readSMVP3D/readREALWORLD, npy branch):
 Scaling: NeRSP multiplies s0, s1, s2 by 0.5 on load; PolGS uses them as stored. We read and write them as
 the standard Stokes vector (s0 = total intensity), unscaled. NeRSP takes K from view 0 for every view.
 The Stokes are in the `world_z` frame (see frames.py); the azimuth map is the image-plane azimuth of the
-normal, clockwise from image right (NeRSP's README; its tangent r1 sin a - r2 cos a).
+normal, clockwise from image right (defined by NeRSP models/dataio/ours_data.py: tangent r1 sin a - r2 cos a ⊥ n).
 polgs extension (ignored by both loaders): normal/0000.npy world normals [H, W, 3]; polgs_export.json.
 
 RMVP3D as released stores the Stokes as images_stokes/0000.npz with keys S0, S1, S2 (each [H, W, 3])
