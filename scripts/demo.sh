@@ -10,6 +10,6 @@ VIEWS=${3:-36}
 bash scripts/setup.sh
 python3 -m polsynth.cli render "scenes/$SCENE.xml" -o "out/$SCENE-data" --views "$VIEWS" \
   --width "$SIZE" --height "$SIZE" --spp 128
-python3 -m polgs.cli fit "out/$SCENE-data" -o "out/$SCENE-run"
+python3 -m polgs.cli fit "out/$SCENE-data" -o "out/$SCENE-run" --force   # a rerun of the demo refits
 python3 -m polgs.cli eval "out/$SCENE-run" --gt "out/$SCENE-data"
 echo "demo: done; open out/$SCENE-run/eval/summary.html"

@@ -49,13 +49,15 @@ def strict_json(path: Path):
 
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
-    """A: the sphere; B: other cameras; C: A's cameras and masks, other Stokes; D: 3 views; E: 1 view."""
+    """A: the sphere; B: other cameras; C: A's cameras and masks, other Stokes; D: 3 views; E: 1 view;
+    F: 40x40."""
     root = tmp_path_factory.mktemp("io")
     make_sphere_dataset(root / "A", n_views=4, size=32)
     make_sphere_dataset(root / "B", n_views=4, size=32, seed=1)
     make_sphere_dataset(root / "C", n_views=4, size=32, spec_weight=0.3)
     make_sphere_dataset(root / "D", n_views=3, size=32)
     make_sphere_dataset(root / "E", n_views=1, size=32)
+    make_sphere_dataset(root / "F", n_views=4, size=40)
     return root
 
 
@@ -137,7 +139,8 @@ def test_eval_writes_strict_json_and_refuses_another_dataset(data, run_a):
     assert r.returncode == 0, r.stderr
     m = strict_json(run_a / "metrics.json")
     assert m["views"] == 4 and 0 <= m["normal_mae_deg"] <= 90
-    for other, needle in (("B", "other cameras"), ("C", "other Stokes images"), ("D", "4 views")):
+    for other, needle in (("B", "other cameras"), ("C", "other Stokes images"), ("D", "4 views"),
+                          ("F", "32x32 images, the dataset's are 40x40")):
         one_line_error(polgs("eval", run_a, "--gt", data / other), 1, "was fitted on another dataset", needle)
 
 
