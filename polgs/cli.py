@@ -83,7 +83,8 @@ def cmd_fit(args) -> int:
     cfg = _fit_config(args)
     _check_optional_dependencies(cfg)
     if not args.resume:
-        runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder")
+        hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
+        runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
     ds = _open(args.dataset, args.format, args.stokes_frame)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)

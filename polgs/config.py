@@ -132,7 +132,8 @@ def _num(lo=None, hi=None, lo_open=False, none=False):
 
 
 RULES: dict[str, tuple] = {
-    "iterations": _int(1), "seed": _int(0), "backend": ("choice",), "use_pol": ("bool",),
+    # iterations 0: no training, the outputs of the initialization (tests/test_roundtrip.py uses it)
+    "iterations": _int(0), "seed": _int(0), "backend": ("choice",), "use_pol": ("bool",),
     "lambda_pol": _num(0), "lambda_dssim": _num(0, 1), "lambda_mask": _num(0), "lambda_dn": _num(0),
     "lambda_curv": _num(0), "lambda_opacity": _num(0), "warmup": _int(0), "eta": _num(1, 10, lo_open=True, none=True),
     "detach_pol_colors": ("bool",), "n_init": _int(16), "hull_grid": _int(8, 1024), "env_resolution": _int(2, 4096),

@@ -227,7 +227,8 @@ def _is_within(a: Path, b: Path) -> bool:
         return False
 
 
-def prepare_output(out: str | os.PathLike, force: bool, inputs: tuple = (), what: str = "output folder") -> Path:
+def prepare_output(out: str | os.PathLike, force: bool, inputs: tuple = (), what: str = "output folder",
+                   hint: str = "") -> Path:
     """Make `out` an empty, writable folder: a non-empty one is refused unless `force`, which empties it
     (refused when it is or holds an input, the working directory or the home folder)."""
     out = Path(out)
@@ -235,7 +236,8 @@ def prepare_output(out: str | os.PathLike, force: bool, inputs: tuple = (), what
         raise DatasetError(f"{what} {out} exists and is not a folder")
     if out.is_dir() and any(out.iterdir()):
         if not force:
-            raise DatasetError(f"{what} {out} is not empty; choose a new folder, or pass --force to empty it first")
+            raise DatasetError(f"{what} {out} is not empty; choose a new folder, {hint}or pass --force to empty "
+                               "it first")
         r = out.resolve()
         guards = [Path(i).resolve() for i in inputs] + [Path.cwd().resolve(), Path.home().resolve()]
         for g in guards:

@@ -80,7 +80,7 @@ def test_fit_into_a_used_folder_is_refused_and_force_clears_it(data, run_a, tmp_
     run = copy_run(run_a, tmp_path)
     before = (run / "checkpoint.npz").read_bytes()
     r = polgs("fit", data / "A", "-o", run, *TINY)
-    one_line_error(r, 1, str(run), "not empty", "--force")
+    one_line_error(r, 1, str(run), "not empty", "--resume", "--force")
     assert (run / "checkpoint.npz").read_bytes() == before
     (run / "renders" / "stale.exr").write_bytes(b"left over")
     r = polgs("fit", data / "A", "-o", run, *TINY, "--force")
@@ -117,8 +117,11 @@ def test_resume_uses_the_checkpoint_config_and_log_has_no_repeats(data, run_a, t
     (run / "config.json").unlink()
     with open(run / "log.jsonl", "a") as f:  # a line written after the checkpoint (killed run)
         f.write(json.dumps({"iteration": 3, "loss": 1.0}) + "\n" + '{"iteration": 4, "lo')
+    debris = run / ".checkpoint.x1y2.npz.part"  # a checkpoint write the kill cut short
+    debris.write_bytes(b"PK")
     r = polgs("fit", data / "A", "-o", run, "--iterations", "4", "--quiet", "--resume")
     assert r.returncode == 0, r.stderr
+    assert not debris.exists()
     cfg = strict_json(run / "config.json")
     assert cfg["lambda_pol"] == 0.3 and cfg["n_init"] == 500 and cfg["mesh"] == "none" and cfg["iterations"] == 4
     its = [json.loads(ln)["iteration"] for ln in (run / "log.jsonl").read_text().splitlines()]
@@ -153,6 +156,14 @@ def test_eval_refuses_stale_or_foreign_renders(data, run_a, tmp_path):
     one_line_error(polgs("eval", tmp_path / "nope", "--gt", data / "A"), 1, "no run folder")
 
 
+def test_eval_into_an_unwritable_place_is_one_line(data, run_a, tmp_path):
+    """(Tests run as root, where permissions do not bite: an eval/ that is a file stands for an unwritable run.)"""
+    run = copy_run(run_a, tmp_path)
+    shutil.rmtree(run / "eval", ignore_errors=True)  # an earlier test may have evaluated run_a
+    (run / "eval").write_text("")
+    one_line_error(polgs("eval", run, "--gt", data / "A", "--points", "100"), 1, str(run / "eval"))
+
+
 def test_eval_with_nan_gt_normals_is_refused(data, run_a, tmp_path):
     from polgs.exr import read_exr, write_exr
 
@@ -165,6 +176,19 @@ def test_eval_with_nan_gt_normals_is_refused(data, run_a, tmp_path):
     before = metrics.read_bytes() if metrics.exists() else None
     one_line_error(polgs("eval", run_a, "--gt", gt), 1, "normals/002.exr", "NaN or inf")
     assert (metrics.read_bytes() if metrics.exists() else None) == before
+
+
+def test_nan_gt_depth_is_refused_naming_the_file(data, tmp_path):
+    from polgs.dataset import DatasetError, load_dataset
+    from polgs.exr import read_exr, write_exr
+
+    gt = tmp_path / "gt"
+    shutil.copytree(data / "A", gt)
+    ch = read_exr(gt / "depth" / "001.exr")
+    ch["Z"][3, 3] = np.inf
+    write_exr(gt / "depth" / "001.exr", ch)
+    with pytest.raises(DatasetError, match=r"depth/001.exr: 1 ground-truth depth values are NaN or inf"):
+        load_dataset(gt).depth(1)
 
 
 def test_perfect_s0_gives_null_psnr_in_strict_json(data, run_a, tmp_path):
@@ -240,7 +264,7 @@ def test_convert_pandora_round_trip_at_width_256(tmp_path):
 @pytest.mark.parametrize("flag, value, needle", [
     ("--n-init", "0", "--n-init (n_init) must be at least"),
     ("--checkpoint-every", "0", "--checkpoint-every"),
-    ("--iterations", "-5", "--iterations"),
+    ("--iterations", "-5", "--iterations (iterations) must be at least 0"),
     ("--lr-means", "-1", "--lr-means (lr_means) must be greater than 0"),
     ("--eta", "nan", "--eta"),
     ("--densify-interval", "0", "--densify-interval"),

@@ -39,7 +39,7 @@ def test_every_field_has_a_validation_rule_and_defaults_pass():
 def test_config_json_values_are_validated_naming_the_key():
     import pytest
 
-    for d, needle in (({"iterations": 0}, "iterations"), ({"mesh": "voxels"}, "mesh"),
+    for d, needle in (({"iterations": -1}, "iterations"), ({"mesh": "voxels"}, "mesh"),
                       ({"use_pol": "yes"}, "use_pol"), ({"lambda_dssim": 2.0}, "lambda_dssim"),
                       ({"densify": {"opacity_reset_factor": 0}}, "opacity_reset_factor"),
                       ({"n_init": 3.5}, "n_init")):
