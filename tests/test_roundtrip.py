@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-AOP_BOUND = 30.0  # degrees, at 64² / 600 iterations (measured figures in the test's print)
+AOP_BOUND = 20.0  # degrees, at 64² / 600 iterations (measured figures beside the assertions)
 
 
 def _cli(*args):
@@ -44,7 +44,7 @@ def test_blob_round_trip_beats_initialization(blob_small):
     fit = _fit_eval(blob_small / "ds", blob_small / "fit", 400)
     print(f"init: MAE {init['normal_mae_deg']:.2f} chamfer_rel {init['chamfer_rel']:.4f}; "
           f"fit: MAE {fit['normal_mae_deg']:.2f} chamfer_rel {fit['chamfer_rel']:.4f} psnr {fit['psnr_s0']:.2f}")
-    # measured (2 cores): init MAE 16.5°, chamfer_rel 0.081; fit MAE 9.8°, chamfer_rel 0.012, PSNR 20.2
+    # measured (2 cores): init MAE 16.5°, chamfer_rel 0.081; fit MAE 5.2°, chamfer_rel 0.018, PSNR 24.0
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.75 * init["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -79,9 +79,11 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_small):
     for k, m in (("pol", pol), ("nopol", nopol), ("flipped", bad)):
         print(f"{k}: MAE {m['normal_mae_deg']:.2f} AoP {m['aop_err_deg']:.1f} flip {m['aop_flip_frac']:.3f} "
               f"chamfer_rel {m['chamfer_rel']:.4f}")
+    # measured (2 cores, one thread each): default MAE 5.21°, AoP 7.3°, flip 0.056; --no-pol 8.05°, AoP 23.0°,
+    # flip 0.207; mirrored data: AoP 36.1° against that data (and MAE 16.7° against the true normals)
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
-    assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 2.0
-    assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] + 0.5
+    assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
+    assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0
 
 
 @pytest.mark.slow
