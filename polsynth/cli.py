@@ -86,7 +86,35 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--gain", type=float, default=None, help="DN per electron (default: full well -> top code)")
     g.add_argument("--mosaic", action="store_true", help="also write the raw 2x2 polarizer mosaic PNG")
     r.set_defaults(func=cmd_render)
+    s = sub.add_parser("suite", help="expand a benchmark suite (TOML) into datasets and render them (resumable)")
+    s.add_argument("suite", help="suite file (docs/suites.md)")
+    s.add_argument("-o", "--output", required=True, help="suite folder: manifest.json and one dataset per entry")
+    s.add_argument("--executor", choices=("local", "ray"), default="local",
+                   help="local: a process pool on this machine; ray: tasks on a Ray cluster")
+    s.add_argument("--address", default=None, help="Ray cluster address (e.g. auto, or ray://HOST:10001); "
+                   "default: start a local Ray cluster")
+    s.add_argument("--workers", type=int, default=None, help="local processes (default: one per CPU)")
+    s.add_argument("--threads", type=int, default=None,
+                   help="threads per worker or Ray task (default: local an equal share of the CPUs, Ray 1)")
+    s.add_argument("--shared-fs", action="store_true",
+                   help="Ray tasks write into OUT directly (OUT on a file system every node mounts) instead of "
+                   "returning the views through the object store")
+    s.add_argument("--retries", type=int, default=2, help="retries of a failed unit before it is reported")
+    s.add_argument("--views-per-unit", type=int, default=None, help="views per work unit (default: the suite's, else 12)")
+    s.add_argument("--dry-run", action="store_true", help="expand and write the manifest and scenes, render nothing")
+    s.set_defaults(func=cmd_suite)
     return p
+
+
+def cmd_suite(args) -> int:
+    from .suite import run_suite
+
+    for name, v in (("--workers", args.workers), ("--threads", args.threads)):
+        if v is not None and v < 1:
+            raise CliError(f"{name} must be at least 1")
+    return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
+                     address=args.address, shared_fs=args.shared_fs, retries=args.retries,
+                     views_per_unit=args.views_per_unit, dry_run=args.dry_run)
 
 
 def main(argv: list[str] | None = None) -> int:
