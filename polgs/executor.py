@@ -29,7 +29,7 @@ class ExecutorError(RuntimeError):
 class Unit:
     key: str  # unique; names the unit in progress lines and the failure report
     fn: Callable  # a module-level function (pickled by reference)
-    args: tuple = ()
+    args: tuple = ()  # Ray ObjectRefs among them are resolved on the worker
 
 
 @dataclass
@@ -76,8 +76,8 @@ def pin_threads(threads: int, cpus: list[int] | None = None) -> None:
         dr.set_thread_count(n)
 
 
-def _call(fn: Callable, args: tuple, threads: int, cpus: list[int] | None):
-    """What a worker runs: pin, then the unit."""
+def _call(fn: Callable, threads: int, cpus: list[int] | None, *args):
+    """What a worker runs: pin, then the unit (its arguments at the top level, where Ray resolves ObjectRefs)."""
     pin_threads(threads, cpus)
     return fn(*args)
 
@@ -201,7 +201,7 @@ def _run_local(units, workers, threads, retries, on_result, fresh_process, prog)
             while pending and free:
                 u, k = pending.popleft(), free.pop(0)
                 outcomes[u.key].attempts += 1
-                running[pool.submit(_call, u.fn, u.args, threads, slots[k])] = (u, k, time.perf_counter())
+                running[pool.submit(_call, u.fn, threads, slots[k], *u.args)] = (u, k, time.perf_counter())
             done, _ = wait(list(running), return_when=FIRST_COMPLETED)
             broken = False
             for f in done:
@@ -254,7 +254,7 @@ def _run_ray(units, threads, retries, address, on_result, fresh_process, prog) -
 
     def submit(u):
         outcomes[u.key].attempts += 1
-        running[remote.remote(u.fn, u.args, threads, None)] = (u, time.perf_counter())
+        running[remote.remote(u.fn, threads, None, *u.args)] = (u, time.perf_counter())
 
     for u in units:
         submit(u)

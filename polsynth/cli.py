@@ -107,14 +107,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_suite(args) -> int:
-    from .suite import run_suite
+    from .suite import SuiteError, run_suite
 
     for name, v in (("--workers", args.workers), ("--threads", args.threads)):
         if v is not None and v < 1:
             raise CliError(f"{name} must be at least 1")
-    return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
-                     address=args.address, shared_fs=args.shared_fs, retries=args.retries,
-                     views_per_unit=args.views_per_unit, dry_run=args.dry_run)
+    try:
+        return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
+                         address=args.address, shared_fs=args.shared_fs, retries=args.retries,
+                         views_per_unit=args.views_per_unit, dry_run=args.dry_run)
+    except SuiteError as e:
+        raise CliError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .cli import CONFIG_FILE, CliError, DEFAULT_VARIANT
+from .cli import CONFIG_FILE, DEFAULT_VARIANT
 
 MANIFEST = "manifest.json"
 FAILURES = "failures.json"
@@ -41,7 +41,7 @@ _RENDER_KEYS = {"width": 256, "height": 256, "spp": 256, "max_depth": 8, "varian
 _RIG_KEYS = {"views": 24, "elevation": [-10.0, 60.0], "fov": 40.0}
 
 
-class SuiteError(CliError):
+class SuiteError(RuntimeError):
     """A suite file or output folder cannot be used; the message is one line that names it."""
 
 
