@@ -109,7 +109,30 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--gt", required=True, help="the ground-truth dataset folder")
     e.add_argument("--points", type=int, default=100_000, help="surface samples per mesh for Chamfer")
     e.set_defaults(func=cmd_eval)
+    b = sub.add_parser("bench", help="fit and evaluate every dataset of a suite (or a folder of datasets)")
+    b.add_argument("root", help="a `polsynth suite` folder (manifest.json) or any folder of datasets")
+    b.add_argument("-o", "--output", default=None, help="bench folder (default ROOT/bench): results.csv, "
+                   "results.md, summary.html, runs/<dataset>/")
+    b.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="local: a process pool on this machine; ray: one task per dataset on a Ray cluster")
+    b.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray cluster)")
+    b.add_argument("--workers", type=int, default=1, help="local fits at a time (default 1)")
+    b.add_argument("--threads", type=int, default=None,
+                   help="threads per fit (default: local the CPUs / workers, Ray 1)")
+    b.add_argument("--shared-fs", action="store_true", help="Ray tasks read the datasets and write the runs in "
+                   "place instead of moving them through the object store")
+    b.add_argument("--retries", type=int, default=1, help="retries of a failed fit before it is reported")
+    b.add_argument("--points", type=int, default=100_000, help="surface samples per mesh for Chamfer")
+    b.add_argument("--no-pol", action="store_true", help="train every fit without L_pol")
+    add_config_arguments(b, skip=("resume", "use_pol"))
+    b.set_defaults(func=cmd_bench)
     return p
+
+
+def cmd_bench(args) -> int:
+    from .bench import run_bench
+
+    return run_bench(args)
 
 
 def main(argv=None) -> int:

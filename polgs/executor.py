@@ -281,6 +281,12 @@ def _run_ray(units, threads, retries, address, on_result, fresh_process, prog) -
 
 # --- moving folders through the object store ------------------------------------------------------
 
+def list_files(root: str | os.PathLike) -> list[str]:
+    """Every file under `root`, as sorted relative POSIX names."""
+    root = Path(root)
+    return sorted(p.relative_to(root).as_posix() for p in root.rglob("*") if p.is_file())
+
+
 def pack_files(root: str | os.PathLike, names: list[str]) -> dict[str, bytes]:
     """{relative name: bytes} of files under `root` (for results returned without a shared file system)."""
     root = Path(root)

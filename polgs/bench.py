@@ -1,0 +1,224 @@
+"""`polgs bench OUT/`: fit and evaluate every dataset of a suite (or any folder of datasets).
+
+docs/bench.md ("polgs bench") is the spec. One unit per dataset (polgs.executor, local pool or Ray),
+each in a fresh worker process with its own thread budget, so its peak memory is its own. A unit is
+`polgs fit` (cli.cmd_fit, the same code path and config flags) followed by `polgs eval`'s `evaluate`;
+its record (metrics, fit and eval seconds, peak RSS) is written last as runs/<name>/bench_record.json,
+so a rerun skips every dataset that has one. The bench folder gets results.csv, results.md and
+summary.html; bench.json pins the fit options, and a rerun with other options is refused.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import html
+import io
+import json
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+from .atomic import write_atomic
+
+RECORD = "bench_record.json"
+BENCH_JSON = "bench.json"
+COLUMNS = ("name", "status", "views", "width", "height", "normal_mae_deg", "chamfer_rel", "chamfer", "psnr_s0",
+           "aop_err_deg", "dop_err", "fit_seconds", "eval_seconds", "peak_rss_mb", "iterations", "surfels", "error")
+# options of `polgs bench` itself; every other parsed option is a `polgs fit` option applied to all datasets
+BENCH_OPTIONS = ("command", "func", "root", "output", "executor", "address", "workers", "threads", "shared_fs",
+                 "retries", "points")
+
+
+class BenchError(ValueError):
+    """Bad bench input or a bench folder made with other options; one line."""
+
+
+def find_datasets(root: Path) -> list[tuple[str, Path | None]]:
+    """(name, dataset folder) of a suite folder (its manifest.json; unrendered entries get None) or of
+    any folder holding datasets (root itself, or its subfolders with a dataset.json)."""
+    root = Path(root)
+    if not root.is_dir():
+        raise BenchError(f"no folder at {root}")
+    man = root / "manifest.json"
+    if man.is_file():
+        try:
+            entries = json.loads(man.read_text())["entries"]
+        except (json.JSONDecodeError, KeyError, TypeError):
+            raise BenchError(f"{man} is not a polsynth suite manifest") from None
+        return [(e["name"], root / e["dataset"] if (root / e["dataset"] / "dataset.json").is_file() else None)
+                for e in entries]
+    if (root / "dataset.json").is_file():
+        return [(root.name, root)]
+    found = [(p.name, p) for p in sorted(root.iterdir()) if (p / "dataset.json").is_file()]
+    if not found:
+        raise BenchError(f"{root} holds no datasets (no manifest.json, no */dataset.json)")
+    return found
+
+
+def _peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
+
+
+def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict:
+    """`polgs fit dataset -o run` with `fit_options` (resumed from a checkpoint), then the evaluation;
+    writes and returns the run's record."""
+    from .cli import cmd_fit
+    from .dataset import load_dataset
+    from .evaluate import evaluate
+
+    run_dir = Path(run)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ns = argparse.Namespace(**fit_options, dataset=dataset, output=run, format=None, stokes_frame=None, quiet=True,
+                            resume=(run_dir / "checkpoint.npz").is_file())
+    log = io.StringIO()
+    t0 = time.perf_counter()
+    with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
+        cmd_fit(ns)
+    t_fit = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ds = load_dataset(dataset)
+    m = evaluate(run_dir, ds, n_points=points)
+    t_eval = time.perf_counter() - t0
+    fit = json.loads((run_dir / "fit_summary.json").read_text())
+    rec = {"status": "done", "views": len(ds.views), "width": ds.width, "height": ds.height,
+           **{k: m.get(k) for k in ("normal_mae_deg", "chamfer_rel", "chamfer", "psnr_s0", "aop_err_deg", "dop_err")},
+           "fit_seconds": t_fit, "eval_seconds": t_eval, "peak_rss_mb": _peak_rss_mb(),
+           "iterations": fit.get("iterations"), "surfels": fit.get("surfels")}
+    (run_dir / "bench.log").write_text(log.getvalue())
+    text = json.dumps(rec, indent=1)
+    write_atomic(run_dir / RECORD, lambda tmp: tmp.write_text(text))
+    return rec
+
+
+def bench_unit(dataset: str | None, run: str | None, fit_options: dict, points: int, payload: dict | None = None
+               ) -> dict:
+    """A bench unit: in place (paths on a shared file system), or with the dataset's files in `payload`
+    (through the object store) fitted in a temporary folder whose run files are returned."""
+    if payload is None:
+        return {"record": fit_and_eval(dataset, run, fit_options, points), "files": None}
+    from .executor import list_files, pack_files, unpack_files
+
+    with tempfile.TemporaryDirectory(prefix="polgs-bench-") as tmp:
+        unpack_files(Path(tmp) / "ds", payload)
+        rec = fit_and_eval(str(Path(tmp) / "ds"), str(Path(tmp) / "run"), fit_options, points)
+        names = [n for n in list_files(Path(tmp) / "run") if n != "checkpoint.npz"]
+        return {"record": rec, "files": pack_files(Path(tmp) / "run", names)}
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_tables(out: Path, rows: list[dict], options: dict) -> None:
+    """results.csv, results.md and summary.html of a bench folder."""
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
+    write_atomic(out / "results.csv", lambda tmp: tmp.write_text(buf.getvalue()))
+    cols = [c for c in COLUMNS if c != "error"]
+    md = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    md += ["| " + " | ".join(_fmt(r.get(c)) for c in cols) + " |" for r in rows]
+    errs = [f"- {r['name']}: {r['error']}" for r in rows if r.get("error")]
+    text = "\n".join(md) + "\n" + ("\nFailed or missing:\n\n" + "\n".join(errs) + "\n" if errs else "")
+    write_atomic(out / "results.md", lambda tmp: tmp.write_text(text))
+    opts = ", ".join(f"{k}={v}" for k, v in sorted(options.items()) if v is not None) or "defaults"
+    head = "".join(f"<th>{html.escape(c)}</th>" for c in cols)
+    body = []
+    for r in rows:
+        cells = "".join(f"<td>{html.escape(_fmt(r.get(c)))}</td>" for c in cols)
+        body.append(f"<tr>{cells}</tr>")
+    figs = []
+    for r in rows:
+        ev = out / "runs" / r["name"] / "eval"
+        if (ev / "summary.png").is_file():
+            n = html.escape(r["name"])
+            figs.append(f'<h3><a href="runs/{n}/eval/summary.html">{n}</a></h3>'
+                        f'<img src="runs/{n}/eval/summary.png" style="image-rendering:pixelated;width:40%">')
+    page = f"""<!doctype html><html><head><meta charset="utf-8"><title>polgs bench</title>
+<style>body{{font-family:sans-serif;margin:2em}} td,th{{padding:2px 8px;text-align:right}}</style></head>
+<body><h1>polgs bench: {len([r for r in rows if r['status'] == 'done'])} of {len(rows)} datasets</h1>
+<p>fit options: {html.escape(opts)}</p><table><tr>{head}</tr>{''.join(body)}</table>
+{''.join(f'<p>{html.escape(e)}</p>' for e in errs)}
+<h2>Per dataset (GT normals | rendered normals | angular error)</h2>{''.join(figs)}</body></html>
+"""
+    write_atomic(out / "summary.html", lambda tmp: tmp.write_text(page))
+
+
+def run_bench(args) -> int:
+    """The `polgs bench` command (args from polgs.cli's bench subparser)."""
+    import sys
+
+    from .executor import ExecutorError, Unit, list_files, pack_files, ray_init, run_units, unpack_files
+
+    root = Path(args.root)
+    out = Path(args.output) if args.output else root / "bench"
+    fit_options = {k: v for k, v in vars(args).items() if k not in BENCH_OPTIONS}
+    datasets = find_datasets(root)
+    try:
+        (out / "runs").mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise BenchError(f"cannot write to the bench folder {out}: {e.strerror or e}") from None
+    pin = out / BENCH_JSON
+    if pin.is_file():
+        old = json.loads(pin.read_text()).get("fit_options")
+        if old != json.loads(json.dumps(fit_options)):
+            diff = sorted(k for k in set(old or {}) | set(fit_options) if (old or {}).get(k) != fit_options.get(k))
+            raise BenchError(f"{out} holds results made with other fit options ({', '.join(diff)}); use the same "
+                             "options or another -o folder")
+    else:
+        text = json.dumps({"root": str(root.resolve()), "fit_options": fit_options, "points": args.points}, indent=1)
+        write_atomic(pin, lambda tmp: tmp.write_text(text))
+    in_place = args.executor == "local" or args.shared_fs
+    todo, rows = [], {}
+    for name, ds in datasets:
+        run = out / "runs" / name
+        if ds is None:
+            rows[name] = {"name": name, "status": "missing", "error": "dataset not rendered (see the suite's manifest)"}
+        elif (run / RECORD).is_file():
+            rows[name] = {"name": name, **json.loads((run / RECORD).read_text())}
+        else:
+            rows[name] = {"name": name, "status": "pending"}
+            todo.append((name, ds, run))
+    print(f"polgs bench: {len(datasets)} datasets in {root}; {len(todo)} to fit, "
+          f"{sum(r['status'] == 'done' for r in rows.values())} already done; executor {args.executor}",
+          file=sys.stderr)
+    ray = ray_init(args.address) if todo and not in_place else None
+    units = []
+    for name, ds, run in todo:
+        payload = None if in_place else ray.put(pack_files(ds, list_files(ds)))
+        units.append(Unit(name, bench_unit, (None if payload else str(ds.resolve()),
+                                             None if payload else str(run.resolve()), fit_options, args.points,
+                                             payload)))
+
+    def on_result(unit, value):
+        run = out / "runs" / unit.key
+        if value["files"] is not None:
+            unpack_files(run, dict(value["files"]), last=lambda n: n == RECORD)
+        rows[unit.key] = {"name": unit.key, **value["record"]}
+        write_tables(out, list(rows.values()), fit_options)  # the table grows as fits finish
+
+    try:
+        outcomes = run_units(units, args.executor, workers=args.workers, threads=args.threads, retries=args.retries,
+                             address=args.address, on_result=on_result, fresh_process=True, desc="polgs bench")
+    except ExecutorError as e:
+        raise BenchError(str(e)) from None
+    for o in outcomes:
+        if not o.ok:
+            rows[o.key] = {"name": o.key, "status": "failed", "error": o.errors[-1] if o.errors else "failed"}
+    write_tables(out, list(rows.values()), fit_options)
+    bad = [r for r in rows.values() if r["status"] != "done"]
+    print(f"polgs bench: {len(rows) - len(bad)} of {len(rows)} datasets done; {out / 'results.md'}, "
+          f"{out / 'summary.html'}", file=sys.stderr)
+    if bad:
+        raise BenchError(f"{len(bad)} of {len(rows)} datasets not done ({', '.join(r['name'] for r in bad[:5])}); "
+                         "see results.md; rerun the same command to retry them")
+    return 0
