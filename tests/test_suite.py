@@ -79,7 +79,8 @@ def local_suite(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def ray_cluster():
-    ray = pytest.importorskip("ray")  # the `test` extra installs it; skipping is reported, never silent
+    import ray  # the `test` extra installs it (pyproject.toml: test includes cluster)
+
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)])}})
     yield ray
