@@ -9,7 +9,8 @@ Modules, in the order a render uses them:
   render  - one view: Stokes (+ diffuse/specular split) and pixel-centre GT geometry
   sensor  - the polarization-camera model (I0/I45/I90/I135, noise, quantization, mosaic)
   preview - PNG previews of s0, AoP and DoP
-  cli     - `polsynth render`
+  suite   - benchmark suites: TOML -> entries (manifest.json) -> (dataset, view range) work units
+  cli     - `polsynth render`, `polsynth suite`
 """
 
 __version__ = "0.1.0"

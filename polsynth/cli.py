@@ -5,6 +5,7 @@ prints one `polsynth: error: ...` line on stderr and exits with status 2; no tra
 is ever half-written (DatasetWriter writes each view's marker last). Rerunning the same command
 resumes: finished views are skipped. `--views-range a:b` renders a shard; the dataset is finalized
 (dataset.json, cameras.npz, mesh.ply, envmap.exr) by whichever run finds every view done.
+`polsynth suite SUITE.toml -o OUT` renders a benchmark suite as such shards (polsynth/suite.py, docs/suites.md).
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ import pytest
 
 from polgs.dataset import load_dataset
 from polgs.executor import Unit, run_units
-from polsynth.suite import MANIFEST, SuiteError, expand, load_suite, run_suite
+from polsynth.suite import MANIFEST, SuiteError, expand, run_suite
 
 import executor_units
 
@@ -315,3 +315,17 @@ def test_bench_through_ray_object_store(local_suite, ray_cluster, tmp_path):
     assert [(r["name"], r["status"]) for r in rows] == [(NAMES[1], "done")]
     run = tmp_path / "b" / "runs" / NAMES[1]
     assert (run / "metrics.json").is_file() and (run / "renders").is_dir() and not (run / "checkpoint.npz").exists()
+
+
+def test_shipped_12_object_suite_dry_run(tmp_path, capsys):
+    """The worked example of docs/suites.md expands as documented (nothing rendered)."""
+    from polsynth.cli import main
+
+    assert main(["suite", str(ROOT / "scenes" / "suites" / "objects12.toml"), "-o", str(tmp_path), "--dry-run"]) == 0
+    out = capsys.readouterr().out
+    assert "objects12: 12 entries, 432 views; 36 units (432 views) to render" in out
+    m = json.loads((tmp_path / MANIFEST).read_text())
+    names = [e["name"] for e in m["entries"]]
+    assert names[0] == "blob-s0__plastic__sky" and names[-1] == "vase-s2__plastic__sky" and len(set(names)) == 12
+    assert not any((tmp_path / n).exists() for n in names)
+    assert len(list((tmp_path / "_scenes" / "meshes").glob("*.ply"))) == 12
