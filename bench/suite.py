@@ -1,6 +1,7 @@
 """Views per second of `polsynth suite`: 1 vs 2 local workers, and the Ray executor vs local.
 
     nice -n 19 python bench/suite.py [--size 128] [--spp 64] [--views 8] [--entries 2] [--views-per-unit 4]
+                                     [--repeat 1]
 
 One suite (the blob family, seeds 0..entries-1, pplastic, the procedural sky, an orbit rig of --views)
 is rendered from scratch into a new folder per row:
@@ -8,7 +9,9 @@ is rendered from scratch into a new folder per row:
   ray, --shared-fs.
 The wall time of each row includes everything a user waits for (worker start-up, scene loading, kernel
 compilation, the driver's writes and finalize); the Ray cluster's own start is timed once, outside the
-rows. Prints a Markdown table and the load average, for docs/bench.md.
+rows. With --repeat N the four rows run N times in turn (ABCD ABCD ...) and the table shows the median
+wall time of each, which evens out a load that drifts. Prints a Markdown table and the load average,
+for docs/bench.md.
 """
 
 from __future__ import annotations
@@ -54,6 +57,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=8)
     ap.add_argument("--entries", type=int, default=2)
     ap.add_argument("--views-per-unit", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=1)
     args = ap.parse_args()
 
     from polsynth.suite import run_suite
@@ -63,7 +67,8 @@ def main() -> None:
     suite.write_text(SUITE.format(vpu=args.views_per_unit, size=args.size, spp=args.spp, views=args.views,
                                   seeds=list(range(args.entries))))
     n_views = args.views * args.entries
-    rows = []
+    times: dict[str, list[float]] = {}
+    loads: dict[str, list[float]] = {}
 
     def row(label, **kw):
         out = tmp / label.replace(" ", "_").replace(",", "")
@@ -71,27 +76,33 @@ def main() -> None:
         t0 = time.perf_counter()
         assert run_suite(suite, out, progress=False, **kw) == 0
         dt = time.perf_counter() - t0
-        rows.append((label, dt, n_views / dt, (load0 + os.getloadavg()[0]) / 2))
+        times.setdefault(label, []).append(dt)
+        loads.setdefault(label, []).append((load0 + os.getloadavg()[0]) / 2)
         shutil.rmtree(out)
         print(f"{label}: {dt:.1f} s", file=sys.stderr)
 
-    row("local, 1 worker x 2 threads", workers=1, threads=2)
-    row("local, 2 workers x 1 thread", workers=2, threads=1)
     import ray
 
     t0 = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
              runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
     t_ray = time.perf_counter() - t0
-    row("ray, 2 CPUs, object store", executor="ray", threads=1)
-    row("ray, 2 CPUs, --shared-fs", executor="ray", threads=1, shared_fs=True)
+    for _ in range(args.repeat):
+        row("local, 1 worker x 2 threads", workers=1, threads=2)
+        row("local, 2 workers x 1 thread", workers=2, threads=1)
+        row("ray, 2 CPUs, object store", executor="ray", threads=1)
+        row("ray, 2 CPUs, --shared-fs", executor="ray", threads=1, shared_fs=True)
     ray.shutdown()
     shutil.rmtree(tmp)
+    import statistics
 
+    rows = [(k, statistics.median(v), n_views / statistics.median(v), statistics.mean(loads[k]))
+            for k, v in times.items()]
     base = rows[1][1]
     print(f"\nMachine: {platform.machine()} {platform.processor() or ''}, {os.cpu_count()} CPUs; suite of "
           f"{args.entries} entries x {args.views} views, {args.size}^2 / {args.spp} spp, {args.views_per_unit} "
-          f"views per unit; Ray {ray.__version__} local cluster start {t_ray:.1f} s (not in the rows)\n")
+          f"views per unit; median of {args.repeat} run(s); Ray {ray.__version__} local cluster start "
+          f"{t_ray:.1f} s (not in the rows)\n")
     print("| executor | wall s | views/s | vs local 2 workers | load avg (1 min) |")
     print("|---|---|---|---|---|")
     for label, dt, vps, load in rows:
