@@ -162,6 +162,12 @@ def run_bench(args) -> int:
     root = Path(args.root)
     out = Path(args.output) if args.output else root / "bench"
     fit_options = {k: v for k, v in vars(args).items() if k not in BENCH_OPTIONS}
+    from dataclasses import fields
+
+    from .config import FitConfig
+
+    if args.threads and "threads" in {f.name for f in fields(FitConfig)}:  # a fit's own thread option, if any
+        fit_options["threads"] = args.threads
     datasets = find_datasets(root)
     try:
         (out / "runs").mkdir(parents=True, exist_ok=True)

@@ -124,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--retries", type=int, default=1, help="retries of a failed fit before it is reported")
     b.add_argument("--points", type=int, default=100_000, help="surface samples per mesh for Chamfer")
     b.add_argument("--no-pol", action="store_true", help="train every fit without L_pol")
-    add_config_arguments(b, skip=("resume", "use_pol"))
+    add_config_arguments(b, skip=("resume", "use_pol", "threads"))  # --threads above is each fit's budget
     b.set_defaults(func=cmd_bench)
     return p
 

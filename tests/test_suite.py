@@ -176,12 +176,13 @@ def test_local_executor_retries_a_failed_and_a_crashed_unit_and_reports_a_broken
              Unit("crash", executor_units.crash_once, (str(tmp_path / "c"), 2)),
              Unit("broken", executor_units.always_fails, (3,))]
     got = {}
-    outs = run_units(units, "local", workers=2, retries=1, progress=False,
+    # one worker: units run one at a time, so the crash breaks the pool under that unit only
+    outs = run_units(units, "local", workers=1, retries=1, progress=False,
                      on_result=lambda u, v: got.__setitem__(u.key, v))
     o = {x.key: x for x in outs}
     assert got == {"flaky": 1, "crash": 2}
     assert o["flaky"].ok and o["flaky"].attempts == 2 and "first attempt fails" in o["flaky"].errors[0]
-    assert o["crash"].ok and o["crash"].attempts >= 2 and "worker process died" in o["crash"].errors[0]
+    assert o["crash"].ok and o["crash"].attempts == 2 and "worker process died" in o["crash"].errors[0]
     assert not o["broken"].ok and o["broken"].attempts == 2
     assert o["broken"].errors == ["ValueError: unit 3 is broken"] * 2
 
