@@ -84,8 +84,10 @@ def main() -> None:
     import ray
 
     t0 = time.perf_counter()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+    from polgs.executor import start_local_ray
+
+    start_local_ray(ray, num_cpus=2, include_dashboard=False, log_to_driver=False,
+                    runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
     t_ray = time.perf_counter() - t0
     for _ in range(args.repeat):
         row("local, 1 worker x 2 threads", workers=1, threads=2)

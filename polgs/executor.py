@@ -99,12 +99,26 @@ def ray_init(address: str | None = None, num_cpus: int | None = None):
             # workers import this checkout's packages, not another installed copy
             src = str(Path(__file__).resolve().parents[1])
             path = os.pathsep.join(p for p in (src, os.environ.get("PYTHONPATH")) if p)
-            ray.init(num_cpus=num_cpus or len(available_cpus()), runtime_env={"env_vars": {"PYTHONPATH": path}},
-                     **kw)
+            start_local_ray(ray, num_cpus=num_cpus or len(available_cpus()),
+                            runtime_env={"env_vars": {"PYTHONPATH": path}}, **kw)
     except Exception as e:  # ConnectionError, RuntimeError, ...
         where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
         raise ExecutorError(f"cannot start or reach {where}: {one_line(e)}") from None
     return ray
+
+
+def start_local_ray(ray, tries: int = 3, **kw) -> None:
+    """ray.init(**kw) for a new local cluster, tried up to `tries` times: on a loaded machine Ray's raylet
+    gives up when its dashboard agent takes over 15 s to start (a fixed timeout, ray-project/ray#65983),
+    and init fails with "The current node timed out during startup"."""
+    for k in range(tries):
+        try:
+            ray.init(**kw)
+            return
+        except Exception:
+            ray.shutdown()
+            if k == tries - 1:
+                raise
 
 
 class _Progress:

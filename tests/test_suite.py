@@ -81,8 +81,10 @@ def local_suite(tmp_path_factory):
 def ray_cluster():
     import ray  # the `test` extra installs it (pyproject.toml: test includes cluster)
 
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False,
-             runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)])}})
+    from polgs.executor import start_local_ray
+
+    start_local_ray(ray, num_cpus=2, include_dashboard=False, log_to_driver=False,  # i.e. ray.init(num_cpus=2)
+                    runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)])}})
     yield ray
     ray.shutdown()
 
