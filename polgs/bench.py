@@ -159,6 +159,11 @@ def run_bench(args) -> int:
 
     from .executor import ExecutorError, Unit, list_files, pack_files, ray_init, run_units, unpack_files
 
+    for name, v in (("--workers", args.workers), ("--threads", args.threads), ("--points", args.points)):
+        if v is not None and v < 1:
+            raise BenchError(f"{name} must be at least 1")
+    if args.retries < 0:
+        raise BenchError("--retries must be at least 0")
     root = Path(args.root)
     out = Path(args.output) if args.output else root / "bench"
     fit_options = {k: v for k, v in vars(args).items() if k not in BENCH_OPTIONS}

@@ -306,6 +306,10 @@ def test_bench_local_tables_rerun_skips_and_pins_options(local_suite, tmp_path, 
     assert polgs("bench", out, "-o", bench, *TINY_FIT) == 1  # without --no-pol: other options
     err = capsys.readouterr().err
     assert "other fit options (no_pol)" in err and err.count("\n") == 1
+    assert polgs("bench", out, "-o", bench, "--workers", 0) == 1
+    assert capsys.readouterr().err == "polgs bench: error: --workers must be at least 1\n"
+    assert polgs("bench", tmp_path / "nowhere") == 1
+    assert "no folder at" in capsys.readouterr().err
 
 
 def test_bench_through_ray_object_store(local_suite, ray_cluster, tmp_path):
