@@ -83,7 +83,8 @@ def ray_cluster():
 
     from polgs.executor import start_local_ray
 
-    start_local_ray(ray, num_cpus=2, include_dashboard=False, log_to_driver=False,  # i.e. ray.init(num_cpus=2)
+    # i.e. ray.init(num_cpus=2), tried up to 5 times (Ray's agent start-up timeout on a loaded machine)
+    start_local_ray(ray, tries=5, num_cpus=2, include_dashboard=False, log_to_driver=False,
                     runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join([str(ROOT), str(TESTS)])}})
     yield ray
     ray.shutdown()
