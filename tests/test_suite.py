@@ -197,6 +197,7 @@ def test_local_workers_are_pinned_to_their_share(tmp_path):
     assert outs[0].ok and got == [(1, 2, "1")]  # one CPU; Dr.Jit's pool at its floor of 2 (polgs.executor)
 
 
+@pytest.mark.ray
 def test_ray_executor_retries_and_reports(tmp_path, ray_cluster):
     got = {}
     outs = run_units([Unit("flaky", executor_units.flaky, (str(tmp_path / "f"), 5)),
@@ -223,6 +224,7 @@ def test_local_suite_renders_complete_datasets(local_suite):
     assert run_suite(suite, out, progress=False) == 0
 
 
+@pytest.mark.ray
 def test_ray_object_store_and_shared_fs_match_local(local_suite, ray_cluster, tmp_path):
     suite, local = local_suite
     assert run_suite(suite, tmp_path / "store", executor="ray", progress=False) == 0
@@ -313,6 +315,7 @@ def test_bench_local_tables_rerun_skips_and_pins_options(local_suite, tmp_path, 
     assert "no folder at" in capsys.readouterr().err
 
 
+@pytest.mark.ray
 def test_bench_through_ray_object_store(local_suite, ray_cluster, tmp_path):
     import csv
 
