@@ -109,6 +109,96 @@ def vase_mesh(n_profile: int = 160, n_around: int = 192) -> tuple[np.ndarray, ..
     return verts, faces, nrm, uv
 
 
+def revolve(r: np.ndarray, z: np.ndarray, n_around: int = 192) -> tuple[np.ndarray, ...]:
+    """A closed, watertight surface of revolution about z from a profile (r, z) whose two ends lie on
+    the axis (r = 0), one vertex per pole. Normals are the profile's (dz, -dr) turned about z, so a
+    profile that runs with the solid on its left in the (r, z) plane (e.g. bottom to top along the
+    outside) gets outward normals. Returns vertices, faces (wound with the normals), normals."""
+    r, z = np.asarray(r, float), np.asarray(z, float)
+    if abs(r[0]) > 1e-12 or abs(r[-1]) > 1e-12:
+        raise ValueError("the profile must start and end on the axis (r = 0)")
+    dr, dz = np.gradient(r), np.gradient(z)
+    n_ring = len(r) - 2
+    th = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    c, s = np.cos(th), np.sin(th)
+    ring_v = np.stack([r[1:-1, None] * c, r[1:-1, None] * s, np.broadcast_to(z[1:-1, None], (n_ring, n_around))], -1)
+    ring_n = np.stack([dz[1:-1, None] * c, dz[1:-1, None] * s, np.broadcast_to(-dr[1:-1, None], (n_ring, n_around))], -1)
+    if dr[0] == 0 or dr[-1] == 0:
+        raise ValueError("the profile must leave the axis at both ends")
+    pole_n = lambda k: [0.0, 0.0, -np.sign(dr[k])]  # noqa: E731
+    verts = np.concatenate([[[0, 0, z[0]]], ring_v.reshape(-1, 3), [[0, 0, z[-1]]]])
+    nrm = _normalize(np.concatenate([[pole_n(0)], ring_n.reshape(-1, 3), [pole_n(-1)]]))
+    ring = lambda i, j: 1 + i * n_around + j % n_around  # noqa: E731
+    j = np.arange(n_around)
+    i, jj = np.meshgrid(np.arange(n_ring - 1), j, indexing="ij")
+    a, b, cc, d = ring(i, jj), ring(i, jj + 1), ring(i + 1, jj), ring(i + 1, jj + 1)
+    top = len(verts) - 1
+    faces = np.concatenate([np.stack([np.zeros_like(j), ring(0, j + 1), ring(0, j)], -1),
+                            np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, cc], -1).reshape(-1, 3),
+                            np.stack([np.full_like(j, top), ring(n_ring - 1, j), ring(n_ring - 1, j + 1)], -1)])
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
+        faces = faces[:, ::-1]
+    return verts, faces, nrm
+
+
+def _resample(pts: np.ndarray, n: int) -> np.ndarray:
+    """n points evenly spaced by arc length along a dense polyline [M, 2]."""
+    t = np.r_[0, np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))]
+    u = np.linspace(0, t[-1], n)
+    return np.stack([np.interp(u, t, pts[:, 0]), np.interp(u, t, pts[:, 1])], 1)
+
+
+def bowl_mesh(n_profile: int = 240, n_around: int = 192, radius: float = 0.6, depth: float = 0.42,
+              wall: float = 0.05) -> tuple[np.ndarray, ...]:
+    """A bowl (~1.2 units across, open at the top, inside visible from above): a half ellipsoid with
+    wall thickness `wall` and a round lip, revolved as one closed watertight surface (outside, lip,
+    inside), outward normals on both sides of the wall. Centred on its bounding box's middle."""
+    phi = np.linspace(0, np.pi / 2, 400)
+    outer = np.stack([radius * np.sin(phi), -depth * np.cos(phi)], 1)
+    lip_a = np.linspace(0, np.pi, 80)
+    lip = np.stack([radius - wall / 2 + wall / 2 * np.cos(lip_a), wall / 2 * np.sin(lip_a)], 1)
+    inner = np.stack([(radius - wall) * np.sin(phi), -(depth - wall) * np.cos(phi)], 1)[::-1]
+    prof = _resample(np.concatenate([outer, lip[1:], inner[1:]]), n_profile)
+    prof[[0, -1], 0] = 0.0
+    prof[:, 1] -= 0.5 * (prof[:, 1].min() + prof[:, 1].max())
+    return revolve(prof[:, 0], prof[:, 1], n_around)
+
+
+def mixed_body_mesh(n_profile: int = 200, n_around: int = 192) -> tuple[np.ndarray, ...]:
+    """The dielectric body of the mixed scene: an egg-like surface of revolution (~1.1 units tall)
+    with a waist at z = 0 that the conductor ring (`mixed_ring_mesh`) encircles without touching."""
+    s = np.linspace(0, 1, 600)
+    r = np.sin(np.pi * s) * (0.40 - 0.13 * np.exp(-((s - 0.5) / 0.13) ** 2))
+    z = -0.55 * np.cos(np.pi * s)
+    prof = _resample(np.stack([r, z], 1), n_profile)
+    prof[[0, -1], 0] = 0.0
+    return revolve(prof[:, 0], prof[:, 1], n_around)
+
+
+MIXED_RING = {"major": 0.37, "tube": 0.045}  # the body's waist radius is ~0.27: a 0.055 gap
+
+
+def mixed_ring_mesh(n_along: int = 192, n_around: int = 32) -> tuple[np.ndarray, ...]:
+    """The conductor ring of the mixed scene: a torus around the body's waist (z = 0), exact normals."""
+    R, t = MIXED_RING["major"], MIXED_RING["tube"]
+    u = np.linspace(0, 2 * np.pi, n_along, endpoint=False)
+    v = np.linspace(0, 2 * np.pi, n_around, endpoint=False)
+    U, V = np.meshgrid(u, v, indexing="ij")
+    nrm = np.stack([np.cos(V) * np.cos(U), np.cos(V) * np.sin(U), np.sin(V)], -1)
+    centre = np.stack([R * np.cos(U), R * np.sin(U), np.zeros_like(U)], -1)
+    verts = (centre + t * nrm).reshape(-1, 3)
+    nrm = nrm.reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n_along), np.arange(n_around), indexing="ij")
+    idx = lambda a, b: (a % n_along) * n_around + b % n_around  # noqa: E731
+    faces = np.concatenate([np.stack([idx(i, j), idx(i + 1, j), idx(i + 1, j + 1)], -1).reshape(-1, 3),
+                            np.stack([idx(i, j), idx(i + 1, j + 1), idx(i, j + 1)], -1).reshape(-1, 3)])
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
+        faces = faces[:, ::-1]
+    return verts, faces, nrm
+
+
 def albedo_texture(width: int = 1024, height: int = 512) -> np.ndarray:
     """sRGB uint8 albedo [H, W, 3]: a coloured checkerboard with soft stripes (spatially varying)."""
     palette = np.array([[200, 60, 50], [230, 190, 70], [60, 140, 200], [70, 170, 90], [210, 210, 210],
@@ -197,6 +287,9 @@ RECIPES: dict[str, Callable[[Path], None]] = {
     "blob.ply": _mesh_writer(blob_mesh),
     "knot.ply": _mesh_writer(knot_mesh),
     "vase.ply": _mesh_writer(vase_mesh),
+    "bowl.ply": _mesh_writer(bowl_mesh),
+    "mixed_body.ply": _mesh_writer(mixed_body_mesh),
+    "mixed_ring.ply": _mesh_writer(mixed_ring_mesh),
     "albedo_checker.png": lambda p: _write_png(p, albedo_texture()),
     "sky.exr": lambda p: _write_rgb_exr(p, procedural_sky()),
 }

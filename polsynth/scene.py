@@ -190,7 +190,7 @@ def _materials(mi, scene, tree, warnings) -> tuple[list[dict], float | None]:
         if xml:
             rec["xml"] = {"type": xml[0].get("type"), **_xml_properties(xml[0])}
         out.append(rec)
-        if ior is None:
+        if ior is None and "Conductor" not in b.class_name():  # a conductor's eta is not the dataset's ior
             for k, v in params.items():
                 if k.endswith("eta.value") and isinstance(v, float):
                     ior = v
