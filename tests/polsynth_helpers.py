@@ -43,6 +43,14 @@ DIFFUSE_PPLASTIC = ('<bsdf type="pplastic"><rgb name="diffuse_reflectance" value
 MIRROR_CONDUCTOR = '<bsdf type="conductor"><float name="eta" value="1.5"/><float name="k" value="0"/></bsdf>'
 
 
+def back_project(cam, depth: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """World points [N, 3] of the mask pixels from a camera-z depth map."""
+    _, d = cam.pixel_rays()
+    fwd = cam.w2c[2, :3]
+    t = depth / np.sum(d * fwd, -1)  # camera z -> distance along the unit ray
+    return (cam.center + t[..., None] * d)[mask]
+
+
 def run_cli(*args) -> int:
     from polsynth.cli import main
 

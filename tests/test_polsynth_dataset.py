@@ -11,14 +11,7 @@ import trimesh
 from polgs.exr import read_exr
 from polgs.latlong import latlong_lookup
 
-from polsynth_helpers import point_mesh_distance
-
-
-def _back_project(cam, depth, mask):
-    _, d = cam.pixel_rays()
-    fwd = cam.w2c[2, :3]
-    t = depth / np.sum(d * fwd, -1)  # camera z -> distance along the unit ray
-    return (cam.center + t[..., None] * d)[mask]
+from polsynth_helpers import back_project as _back_project, point_mesh_distance
 
 
 def test_depth_reprojects_onto_mesh(knot_dataset):
