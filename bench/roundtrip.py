@@ -5,7 +5,8 @@
                               [--jobs 2] [--iterations N] [--out out/roundtrip] [--table docs/roundtrip.md]
 
 A variant is NAME or NAME=FLAGS: `pol` (the default `polgs fit`) and `nopol` (`--no-pol`) are built in;
-any other NAME=FLAGS passes FLAGS to `polgs fit`. Scenes are built-in names or paths to scene XMLs.
+any other NAME=FLAGS passes FLAGS to `polgs fit`. Scenes are built-in names (scenes/*.xml: blob,
+knot, vase, bowl, mixed) or paths to scene XMLs.
 With --jobs N > 1, N fits run side by side, each with `--threads 1` (bit-reproducible on LLVM; see
 docs/method.md, "Determinism"); with --jobs 1 each fit uses every core (not reproducible bit for bit).
 Each fit runs in its own process, so its time and peak memory (max RSS) are its own. Rows with several

@@ -203,3 +203,20 @@ def test_mixed_has_a_conductor_beside_a_dielectric(mixed_dataset):
         assert diff[body_px].mean() > 0 and diff[ring_px].mean() < 0.2 * diff[body_px].mean()
     assert n_ring > 5 and n_body > 200, (n_ring, n_body)
     assert json.loads((tmp / "ds" / "dataset.json").read_text())["material"]["ior"] == pytest.approx(1.5)
+
+
+@pytest.mark.parametrize("conductor_first", [True, False])
+def test_dataset_ior_is_the_dielectrics_not_a_conductors(tmp_path, conductor_first):
+    """A conductor's (real part of) eta is not the dataset's ior, whichever shape Mitsuba lists first."""
+    from polsynth.cli import DEFAULT_VARIANT
+    from polsynth.scene import load_scene
+
+    cond = ('<shape type="sphere" id="metal"><point name="center" x="2" y="0" z="0"/>'
+            '<bsdf type="conductor"><float name="eta" value="0.2"/><float name="k" value="3"/></bsdf></shape>')
+    plastic = ('<shape type="sphere" id="plastic"><bsdf type="pplastic"><float name="int_ior" value="1.4"/><float name="ext_ior" value="1"/>'
+               '</bsdf></shape>')
+    shapes = cond + plastic if conductor_first else plastic + cond
+    (tmp_path / "s.xml").write_text(f'<scene version="3.0.0">{shapes}<emitter type="constant"/></scene>')
+    loaded = load_scene(tmp_path / "s.xml", DEFAULT_VARIANT)
+    assert {m["bsdf"] for m in loaded.materials} == {"SmoothConductor", "PolarizedPlastic"}
+    assert loaded.ior == pytest.approx(1.4)
