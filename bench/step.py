@@ -97,14 +97,16 @@ def staged_step(tr, it: int, S: StageTimer):
     """One Trainer.step(it), stage by stage (same update; see the module docstring)."""
     from polgs import fit
     from polgs import losses as Lo
-    from polgs.pbrdf import render_stokes, safe_normalize
+    from polgs.pbrdf import safe_normalize
+    from polgs.pbrdf import shade as pbrdf_shade
     from polgs.raster import RenderMeta, Projected, bin_tiles, camera_params, project, rasterize
     from polgs.raster import _validate
 
     cfg = tr.cfg
     m = B.ad()
     T = m.TensorXf
-    dv = tr.dev[tr._next_view()]
+    idx = tr._next_view()
+    dv = tr.dev[idx]
     H, W = dv.camera.height, dv.camera.width
 
     # ---- forward
@@ -131,6 +133,7 @@ def staged_step(tr, it: int, S: StageTimer):
     f_l, a_l, d_l, n_l = (_leaf(x) for x in R)
 
     spec_on = it >= cfg.warmup
+    spec_dom = []  # the AoP branch the model predicts (Trainer.render_view's specular_dominant)
 
     def shade():
         C = dr.unravel(m.Array3f, f_l.array)
@@ -139,8 +142,11 @@ def staged_step(tr, it: int, S: StageTimer):
             L = tr.env.specular(dv.ray_d, safe_normalize(nrm)) * a_l.array
         else:
             L = dr.zeros(m.Array3f, H * W)
-        s = render_stokes(nrm, dv.ray_d, dv.up, C, L, eta=tr.eta, detach_pol_colors=cfg.detach_pol_colors)
-        return [T(dr.ravel(v), shape=(H, W, 3)) for v in s]
+        sh = pbrdf_shade(nrm, dv.ray_d, dv.up, C, L, eta=tr.eta, detach_pol_colors=cfg.detach_pol_colors,
+                         fresnel_weights=cfg.lobe == "fresnel")
+        pd = dr.detach(sh.polarized)
+        spec_dom.append((pd[0] + pd[1] + pd[2]) < 0)
+        return [T(dr.ravel(v), shape=(H, W, 3)) for v in (sh.s0, sh.s1, sh.s2)]
 
     Simg = S("pBRDF + environment fwd", shade)
     s0_l, s1_l, s2_l = (_leaf(x) for x in Simg)
@@ -156,7 +162,18 @@ def staged_step(tr, it: int, S: StageTimer):
         terms.append(("curvature", lambda: fit.windowed_losses(only(lambda_dssim=0, lambda_dn=0), it, s0_l, dv.s0,
                                                                n_l, d_l, a_l, dv.camera, dv.crop, dv.s0_crop)[1]))
     if cfg.use_pol and it >= cfg.warmup:
-        terms.append(("L_pol", lambda: cfg.lambda_pol * Lo.stokes_loss(s1_l, s2_l, dv.s1, dv.s2, dv.mask)))
+        if cfg.pol_loss == "normalized":
+            terms.append(("L_pol", lambda: cfg.lambda_pol * Lo.normalized_stokes_loss(s1_l, s2_l, dv.s1, dv.s2, dv.s0,
+                                                                                      dv.mask)))
+        else:
+            terms.append(("L_pol", lambda: cfg.lambda_pol * Lo.stokes_loss(s1_l, s2_l, dv.s1, dv.s2, dv.mask)))
+    if cfg.use_pol and tr.aop_targets is not None and it >= cfg.warmup:
+        from polgs.azimuth import azimuth_loss
+
+        terms.append(("AoP azimuth", lambda: cfg.lambda_aop * azimuth_loss(
+            Lo._split3(n_l), tr.aop_targets[idx], cfg.aop_branch, spec_dom[-1])))
+    if cfg.lambda_mask_bce > 0:
+        terms.append(("mask BCE", lambda: cfg.lambda_mask_bce * Lo.alpha_bce(a_l.array, dv.mask.array)))
     if cfg.lambda_mask > 0:
         terms.append(("mask", lambda: cfg.lambda_mask * dr.mean(a_l.array * dv.outside, axis=None)))
     op_l = _leaf(act.opacities)

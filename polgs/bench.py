@@ -71,8 +71,10 @@ def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict
 
     run_dir = Path(run)
     run_dir.mkdir(parents=True, exist_ok=True)
-    ns = argparse.Namespace(**fit_options, dataset=dataset, output=run, format=None, stokes_frame=None, quiet=True,
-                            resume=(run_dir / "checkpoint.npz").is_file())
+    resume = (run_dir / "checkpoint.npz").is_file()
+    # the bench owns its run folders: one without a checkpoint (a failed attempt) is emptied and refitted
+    ns = argparse.Namespace(**{"preset": "default", **fit_options}, dataset=dataset, output=run, format=None,
+                            stokes_frame=None, quiet=True, resume=resume, force=not resume)
     log = io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):

@@ -32,7 +32,7 @@ def _fit_config(args) -> FitConfig:
     from .runinfo import checkpoint_meta
 
     out = Path(args.output)
-    base = preset_config(args.preset)
+    base = preset_config(getattr(args, "preset", "default"))
     if args.resume:
         ck = out / "checkpoint.npz"
         if not ck.is_file():

@@ -394,7 +394,7 @@ def _xml_scene(sc: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
 
 
 def _scene_root(spec: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
-    from .plyio import write_ply
+    from polgs.interop.outputs import write_mesh
 
     sc = spec["scene"]
     if "xml" in sc:
@@ -403,7 +403,7 @@ def _scene_root(spec: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
         rel = f"meshes/{sc['family']}-s{sc['seed']}.ply"
         if not (scenes_dir / rel).is_file():
             V, F, N = _family_mesh(sc["family"], sc["seed"])
-            write_ply(scenes_dir / rel, V, F, normals=N)
+            write_mesh(scenes_dir / rel, V, F, normals=N)
         root = ET.Element("scene", {"version": "3.0.0"})
         sh = ET.SubElement(root, "shape", {"type": "ply", "id": "object"})
         ET.SubElement(sh, "string", {"name": "filename", "value": rel})
@@ -498,7 +498,7 @@ def entry_status(out: Path, e: Entry) -> dict:
 
 
 def write_manifest(out: Path, header: dict, suite_path: Path, entries: list[Entry], failed: dict | None = None) -> None:
-    from polgs.dataset import _dump_json_atomic
+    from polgs.atomic import save_json_atomic
 
     rows = []
     for e in entries:
@@ -506,7 +506,7 @@ def write_manifest(out: Path, header: dict, suite_path: Path, entries: list[Entr
         if failed and e.name in failed and st["status"] != "done":
             st["status"] = "failed"
         rows.append({**e.to_json(), **st})
-    _dump_json_atomic(Path(out) / MANIFEST, {
+    save_json_atomic(Path(out) / MANIFEST, {
         "format": MANIFEST_FORMAT, "version": MANIFEST_VERSION, **header, "suite": str(Path(suite_path).resolve()),
         "suite_sha256": hashlib.sha256(Path(suite_path).read_bytes()).hexdigest(),
         "entry_seeds": "seed of an entry = first 4 bytes (little-endian) of sha256('<suite seed>/<entry name>') mod 2^31",
@@ -654,10 +654,10 @@ def run_suite(suite_path, out, executor="local", workers=None, threads=None, add
     write_manifest(out, header, Path(suite_path), entries, failed)
     report = [{"unit": o.key, "entry": by_key[o.key].name, "attempts": o.attempts, "errors": o.errors}
               for o in outcomes if not o.ok]
-    from polgs.dataset import _dump_json_atomic
+    from polgs.atomic import save_json_atomic
 
     if report:
-        _dump_json_atomic(out / FAILURES, {"failed_units": report})
+        save_json_atomic(out / FAILURES, {"failed_units": report})
     elif (out / FAILURES).is_file():
         (out / FAILURES).unlink()
     done = sum(entry_status(out, e)["status"] == "done" for e in entries)

@@ -236,3 +236,39 @@ def test_polarimetric_options_train(sphere, tmp_path, kw):
         assert log[-1]["l_aop"] > 0
     if kw.get("lobe") == "fresnel":
         assert tr.env.activation == "exp"
+
+
+def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
+    """The AoP azimuth term through the trainer's own path (render_view -> rendered normal -> azimuth_loss):
+    its gradient w.r.t. surfel rotations equals central differences of the loss."""
+    import drjit as dr
+
+    from polgs.azimuth import azimuth_loss
+
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=10, warmup=0, threads=1), progress=False)
+    old = dr.thread_count()
+    dv = tr.dev[0]
+
+    def loss():
+        r = tr.render_view(dv, 5)
+        return azimuth_loss(r.normal, tr.aop_targets[0], "min", r.specular_dominant)
+
+    try:
+        q = tr.opt.params["quats"]
+        dr.backward(loss())
+        g = dr.grad(q).numpy().copy()
+        qh = q.numpy().copy()
+        order = np.argsort(-np.abs(g))
+        for j in (order[0], order[5], order[20]):
+            vals = []
+            for sgn in (1, -1):
+                qq = qh.copy()
+                qq[j] += sgn * 1e-3
+                with dr.suspend_grad():
+                    tr.model.params["quats"] = type(q)(qq)
+                    vals.append(float(loss()[0]))
+            tr.model.params["quats"] = q
+            fd = (vals[0] - vals[1]) / 2e-3
+            assert abs(g[j] - fd) <= 0.02 * abs(fd) + 1e-6, (j, g[j], fd)
+    finally:
+        dr.set_thread_count(old)

@@ -106,7 +106,7 @@ def _pandora_official_layout(root):
     code does: images/*.png sorted; mask/ non-empty; cameras.npz and pts3d.npz['pts3d']; the views are the
     sorted suffixes of the scale_mat_* keys; P = world_mat @ scale_mat; images_stokes/{int(name):02d}_s0.hdr,
     _s0p1, _s0p2 halved (s1 = s0p1/2 - s0/2); mask/{int(name):02d}.png alpha > 0.5."""
-    from polgs.dataset import decompose_projection
+    from polgs.camera import decompose_projection
     from polgs.interop.codecs import read_png
 
     image_paths = sorted((root / "images").glob("*.png"))
