@@ -245,8 +245,8 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
 
     from polgs.azimuth import azimuth_loss
 
+    old = dr.thread_count()  # before the Trainer sets 1 (a process left at 1 thread hangs Mitsuba's loader)
     tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=10, warmup=0, threads=1), progress=False)
-    old = dr.thread_count()
     dv = tr.dev[0]
 
     def loss():
