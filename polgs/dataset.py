@@ -73,7 +73,8 @@ def _load_png(path: Path) -> np.ndarray:
             from None
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """SHA-256 hex digest of a file, read in 1 MiB chunks."""
     import hashlib
 
     h = hashlib.sha256()
@@ -361,7 +362,7 @@ class DatasetWriter:
             want = sums.get(kind)
             if not isinstance(want, list) or len(want) != 2 or not f.is_file() or f.stat().st_size != want[0]:
                 return False
-            if _sha256(f) != want[1]:
+            if file_sha256(f) != want[1]:
                 return False
         return True
 
@@ -405,7 +406,7 @@ class DatasetWriter:
             files[f"preview_{kind}"] = f"preview/{name}_{kind}.png"
             _save_png_atomic(self.root / files[f"preview_{kind}"], img)
         view = View(name=name, camera=camera, files=files)
-        sums = {k: [(self.root / f).stat().st_size, _sha256(self.root / f)] for k, f in files.items()}
+        sums = {k: [(self.root / f).stat().st_size, file_sha256(self.root / f)] for k, f in files.items()}
         save_json_atomic(self.marker(name), {**view.to_json(), "files_sha256": sums})
         return view
 

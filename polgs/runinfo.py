@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import write_json_atomic
-from .dataset import DatasetError
+from .dataset import DatasetError, file_sha256
 
 RUN_FILE = "run.json"
 RUN_FORMAT = "polgs-run"
@@ -162,14 +162,6 @@ def write_run_record(run_dir: Path, fingerprint: dict, renders: dict[str, str] |
     rec = {"format": RUN_FORMAT, "version": RUN_VERSION, "polgs": __version__, "finished": renders is not None,
            "dataset": fingerprint, "renders": renders}
     write_json_atomic(Path(run_dir) / RUN_FILE, rec)
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def render_hashes(run_dir: Path, names: list[str]) -> dict[str, str]:
