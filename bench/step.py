@@ -217,7 +217,7 @@ def staged_step(tr, it: int, S: StageTimer):
         tr.model.params = tr.opt.params
         tr.env.texels = tr.opt.params["envmap"]
 
-    S("optimizer (Adam, 6 groups)", optimize, lambda r: None)
+    S("optimizer (Adam, all groups)", optimize, lambda r: None)
 
     def density():
         tr.densifier.observe(grad2d, radii)

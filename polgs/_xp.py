@@ -22,7 +22,7 @@ def is_drjit(*xs) -> bool:
     return any(dr.is_array_v(x) for x in xs)
 
 
-_SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor")  # identical in numpy and Dr.Jit
+_SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor", "log")  # identical in numpy and Dr.Jit
 
 
 def _np_ns() -> SimpleNamespace:

@@ -41,6 +41,8 @@ class FitConfig:
     lambda_aop: float = 0.5  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware; 0: off)
     aop_branch: Literal["min", "pbrdf", "specular"] = "min"  # which AoP branch the azimuth loss enforces
     aop_dop_min: float = 0.02  # pixels with GT DoP below this carry no AoP (azimuth loss weight 0)
+    roughness: bool = False  # learned per-surfel GGX roughness picks a pre-filtered cube-map level (mip chain)
+    lr_roughness: float = 0.01  # learning rate of the roughness logits (with --roughness)
     lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
     threads: int = 0  # Dr.Jit CPU threads (0: all cores); 1 makes LLVM runs bit-reproducible (no atomics races)
     n_init: int = 20000  # surfels seeded on the visual hull
@@ -169,7 +171,7 @@ RULES: dict[str, tuple] = {
     "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),
     "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1), "log_every": _int(1), "resume": ("bool",),
     "lobe": ("choice",), "env_activation": ("choice",), "pol_loss": ("choice",), "lambda_aop": _num(0),
-    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024),
+    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "lr_roughness": _num(0),
 }
 DENSIFY_RULES: dict[str, tuple] = {
     "start": _int(0), "stop": _int(0, none=True), "interval": _int(1), "grad_threshold": _num(0),

@@ -140,7 +140,7 @@ class Densifier:
                 pos = h["means"][split] + np.einsum("nij,nj->ni", Rm[:, :, :2], off)
                 parts["means"].append(pos.astype(np.float32))
                 parts["log_scales"].append(np.log(scales[split] / 1.6).astype(np.float32))
-                for k in ("quats", "opacity_logit", "color_dc"):
+                for k in [k for k in h if k not in ("means", "log_scales")]:  # the children inherit the rest
                     parts[k].append(h[k][split])
                 index.append(split)
         new = {k: np.concatenate(v) for k, v in parts.items()}

@@ -144,6 +144,43 @@ def padding_tables(resolution: int) -> np.ndarray:
     return idx
 
 
+# ------------------------------------------------------------------------------ the mip pyramid
+def mip_resolutions(resolution: int) -> list[int]:
+    """Face sizes of the pre-filtered pyramid: R, R/2, ... while the size halves exactly, down to 1."""
+    out = [int(resolution)]
+    while out[-1] % 2 == 0:
+        out.append(out[-1] // 2)
+    return out
+
+
+def mip_child_tables(resolution: int) -> np.ndarray:
+    """The four children (flat texel index of the size-R level) of each texel of the R/2 level, [4, 6 (R/2)^2].
+
+    Texel (f, r, c) of the coarser level is the mean of (f, 2r + i, 2c + j), i, j in {0, 1}: a box filter
+    that keeps the mean radiance of each face (docs/method.md, "Roughness").
+    """
+    R = int(resolution)
+    if R % 2:
+        raise ValueError(f"a mip level needs an even face size, got {R}")
+    h = R // 2
+    f, r, c = np.meshgrid(np.arange(6), np.arange(h), np.arange(h), indexing="ij")
+    return np.stack([(f * R + 2 * r + i) * R + 2 * c + j for i in (0, 1) for j in (0, 1)]).reshape(4, -1)
+
+
+def roughness_to_level(alpha, resolution: int, n_levels: int):
+    """Continuous mip level of GGX roughness alpha for a cube map of face size `resolution`.
+
+    A texel of level k spans 2^k (pi/2)/R radians; the reflected lobe of GGX roughness alpha is a few
+    alpha wide with a long tail. k = log2(1 + 2 alpha R) matches the box pyramid to a Monte-Carlo GGX
+    pre-filtered reference (tests/test_envmap_mip.py; docs/method.md, "Roughness"); the 1 + keeps the
+    level (and its gradient) smooth down to alpha = 0, where it is the base map. numpy or Dr.Jit.
+    """
+    ops = xp(alpha)
+    a = ops.maximum(ops.asarray(alpha), 0.0)
+    lv = ops.log(1.0 + a * (2.0 * resolution)) * (1.0 / np.log(2.0))
+    return ops.minimum(lv, float(n_levels - 1))
+
+
 # ------------------------------------------------------------------------------- lat-long helpers
 def _latlong_dirs(height, width, to_world, convention):
     """Pixel directions of an H x W lat-long image in one of polgs.latlong's two layouts."""
@@ -217,13 +254,19 @@ class EnvironmentCubemap:
         if texels.shape != (6, R, R, 3):
             raise ValueError(f"texels must be [6, {R}, {R}, 3], got {texels.shape}")
         self.texels = self._Float(texels.reshape(-1))
+        self._pad = self._pad_tables(R)
+        self._pad_idx, self._pad_w, self._corner = self._pad
+        self._mip = None  # pyramid tables, built on the first rough lookup
+
+    def _pad_tables(self, R: int):
+        """Gather tables of the seam border of one face size: (3 index tables, weights, corner mask)."""
+        m = self._m
         tab = padding_tables(R).reshape(3, -1)
         ch = np.arange(3)
         # flat Float indices of the padded [6, R+2, R+2, 3] array, one table per corner source
-        self._pad_idx = [m.UInt32((3 * t[:, None] + ch[None]).reshape(-1).astype(np.uint32)) for t in tab]
+        idx = [m.UInt32((3 * t[:, None] + ch[None]).reshape(-1).astype(np.uint32)) for t in tab]
         corner = (tab[0] != tab[1]).repeat(3)
-        self._pad_w = self._Float(np.where(corner, 1.0 / 3.0, 1.0))
-        self._corner = m.Bool(corner)
+        return idx, self._Float(np.where(corner, 1.0 / 3.0, 1.0)), m.Bool(corner)
 
     # -- construction from / export to images
     @classmethod
@@ -272,14 +315,106 @@ class EnvironmentCubemap:
         return expit(raw) if self.activation == "sigmoid" else raw
 
     # -- lookup
-    def padded(self):
-        """Raw texels with the one-texel seam border, flat Float [6 * (R+2)^2 * 3] (differentiable)."""
+    def padded(self, values=None, tables=None):
+        """Texels with the one-texel seam border, flat Float [6 * (R+2)^2 * 3] (differentiable).
+
+        values: flat texel values of one level (default: the raw texels); tables: that level's
+        `_pad_tables` (default: the base level's).
+        """
         import drjit as dr
 
-        g0 = dr.gather(self._Float, self.texels, self._pad_idx[0])
-        g1 = dr.gather(self._Float, self.texels, self._pad_idx[1], self._corner)
-        g2 = dr.gather(self._Float, self.texels, self._pad_idx[2], self._corner)
-        return (g0 + g1 + g2) * self._pad_w
+        values = self.texels if values is None else values
+        idx, w, corner = self._pad if tables is None else tables
+        g0 = dr.gather(self._Float, values, idx[0])
+        g1 = dr.gather(self._Float, values, idx[1], corner)
+        g2 = dr.gather(self._Float, values, idx[2], corner)
+        return (g0 + g1 + g2) * w
+
+    def activate(self, raw):
+        """The activation of this map applied to raw values (Dr.Jit)."""
+        import drjit as dr
+
+        if self.activation == "exp":
+            return dr.exp(raw)
+        return sigmoid(raw) if self.activation == "sigmoid" else raw
+
+    @property
+    def n_levels(self) -> int:
+        """Levels of the pre-filtered pyramid (face sizes R, R/2, ..., see mip_resolutions)."""
+        return len(mip_resolutions(self.resolution))
+
+    def _mip_tables(self):
+        if self._mip is None:
+            m = self._m
+            sizes = mip_resolutions(self.resolution)
+            ch = np.arange(3)
+            children = [[m.UInt32((3 * t[:, None] + ch[None]).reshape(-1).astype(np.uint32))
+                         for t in mip_child_tables(R)] for R in sizes[:-1]]
+            pads = [self._pad_tables(R) for R in sizes]
+            offsets = np.cumsum([0] + [6 * (R + 2) ** 2 for R in sizes])[:-1]  # in texels
+            self._mip = (sizes, children, pads, m.UInt32(offsets.astype(np.uint32)),
+                         self._Float(np.asarray(sizes, np.float64)))
+        return self._mip
+
+    def pyramid(self):
+        """Pre-filtered pyramid of the activated map: every level padded, concatenated, flat Float.
+
+        Level 0 is the activated texels; level k + 1 is the 2x2 box mean of level k (mip_child_tables).
+        Filtering happens on radiance (after the activation), so a coarse level keeps the mean radiance.
+        """
+        import drjit as dr
+
+        sizes, children, pads, _, _ = self._mip_tables()
+        level = self.activate(self.texels)
+        out = [self.padded(level, pads[0])]
+        for k in range(1, len(sizes)):
+            c = children[k - 1]
+            level = 0.25 * (dr.gather(self._Float, level, c[0]) + dr.gather(self._Float, level, c[1])
+                            + dr.gather(self._Float, level, c[2]) + dr.gather(self._Float, level, c[3]))
+            out.append(self.padded(level, pads[k]))
+        return dr.concat(out)
+
+    def _bilinear(self, tex, dirs, size, offset):
+        """Seamless bilinear lookup in padded faces of size `size` (Float [N]) starting at texel `offset`."""
+        import drjit as dr
+
+        m = self._m
+        face, s, t = dir_to_face_st(dirs[0], dirs[1], dirs[2])
+        u = (s + 1.0) * (0.5 * size) + 0.5  # + 1 (border) - 0.5 (texel centre)
+        v = (t + 1.0) * (0.5 * size) + 0.5
+        c0f = dr.clip(dr.floor(dr.detach(u)), 0, size)
+        r0f = dr.clip(dr.floor(dr.detach(v)), 0, size)
+        fu = dr.clip(u - c0f, 0.0, 1.0)
+        fv = dr.clip(v - r0f, 0.0, 1.0)
+        P = m.UInt32(size) + 2
+        base = offset + face * (P * P) + m.UInt32(r0f) * P + m.UInt32(c0f)
+        V = self._Vec
+        t00 = dr.gather(V, tex, base)
+        t01 = dr.gather(V, tex, base + 1)
+        t10 = dr.gather(V, tex, base + P)
+        t11 = dr.gather(V, tex, base + P + 1)
+        return (t00 * (1.0 - fu) + t01 * fu) * (1.0 - fv) + (t10 * (1.0 - fu) + t11 * fu) * fv
+
+    def lookup_level(self, dirs, level):
+        """Radiance of the pre-filtered map along `dirs` at continuous mip level `level` (Float [N]).
+
+        Trilinear: bilinear in the two levels around `level`, blended linearly; differentiable w.r.t. the
+        texels, the directions and the level. Level 0 is bilinear on the activated texels (`lookup`
+        interpolates before the activation, so the two differ slightly at level 0).
+        """
+        import drjit as dr
+
+        m = self._m
+        _, _, _, offsets, sizes = self._mip_tables()
+        L = self.n_levels
+        tex = self.pyramid()
+        lv = dr.clip(level, 0.0, float(L - 1))
+        k0 = dr.minimum(m.UInt32(dr.floor(dr.detach(lv))), max(L - 2, 0))
+        k1 = dr.minimum(k0 + 1, L - 1)
+        w1 = dr.clip(lv - self._Float(k0), 0.0, 1.0)
+        a = self._bilinear(tex, dirs, dr.gather(self._Float, sizes, k0), dr.gather(m.UInt32, offsets, k0))
+        b = self._bilinear(tex, dirs, dr.gather(self._Float, sizes, k1), dr.gather(m.UInt32, offsets, k1))
+        return a * (1.0 - w1) + b * w1
 
     def lookup(self, dirs, raw: bool = False):
         """RGB radiance along world directions `dirs` (Array3f [N], any non-zero length) -> Array3f [N].
@@ -315,9 +450,16 @@ class EnvironmentCubemap:
             return dr.exp(val)
         return sigmoid(val)
 
-    def specular(self, ray_d, normal):
-        """L_r = lookup(reflect(d, n)) for unit Array3f ray directions and normals [N]."""
-        return self.lookup(reflect(ray_d, normal))
+    def specular(self, ray_d, normal, roughness=None):
+        """L_r along reflect(d, n) for unit Array3f ray directions and normals [N].
+
+        roughness None: the sharp map (`lookup`); else GGX roughness per ray (Float [N]) picks the
+        pre-filtered level (`roughness_to_level`, `lookup_level`).
+        """
+        r = reflect(ray_d, normal)
+        if roughness is None:
+            return self.lookup(r)
+        return self.lookup_level(r, roughness_to_level(roughness, self.resolution, self.n_levels))
 
     def parameters(self) -> dict:
         """Optimizable Dr.Jit leaves by name (for an Adam over {name: array})."""

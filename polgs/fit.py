@@ -65,6 +65,7 @@ class ViewRender:
     act: object
     normal: object  # Array3f [H*W], rendered (blended) world normal
     specular_dominant: object  # Bool [H*W]: the model's polarized specular exceeds its polarized diffuse
+    roughness: object = None  # Float [H*W], blended GGX roughness (with cfg.roughness), else None
 
     def __iter__(self):  # (s0, s1, s2, raster, specular, diffuse), the tuple render_view used to return
         return iter((self.s0, self.s1, self.s2, self.raster, self.specular, self.diffuse))
@@ -151,7 +152,8 @@ class Trainer:
         dr.enable_grad(self.env.texels)
         params["envmap"] = self.env.texels
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
-               "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env}
+               "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env,
+               "roughness_logit": cfg.lr_roughness}
         self.opt = Adam(params, lrs, {**GROUPS, "envmap": 3})
         self.model.params = self.opt.params
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
@@ -198,15 +200,25 @@ class Trainer:
         m = backend.ad()
         act = self.model.activated()
         N = dr.width(act.opacities)
-        feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+        rough = self.cfg.roughness
+        if rough:  # a fourth feature channel: the blended roughness
+            feats = m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
+        else:
+            feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
         out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
         H, W = dv.camera.height, dv.camera.width
-        C = dr.unravel(m.Array3f, out.features.array)
-        nrm = dr.unravel(m.Array3f, out.normal.array)
         alpha = out.alpha.array
+        if rough:
+            f4 = dr.unravel(m.Array4f, out.features.array)
+            C = m.Array3f(f4[0], f4[1], f4[2])
+            roughness = dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)  # un-premultiplied
+        else:
+            C = dr.unravel(m.Array3f, out.features.array)
+            roughness = None
+        nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = it is None or it >= self.cfg.warmup
         if spec_on:
-            L = self.env.specular(dv.ray_d, safe_normalize(nrm)) * alpha
+            L = self.env.specular(dv.ray_d, safe_normalize(nrm), roughness) * alpha
         else:
             L = dr.zeros(m.Array3f, H * W)
         sh = shade(nrm, dv.ray_d, dv.up, C, L, eta=self.eta, detach_pol_colors=self.cfg.detach_pol_colors,
@@ -217,7 +229,7 @@ class Trainer:
         pd = dr.detach(sh.polarized)
         spec_dom = (pd[0] + pd[1] + pd[2]) < 0
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
-                          spec_dom)
+                          spec_dom, roughness)
 
     def step(self, it: int) -> StepStats:
         from . import losses as Lo

@@ -6,6 +6,8 @@ Raw parameters (what the optimizer moves) and their activations:
   log_scales [N, 2]     -> scales = exp(.) of the two tangent axes (the third is flat)
   opacity_logit [N]     -> opacity = sigmoid(x) (polgs.activation)
   color_dc [N, 3]       -> diffuse colour = max(SH_C0 * x + 0.5, 0) (zero-order SH, as 3DGS stores it)
+  roughness_logit [N]   -> GGX roughness = sigmoid(x) (used with `--roughness`: picks the cube map's
+                           pre-filtered level, docs/method.md "Roughness"; unused, without gradient, otherwise)
 """
 
 from __future__ import annotations
@@ -20,7 +22,11 @@ from .activation import expit, inverse_sigmoid, sigmoid
 
 SH_C0 = 0.28209479177387814
 
-GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3}
+GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
+                          "roughness_logit": 1}
+ROUGHNESS_INIT = 0.1  # initial GGX roughness of every surfel (mid-range for glossy dielectrics)
+# groups older run folders may lack, with the raw value they get when missing
+DEFAULTS: dict[str, float] = {"roughness_logit": float(inverse_sigmoid(np.array(ROUGHNESS_INIT)))}
 
 
 def color_to_dc(rgb: np.ndarray) -> np.ndarray:
@@ -36,6 +42,7 @@ class Activated:
     scales: object  # Array2f [N]
     opacities: object  # Float [N]
     colors: object  # Array3f [N]
+    roughness: object  # Float [N]
 
 
 class SurfelModel:
@@ -47,7 +54,7 @@ class SurfelModel:
 
     @staticmethod
     def from_points(points: np.ndarray, normals: np.ndarray, spacing: float, colors: np.ndarray | None = None,
-                    opacity: float = 0.1, seed: int = 0) -> "SurfelModel":
+                    opacity: float = 0.1, seed: int = 0, roughness: float = ROUGHNESS_INIT) -> "SurfelModel":
         """Round surfels of radius ~spacing at points, oriented by normals."""
         from .rotation import quat_from_normals
 
@@ -60,6 +67,7 @@ class SurfelModel:
             "log_scales": np.full((n, 2), np.log(max(spacing, 1e-6))),
             "opacity_logit": np.full((n, 1), inverse_sigmoid(np.array(opacity))),
             "color_dc": color_to_dc(colors),
+            "roughness_logit": np.full((n, 1), inverse_sigmoid(np.array(roughness))),
         }
         return SurfelModel(host)
 
@@ -70,7 +78,10 @@ class SurfelModel:
     def load_host(self, host: dict[str, np.ndarray]) -> None:
         n = None
         for k, rows in GROUPS.items():
-            a = np.asarray(host[k], np.float32).reshape(-1, rows)
+            if k not in host and k in DEFAULTS and n is not None:
+                a = np.full((n, rows), DEFAULTS[k], np.float32)
+            else:
+                a = np.asarray(host[k], np.float32).reshape(-1, rows)
             if n is None:
                 n = len(a)
             elif len(a) != n:
@@ -92,7 +103,7 @@ class SurfelModel:
         scales = dr.exp(dr.unravel(m.Array2f, p["log_scales"]))
         opac = sigmoid(p["opacity_logit"])
         colors = dr.maximum(SH_C0 * dr.unravel(m.Array3f, p["color_dc"]) + 0.5, 0.0)
-        return Activated(means, quats, scales, opac, colors)
+        return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]))
 
     def host_activated(self) -> dict[str, np.ndarray]:
         """Activated values on the host (for export and meshing)."""
@@ -103,4 +114,5 @@ class SurfelModel:
             "scales": np.exp(h["log_scales"]),
             "opacities": expit(h["opacity_logit"][:, 0]),
             "colors": np.maximum(SH_C0 * h["color_dc"] + 0.5, 0),
+            "roughness": expit(h["roughness_logit"][:, 0]),
         }

@@ -105,12 +105,15 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
             w = h["opacities"][:, None]
             diffuse = (h["colors"] * w).sum(0) / max(float(w.sum()), 1e-9)
             cams = [r["camera"] for r in renders]
+            extra = {}
+            if cfg.roughness:  # the learned roughness, opacity-weighted mean (pplastic has one alpha)
+                extra["roughness"] = float((h["roughness"] * w[:, 0]).sum() / max(float(w.sum()), 1e-9))
             try:
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,
-                                    ior=trainer.eta, cameras=cams)
+                                    ior=trainer.eta, cameras=cams, **extra)
             except ValueError:  # cameras Mitsuba's perspective sensor cannot express: scene without sensors
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,
-                                    ior=trainer.eta)
+                                    ior=trainer.eta, **extra)
         except ValueError as e:
             log(f"polgs fit: warning: no mesh written: {e}")
     return info

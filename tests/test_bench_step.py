@@ -62,8 +62,10 @@ def test_staged_step_equals_trainer_step(sphere, tmp_path):
         for k in a:  # (the environment gets no gradient before the warm-up ends)
             assert np.linalg.norm(b[k] - a[k]) <= 1e-3 * np.linalg.norm(a[k]), k
     for k in gr[-1]:
+        if k == "roughness_logit" and not real.cfg.roughness:  # only `--roughness` renders it
+            continue
         assert np.linalg.norm(gr[-1][k]) > 0, f"no gradient reached {k}: the comparison would be vacuous"
-    assert {"raster fwd", "raster bwd", "pBRDF + environment bwd", "loss: L_pol bwd", "optimizer (Adam, 6 groups)"} \
+    assert {"raster fwd", "raster bwd", "pBRDF + environment bwd", "loss: L_pol bwd", "optimizer (Adam, all groups)"} \
         <= set(S.order)
     assert all(len(S.rec[n]) == 3 for n in S.order if not n.startswith("loss: L_pol"))
 
