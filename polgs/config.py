@@ -35,7 +35,7 @@ class FitConfig:
     warmup: int = 1000  # iterations before L_pol and the specular lobe switch on (official 1000)
     eta: float | None = None  # refractive index of the pBRDF (None: the dataset's, else 1.5)
     detach_pol_colors: bool = False  # s1/s2 use detached C and L_r, so L_pol moves geometry only (official: True)
-    lobe: Literal["official", "fresnel"] = "fresnel"  # s0 = C T+ + R+ E (Fresnel-weighted, HDR E) or C + L_r (official)
+    lobe: Literal["official", "fresnel", "diffuse"] = "fresnel"  # s0 = C T+ + R+ E (Fresnel-weighted, HDR E), C + L_r (official), or C alone (diffuse only: a baseline)
     env_activation: Literal["auto", "sigmoid", "exp"] = "auto"  # cube-map activation (auto: exp for fresnel, else sigmoid)
     pol_loss: Literal["l1", "normalized"] = "normalized"  # L1(s1)+L1(s2) divided by GT s0 (DoP scale), or "l1" (official)
     lambda_aop: float = 0.5  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware; 0: off)
@@ -46,6 +46,7 @@ class FitConfig:
     lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
     threads: int = 0  # Dr.Jit CPU threads (0: all cores); 1 makes LLVM runs bit-reproducible (no atomics races)
     n_init: int = 20000  # surfels seeded on the visual hull
+    init_opacity: float = 0.1  # opacity of the seeded surfels (official 0.1; ~1: an opaque visual hull)
     hull_grid: int = 96  # voxels per side when carving the visual hull
     env_resolution: int = 64  # cube-map face size (official 128)
     lr_means: float = 1.6e-4  # × scene extent, decays exponentially to 1/100 of it (3DGS)
@@ -171,7 +172,7 @@ RULES: dict[str, tuple] = {
     "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),
     "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1), "log_every": _int(1), "resume": ("bool",),
     "lobe": ("choice",), "env_activation": ("choice",), "pol_loss": ("choice",), "lambda_aop": _num(0),
-    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "lr_roughness": _num(0),
+    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True), "lr_roughness": _num(0),
 }
 DENSIFY_RULES: dict[str, tuple] = {
     "start": _int(0), "stop": _int(0, none=True), "interval": _int(1), "grad_threshold": _num(0),

@@ -141,7 +141,7 @@ class Trainer:
         pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
                                         HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
         colors = self._initial_colors(pts)
-        self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed)
+        self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed, opacity=cfg.init_opacity)
         self.env = EnvironmentCubemap(cfg.env_resolution, activation=self.env_activation, seed=cfg.seed)
         self.aop_targets = None
         if cfg.lambda_aop > 0:
@@ -216,7 +216,7 @@ class Trainer:
             C = dr.unravel(m.Array3f, out.features.array)
             roughness = None
         nrm = dr.unravel(m.Array3f, out.normal.array)
-        spec_on = it is None or it >= self.cfg.warmup
+        spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
         if spec_on:
             L = self.env.specular(dv.ray_d, safe_normalize(nrm), roughness) * alpha
         else:
