@@ -4,7 +4,8 @@
                               [--variants pol nopol 'aop=--lambda-aop 0.5'] [--seeds 0 1 2]
                               [--jobs 2] [--iterations N] [--out out/roundtrip] [--table docs/roundtrip.md]
 
-A variant is NAME or NAME=FLAGS: `pol` (the default `polgs fit`) and `nopol` (`--no-pol`) are built in;
+A variant is NAME or NAME=FLAGS: `pol` (the default `polgs fit`), `nopol` (`--no-pol`) and `hull` (the
+opaque visual hull, diffuse only, no training: the honest baseline) are built in;
 any other NAME=FLAGS passes FLAGS to `polgs fit`. Scenes are built-in names (scenes/*.xml: blob,
 knot, vase, bowl, mixed) or paths to scene XMLs.
 With --jobs N > 1, N fits run side by side, each with `--threads 1` (bit-reproducible on LLVM; see
@@ -29,7 +30,9 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-BUILTIN = {"pol": [], "nopol": ["--no-pol"]}
+# pol: the default fit; nopol: without the polarimetric terms; hull: the honest baseline, no training (the
+# opaque visual hull the fit starts from, diffuse only; its flags come last, so --iterations 0 wins)
+BUILTIN = {"pol": [], "nopol": ["--no-pol"], "hull": ["--iterations", "0", "--init-opacity", "0.99", "--lobe", "diffuse"]}
 METRICS = ("normal_mae_deg", "chamfer_rel", "psnr_s0", "aop_err_deg", "aop_flip_frac", "dop_err",
            "specular_share", "gt_specular_share")
 
@@ -88,7 +91,7 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=36)
     ap.add_argument("--spp", type=int, default=256)
     ap.add_argument("--iterations", type=int, default=None, help="default: polgs fit's default schedule")
-    ap.add_argument("--variants", nargs="+", default=["pol", "nopol"])
+    ap.add_argument("--variants", nargs="+", default=["pol", "nopol", "hull"])
     ap.add_argument("--seeds", nargs="+", type=int, default=[0])
     ap.add_argument("--jobs", type=int, default=1, help="fits side by side (each --threads 1 when > 1)")
     ap.add_argument("--out", default=str(ROOT / "out" / "roundtrip"))

@@ -64,11 +64,14 @@ class ViewRender:
     diffuse: object  # s0 of the diffuse lobe, TensorXf [H, W, 3]
     act: object
     normal: object  # Array3f [H*W], rendered (blended) world normal
-    specular_dominant: object  # Bool [H*W]: the model's polarized specular exceeds its polarized diffuse
+    polarized: object  # Array3f [H*W], signed polarized radiance of the pBRDF (pbrdf.Shading.polarized)
     roughness: object = None  # Float [H*W], blended GGX roughness (with cfg.roughness), else None
 
-    def __iter__(self):  # (s0, s1, s2, raster, specular, diffuse), the tuple render_view used to return
-        return iter((self.s0, self.s1, self.s2, self.raster, self.specular, self.diffuse))
+    @property
+    def specular_dominant(self):
+        """Bool [H*W]: the model's polarized specular exceeds its polarized diffuse (the AoP branch it predicts)."""
+        pd = dr.detach(self.polarized)
+        return (pd[0] + pd[1] + pd[2]) < 0
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
@@ -225,11 +228,8 @@ class Trainer:
                    fresnel_weights=self.cfg.lobe == "fresnel")
         T = m.TensorXf
         img = lambda v: T(dr.ravel(v), shape=(H, W, 3))  # noqa: E731
-        # the AoP branch the model predicts: the specular one where its polarized radiance dominates
-        pd = dr.detach(sh.polarized)
-        spec_dom = (pd[0] + pd[1] + pd[2]) < 0
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
-                          spec_dom, roughness)
+                          sh.polarized, roughness)
 
     def step(self, it: int) -> StepStats:
         from . import losses as Lo
@@ -252,7 +252,8 @@ class Trainer:
         if cfg.use_pol and self.aop_targets is not None and it >= cfg.warmup:
             from .azimuth import azimuth_loss
 
-            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch, r.specular_dominant)
+            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch,
+                                 r.specular_dominant if cfg.aop_branch == "pbrdf" else None)
             loss = loss + cfg.lambda_aop * l_aop
         if cfg.lambda_mask_bce > 0:
             loss = loss + cfg.lambda_mask_bce * Lo.alpha_bce(out.alpha.array, dv.mask.array)

@@ -41,7 +41,8 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
     results = []
     with dr.suspend_grad():
         for v, dv in zip(trainer.views, trainer.dev):
-            s0, s1, s2, out, L, C = trainer.render_view(dv, None)
+            r = trainer.render_view(dv, None)
+            s0, s1, s2, out, L, C = r.s0, r.s1, r.s2, r.raster, r.specular, r.diffuse
             H, W = v.camera.height, v.camera.width
             a = np.asarray(out.alpha.array).reshape(H, W)
             nrm = np.asarray(out.normal.array).reshape(H, W, 3)

@@ -1,7 +1,7 @@
 """Round trip: render a built-in scene with polsynth, fit it with polgs, evaluate against its GT.
 
 The fast test runs at 64² with a short schedule and asserts that training beats a stated bound and the
-untrained visual-hull initialization by a wide margin. The full-size version is bench/roundtrip.py.
+opaque visual hull it starts from (diffuse only, untrained: the honest baseline). The full-size version is bench/roundtrip.py.
 """
 
 import json
@@ -39,17 +39,38 @@ def _fit_eval(ds, run, iterations, *extra):
     return json.loads((run / "metrics.json").read_text())
 
 
-def test_blob_round_trip_beats_initialization(blob_small):
-    init = _fit_eval(blob_small / "ds", blob_small / "init", 0)
+HULL = ("--init-opacity", "0.99", "--lobe", "diffuse")  # the honest baseline: an opaque visual hull, diffuse only
+
+
+@pytest.fixture(scope="module")
+def hull_and_fit(blob_small):
+    hull = _fit_eval(blob_small / "ds", blob_small / "hull", 0, *HULL)
     fit = _fit_eval(blob_small / "ds", blob_small / "fit", 400)
-    print(f"init: MAE {init['normal_mae_deg']:.2f} chamfer_rel {init['chamfer_rel']:.4f}; "
-          f"fit: MAE {fit['normal_mae_deg']:.2f} chamfer_rel {fit['chamfer_rel']:.4f} psnr {fit['psnr_s0']:.2f}")
-    # measured (2 cores): init MAE 16.5°, chamfer_rel 0.081; fit MAE 5.2°, chamfer_rel 0.018, PSNR 24.0
+    print(f"hull: MAE {hull['normal_mae_deg']:.2f} chamfer_rel {hull['chamfer_rel']:.4f} psnr {hull['psnr_s0']:.2f} "
+          f"AoP {hull['aop_err_deg']:.1f}; fit: MAE {fit['normal_mae_deg']:.2f} chamfer_rel {fit['chamfer_rel']:.4f} "
+          f"psnr {fit['psnr_s0']:.2f} AoP {fit['aop_err_deg']:.1f}")
+    return hull, fit
+
+
+def test_blob_round_trip_beats_the_visual_hull(hull_and_fit):
+    """Training must beat the opaque visual hull it starts from (diffuse only, no training) in normals,
+    appearance and polarization: the honest baseline (the official-style opacity-0.1 seeds with an
+    untrained environment are far weaker and would prove little)."""
+    hull, fit = hull_and_fit
+    # measured (2 cores): hull MAE 6.72°, chamfer_rel 0.0065, PSNR 16.2, AoP 47.5°;
+    # fit MAE 5.2°, chamfer_rel 0.018, PSNR 24.0
     assert fit["normal_mae_deg"] < 15.0
-    assert fit["normal_mae_deg"] < 0.75 * init["normal_mae_deg"]
+    assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
-    assert fit["chamfer_rel"] < 0.5 * init["chamfer_rel"]
-    assert fit["psnr_s0"] > init["psnr_s0"] + 5
+    assert fit["psnr_s0"] > hull["psnr_s0"] + 5
+    assert fit["aop_err_deg"] < hull["aop_err_deg"] - 10
+
+
+@pytest.mark.xfail(strict=True, reason="known gap (docs/roundtrip.md): on convex objects the fitted surface's "
+                   "Chamfer distance is worse than the visual hull's (blob 64²: 0.018 vs 0.0065)")
+def test_blob_fit_surface_is_no_worse_than_the_visual_hull(hull_and_fit):
+    hull, fit = hull_and_fit
+    assert fit["chamfer_rel"] <= hull["chamfer_rel"]
 
 
 def _flip_s2(src: Path, dst: Path) -> None:
