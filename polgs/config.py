@@ -58,6 +58,7 @@ class FitConfig:
     densify: DensifyConfig = field(default_factory=DensifyConfig)
     mesh: Literal["tsdf", "poisson", "none"] = "tsdf"  # meshing of the rendered depth into run/mesh.ply
     mesh_resolution: int = 256  # TSDF voxels along the object's longest side
+    mesh_depth: Literal["mean", "median"] = "mean"  # depth fused into the mesh: alpha-weighted mean, or where T first drops below 0.5 (2DGS; measured worse at 128², docs/roundtrip.md)
     checkpoint_every: int = 500  # iterations between checkpoints (also written on Ctrl-C / SIGTERM)
     log_every: int = 50  # iterations between progress/log lines
     resume: bool = False  # continue from run/checkpoint.npz
@@ -172,7 +173,7 @@ RULES: dict[str, tuple] = {
     "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),
     "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1), "log_every": _int(1), "resume": ("bool",),
     "lobe": ("choice",), "env_activation": ("choice",), "pol_loss": ("choice",), "lambda_aop": _num(0),
-    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True), "lr_roughness": _num(0),
+    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True), "mesh_depth": ("choice",), "lr_roughness": _num(0),
 }
 DENSIFY_RULES: dict[str, tuple] = {
     "start": _int(0), "stop": _int(0, none=True), "interval": _int(1), "grad_threshold": _num(0),

@@ -306,7 +306,7 @@ class Trainer:
     def load_checkpoint(self, path: Path | None = None) -> int:
         path = path or self.out / "checkpoint.npz"
         data, meta = runinfo.open_checkpoint(path, self.dataset_fp)  # refuses another dataset's checkpoint
-        host = {k: data[f"model.{k}"] for k in GROUPS}
+        host = {k: data[f"model.{k}"] for k in GROUPS if f"model.{k}" in data.files}  # older runs lack some
         self.model.load_host(host)
         env = backend.device(data["envmap"])
         dr.enable_grad(env)

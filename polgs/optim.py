@@ -95,6 +95,11 @@ class Adam:
 
     def load_state(self, state: dict[str, np.ndarray]) -> None:
         for k in self.params:
+            if f"m.{k}" not in state:  # a group older checkpoints lack (roughness): fresh moments
+                self.m[k] = dr.zeros(backend.ad().Float, dr.width(self.params[k]))
+                self.v[k] = dr.zeros(backend.ad().Float, dr.width(self.params[k]))
+                self.t[k] = 0
+                continue
             self.m[k] = backend.device(state[f"m.{k}"])
             self.v[k] = backend.device(state[f"v.{k}"])
             self.t[k] = int(state[f"t.{k}"])

@@ -40,6 +40,8 @@ class ReferenceOutput:
     radii: torch.Tensor  # [N] float pixels, 0 where invisible
     ambiguous: torch.Tensor  # [H, W] bool: a discrete decision (1/255, 0.99, T cut, depth clamp) is near its threshold
     stopped: torch.Tensor  # [H, W] bool: the pixel ended early on the T < 1e-4 rule
+    median_depth: torch.Tensor | None = None  # [H, W] depth where T first drops below 0.5 (0: never)
+    median_ambiguous: torch.Tensor | None = None  # [H, W] bool: some T is near 0.5 (the median could flip)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -139,6 +141,9 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
     F = torch.zeros(H, W, C, dtype=dt)
     D = torch.zeros(H, W, dtype=dt)
     Nrm = torch.zeros(H, W, 3, dtype=dt)
+    MD = torch.zeros(H, W, dtype=dt)
+    crossed = torch.zeros(H, W, dtype=torch.bool)
+    amb_md = torch.zeros(H, W, dtype=torch.bool)
     for i in order.tolist():
         if not bool(pr["visible"][i]):
             continue
@@ -167,11 +172,16 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
         F = F + wk[..., None] * features[i]
         D = D + wk * depth
         Nrm = Nrm + wk[..., None] * pr["normal"][i]
+        with torch.no_grad():
+            cross = ok & ~crossed & (test_T < 0.5)
+            MD = torch.where(cross, depth.detach(), MD)
+            crossed |= cross
+            amb_md |= ok & ((test_T - 0.5).abs() < band * 0.5)
         T = torch.where(ok, test_T, T)
     if background is not None:
         bg = torch.as_tensor(np.asarray(background, dtype=np.float64), dtype=dt).reshape(C)
         F = F + T[..., None] * bg
-    return ReferenceOutput(F, 1 - T, D, Nrm, pr["visible"], pr["radii"], amb, done)
+    return ReferenceOutput(F, 1 - T, D, Nrm, pr["visible"], pr["radii"], amb, done, MD, amb | amb_md)
 
 
 def render_reference_tiled(camera: Camera, means, quats, scales, opacities, features, tile: int = 8,

@@ -269,9 +269,11 @@ def test_culled_equals_unculled(backend, seed):
     (fr, gr, er, dr_), (fe, ge, ee, de) = res["rect"], res["ellipse"]
     for x, y in zip(fr, fe):
         np.testing.assert_array_equal(x, y)
+    # gradients are summed with multi-threaded float atomics, whose order varies run to run (measured up to
+    # 3.7e-5 relative on one element under load): 1e-4, still far below any culling error
     for x, y in zip(gr, ge):
-        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6 * np.abs(x).max())
-    np.testing.assert_allclose(dr_, de, rtol=1e-5, atol=1e-6 * np.abs(dr_).max())
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6 * np.abs(x).max())
+    np.testing.assert_allclose(dr_, de, rtol=1e-4, atol=1e-6 * np.abs(dr_).max())
     assert ee <= 0.85 * er, f"ellipse culling kept {ee} of {er} pairs"
 
 

@@ -99,6 +99,7 @@ class RenderMeta:
     n_entries: int = 0  # number of (tile, surfel) pairs
     projected: Projected | None = None
     bins: Bins | None = None
+    cam: CameraParams | None = None
     _xy_grad: object = field(default=None, repr=False)
 
     def _add_xy_grad(self, g) -> None:
@@ -129,6 +130,22 @@ class RenderOutput:
     def normalized_depth(self, eps: float = 1e-6):
         """depth / max(alpha, eps) (expected depth of the visible surface)."""
         return self.depth / dr.maximum(self.alpha, eps)
+
+    def median_depth(self, level: float = 0.5):
+        """TensorXf [H, W], no gradient: the depth at which the transmittance first drops below `level`
+        (2DGS's median depth; 0 where alpha never reaches 1 - level). For meshing: unlike the expected
+        depth it is not pulled behind the surface by what a semi-transparent front lets through."""
+        from ._kernels import median_depth_kernel, pack, per_entry
+
+        m = _b.ad()
+        meta, W, H = self.meta, self.meta.width, self.meta.height
+        P, bins = meta.projected, meta.bins
+        if P is None or bins is None or meta.cam is None or bins.n_entries == 0:
+            return dr.zeros(m.TensorXf, (H, W))
+        with dr.suspend_grad():
+            G, _ = pack(P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, m.Float(0.0), 0, bins.order)
+            d = median_depth_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
+        return m.TensorXf(d, (H, W))
 
 
 def _check_finite(name, arr) -> None:
@@ -244,6 +261,6 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
             proj.visible)
     bins = bin_tiles(proj, cam, cull)
     meta = RenderMeta(radii=proj.radius, visible=proj.visible, width=cam.width, height=cam.height,
-                      n_entries=bins.n_entries, projected=proj, bins=bins)
+                      n_entries=bins.n_entries, projected=proj, bins=bins, cam=cam)
     f, a, d, n = rasterize(proj, bins, cam, features, background, meta)
     return RenderOutput(f, a, d, n, meta)

@@ -232,6 +232,55 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
     return (out_f, out_a, out_d, out_n), (T_fin, last_all, tile_last)
 
 
+def median_depth_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
+    """Forward only, no AD: per pixel, the depth of the surfel at which the transmittance first falls
+    below `level` (2DGS's median depth: the first surface the ray mostly stops at, instead of the alpha-
+    weighted mean that mixes a semi-transparent front with what lies behind it); 0 where it never does.
+    Same compositing rules as forward_kernel (order, ALPHA_MIN/MAX, the T_MIN stop); G as there."""
+    m = _b.ad()
+    U, Fl = m.UInt32, m.Float
+    K = _k(0)
+    tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
+    start = dr.gather(U, bins.start, tile)
+    end = dr.gather(U, bins.end, tile)
+
+    def cond(i, S):
+        live = m.Bool(False)
+        for st in S:
+            live = live | ~st[1]
+        return (i < end) & live
+
+    def body(i, S):
+        s4 = i * 4
+        g0 = dr.gather(m.Array4f, G, s4)
+        g1 = dr.gather(m.Array4f, G, s4 + 1)
+        g2 = dr.gather(m.Array4f, G, s4 + 2)
+        S = [list(st) for st in S]
+        for k, pk in enumerate(pixs):
+            T, done, md = S[k]
+            _, _, _, _, _, alpha, ok = _surfel_alpha(g0, g1, pk["fpx"], pk["fpy"])
+            tT = T * (1.0 - alpha)
+            ok = ok & ~done
+            stop = ok & (tT < T_MIN)  # forward_kernel drops this surfel and stops
+            ok = ok & ~stop
+            cross = ok & (tT < level)
+            d, _ = _surfel_depth(g1, g2, pk["rx"], pk["ry"])
+            S[k] = [dr.select(ok, tT, T), done | stop | cross, dr.select(cross, d, md)]
+        return i + 1, S
+
+    S0 = [[Fl(1.0), ~pk["inside"], Fl(0.0)] for pk in pixs]
+    _, S = dr.while_loop(state=(U(start), S0), cond=cond, body=body)
+    out = dr.zeros(Fl, cam.H * cam.W)
+
+    def write(pix, inside, S):
+        for k in range(K):
+            dr.scatter(out, S[k][2], pix[k], active=inside[k])
+
+    _fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["inside"] for pk in pixs], S)
+    dr.eval(out)
+    return out
+
+
 def _capacity(n: int) -> int:
     """Smallest 2^k or 1.5 * 2^k >= n (at least 1024)."""
     c = 1024

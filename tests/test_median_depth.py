@@ -1,0 +1,60 @@
+"""The rasterizer's median depth (forward only, for meshing) against the float64 reference."""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from polgs import backend as B
+from polgs.raster import render
+from raster_reference import render_reference
+from raster_scenes import random_scene, to_drjit, to_torch
+
+
+@pytest.fixture(params=["llvm", "cuda"])
+def backend(request):
+    if request.param == "cuda" and not dr.has_backend(dr.JitBackend.CUDA):
+        pytest.skip("Dr.Jit CUDA backend not available on this machine")
+    prev = B.backend()
+    B.set_backend(request.param)
+    yield request.param
+    B.set_backend(prev)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4])
+def test_median_depth_matches_reference(backend, seed):
+    scene = random_scene(seed, n=40)
+    out = render(scene[0], *to_drjit(*scene[1:]))
+    ref = render_reference(scene[0], *to_torch(*scene[1:]))
+    H, W = scene[0].height, scene[0].width
+    md = np.asarray(out.median_depth().array).reshape(H, W)
+    rmd = ref.median_depth.numpy()
+    ok = ~ref.median_ambiguous.numpy()
+    assert (rmd[ok] > 0).sum() > 20  # the scenes have pixels where the ray mostly stops
+    np.testing.assert_allclose(md[ok], rmd[ok], rtol=1e-4, atol=1e-5)
+    alpha = ref.alpha.detach().numpy()
+    assert np.all(md[ok & (alpha < 0.5 - 1e-3)] == 0)  # never crossed: no median
+
+
+def test_median_depth_is_the_front_surface(backend):
+    """Two parallel disks, the front one semi-transparent (alpha ~0.6): the expected depth lies between
+    them, the median depth on the front sheet."""
+    from polgs.camera import Camera
+
+    m = B.ad()
+    K = np.array([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]])
+    cam = Camera(K=K, w2c=np.eye(4), width=32, height=32)
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 3.0]])  # one wide disk per sheet
+    n = 2
+    op = np.array([0.6, 0.99])
+    means = m.Array3f(*[m.Float(pts[:, i]) for i in range(3)])
+    quats = m.Array4f(m.Float(np.ones(n)), m.Float(np.zeros(n)), m.Float(np.zeros(n)), m.Float(np.zeros(n)))
+    scales = m.Array2f(m.Float(np.full(n, 0.5)), m.Float(np.full(n, 0.5)))
+    feats = m.TensorXf(np.zeros((n, 3), np.float32))
+    out = render(cam, means, quats, scales, m.Float(op), feats)
+    c = slice(14, 18)  # the centre, where the front disk's alpha is ~0.6
+    md = np.asarray(out.median_depth().array).reshape(32, 32)[c, c]
+    ed = np.asarray(out.normalized_depth().array).reshape(32, 32)[c, c]
+    np.testing.assert_allclose(md, 2.0, rtol=1e-4)
+    assert np.all(ed > 2.05)  # the expected depth is pulled behind the front sheet
