@@ -1,11 +1,14 @@
 """PANDORA layout: RGBE codec, round trip through the writer, and a hand-made fixture."""
 
+import warnings
+
 import numpy as np
 import pytest
 
 from polgs.camera import intrinsics_from_fov, look_at
 from polgs.dataset import DatasetError
 from polgs.interop.codecs import read_hdr, write_hdr, write_png
+from polgs.interop.nersp import write_nersp
 from polgs.interop.pandora import read_pandora, write_pandora
 
 from interop_data import make_dataset
@@ -155,3 +158,32 @@ def test_pandora_flavor_is_what_the_official_loader_reads(tmp_path):
         assert all((np.abs(v["s"][k] - want[k]) <= tol).all() for k in range(3))
     back = read_pandora(tmp_path / "pan")  # and our reader takes it too
     assert [b.camera.width for b in back.views] == [153] * len(ds) and (back.mask(2) == ds.mask(2)).all()
+
+
+@pytest.mark.parametrize("write, own", [(write_pandora, "pandora"), (write_nersp, None)])
+def test_writers_share_one_argument_check(tmp_path, write, own):
+    """Both writers start with interop._common.start_export: a bad frame or flavor is one ValueError naming
+    the option, before anything is written; the options are keyword-only; differing intrinsics warn (not for
+    PANDORA's own flavor, whose loader keeps every view's K)."""
+    ds = make_dataset(tmp_path / "ds")
+    with pytest.raises(ValueError, match="frame must be one of .*'sensor'"):
+        write(ds, tmp_path / "a", frame="sensor")
+    with pytest.raises(ValueError, match="flavor must be one of .*'colmap'"):
+        write(ds, tmp_path / "b", flavor="colmap")
+    if own is None:  # NeRSP has no PANDORA flavor (it was a KeyError)
+        with pytest.raises(ValueError, match="flavor must be one of"):
+            write(ds, tmp_path / "c", flavor="pandora")
+    assert not any((tmp_path / d).exists() for d in "abc")
+    with pytest.raises(TypeError):
+        write(ds, tmp_path / "d", "camera")
+    with pytest.warns(UserWarning, match="different intrinsics"):  # make_dataset: two principal points
+        write(ds, tmp_path / "e")
+    if own:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", "views have different intrinsics")
+            write(ds, tmp_path / "f", flavor=own)
+    for v in ds.views:
+        v.camera.K[:] = ds.views[0].camera.K
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", "views have different intrinsics")
+        write(ds, tmp_path / "g")

@@ -20,30 +20,51 @@ def save_npy(path: Path, array: np.ndarray) -> None:
     write_atomic(path, _write)
 
 
-def export_cameras(ds, frame: str, bbox=None) -> tuple[list[Camera], np.ndarray, np.ndarray]:
-    """(cameras, scale_mat, world z axis of the normalised world) for writing `ds` in a foreign layout
-    whose Stokes are stored in `frame`; bbox (default: the dataset's meta bbox) sizes the scale_mat."""
-    from .frames import FRAMES, world_z_axis
+def start_export(ds, out, frame: str, flavor: str, flavors, bbox=None, shared_k: bool = True
+                 ) -> tuple[Path, np.ndarray, np.ndarray]:
+    """The checks and set-up every foreign-layout writer starts with: (out folder, scale_mat, world z axis
+    of the normalised world). `frame` must be one of frames.FRAMES and `flavor` one of `flavors`
+    (ValueError naming the option); bbox (default: the dataset's meta bbox) sizes the scale_mat; with
+    `shared_k` a warning says that the views' intrinsics differ (NeRSP's loader takes view 0's K)."""
+    from .frames import check_frame, world_z_axis
     from .idr import scale_mat_for
 
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    check_frame(frame)
+    if flavor not in flavors:
+        raise ValueError(f"flavor must be one of {tuple(flavors)}, got {flavor!r}")
     cams = [v.camera for v in ds.views]
-    if any(not np.allclose(c.K, cams[0].K) for c in cams):
+    if shared_k and any(not np.allclose(c.K, cams[0].K) for c in cams):
         warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
     S = scale_mat_for(cams, bbox if bbox is not None else ds.meta.get("bbox"))
-    return cams, S, world_z_axis(S)
+    return Path(out), S, world_z_axis(S)
 
 
-def export_view_camera(arrays: dict, i: int, camera: Camera, scale_mat: np.ndarray, frame: str, z, mask) -> int:
-    """Add view i's world_mat_i / scale_mat_i to `arrays`; the number of masked pixels whose `frame` is
-    undefined there (world_z frame looking along z; 0 for the other frames)."""
+def export_view_camera(arrays: dict, key: str, camera: Camera, scale_mat: np.ndarray, frame: str, z, mask) -> int:
+    """Add a view's world_mat_<key> / scale_mat_<key> to `arrays`; the number of masked pixels whose
+    `frame` is undefined there (world_z frame looking along z; 0 for the other frames)."""
     from .frames import rotation_to_frame
     from .idr import world_mat
 
-    arrays[f"world_mat_{i}"] = world_mat(camera)
-    arrays[f"scale_mat_{i}"] = scale_mat
+    arrays[f"world_mat_{key}"] = world_mat(camera)
+    arrays[f"scale_mat_{key}"] = scale_mat
     return int(rotation_to_frame(camera, frame, z)[1][mask].sum()) if frame == "world_z" else 0
+
+
+def write_azimuth_maps(paths, azimuth: np.ndarray, mask: np.ndarray) -> None:
+    """NeRSP/MVAS `input_azimuth_maps` PNGs: 16-bit RGBA, RGB = azimuth·65535/π (0 off the mask),
+    alpha = mask; the same image to every path."""
+    from .codecs import write_png
+
+    a16 = np.round(np.where(mask, azimuth, 0.0) / np.pi * 65535).astype(np.uint16)
+    rgba = np.stack([a16, a16, a16, np.where(mask, 65535, 0).astype(np.uint16)], -1)
+    for p in paths:
+        write_png(p, rgba)
+
+
+def preview_white(s0: np.ndarray, mask: np.ndarray) -> float:
+    """The white point of the previews: the 99th percentile of s0 [H, W, C] inside the mask (1 if empty)."""
+    inside = to_rgb3(s0)[mask]
+    return float(np.percentile(inside, 99)) if inside.size else 1.0
 
 
 def save_npz(path: Path, arrays: dict) -> None:

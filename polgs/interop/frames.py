@@ -35,6 +35,13 @@ from ..stokes import frame_rotation_angle, rotate_stokes
 Frame = Literal["world_z", "camera", "ours"]
 FRAMES = ("world_z", "camera", "ours")
 
+
+def check_frame(frame: str) -> Frame:
+    """`frame` if it is one of FRAMES, else ValueError naming the option (every reader and writer checks here)."""
+    if frame not in FRAMES:
+        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    return frame
+
 _DEGENERATE = 1e-6
 
 
@@ -51,6 +58,7 @@ def world_z_axis(scale_mat: np.ndarray | None = None) -> np.ndarray:
 
 def frame_axis(camera: Camera, frame: Frame, z_axis=(0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
     """First axis a [H, W, 3] of `frame` at every pixel of `camera`, and a bool [H, W] of degenerate pixels."""
+    check_frame(frame)
     _, d = camera.pixel_rays()
     o = -d
     if frame == "ours":
@@ -58,11 +66,9 @@ def frame_axis(camera: Camera, frame: Frame, z_axis=(0.0, 0.0, 1.0)) -> tuple[np
         return x, np.zeros(d.shape[:2], bool)
     if frame == "world_z":
         a = np.cross(np.asarray(z_axis, float), o)
-    elif frame == "camera":
+    else:  # camera
         r1 = camera.w2c[0, :3]
         a = r1 - np.sum(r1 * o, -1, keepdims=True) * o
-    else:
-        raise ValueError(f"unknown Stokes frame {frame!r}; expected one of {FRAMES}")
     n = np.linalg.norm(a, axis=-1, keepdims=True)
     bad = n[..., 0] < _DEGENERATE
     a = np.where(bad[..., None], 0.0, a / np.maximum(n, _DEGENERATE))

@@ -36,24 +36,27 @@ from ..dataset import RGB, DatasetError
 from ..stokes import aop
 from ._common import (
     aop_direction,
-    export_cameras,
     export_view_camera,
     image_azimuth,
     int_stems,
     preview_u8,
+    preview_white,
     save_json,
     save_npy,
     save_npz,
+    start_export,
     to_rgb3,
+    write_azimuth_maps,
 )
 from .codecs import read_png, write_png
-from .frames import FRAMES, Frame, from_frame, to_frame, world_z_axis
+from .frames import check_frame, Frame, from_frame, to_frame, world_z_axis
 from .idr import read_cameras_npz
 from .memory import MemoryDataset, MemoryView, bbox_from_scale_mat, has_kind
 
 LAYOUT = "nersp"
 
 Flavor = Literal["both", "nersp", "polgs"]
+FLAVORS = ("both", "nersp", "polgs")
 
 
 RMVP3D_DIR = "images_stokes"  # RMVP3D: images_stokes/NNNN.npz with S0, S1, S2
@@ -129,8 +132,7 @@ def read_nersp(root: str | os.PathLike, frame: Frame = "world_z", scale: float =
     'camera' (straight from a polarization sensor), or 'ours'. scale multiplies s0..s2 as read.
     """
     root = Path(root)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    check_frame(frame)
     if not is_nersp(root):
         raise DatasetError(f"{root} is not a NeRSP layout (needs s0/, s1/, s2/ with .npy files, or RMVP3D's "
                            f"{RMVP3D_DIR}/NNNN.npz)")
@@ -186,14 +188,8 @@ def azimuth_map(ds, i: int, stokes_ours: np.ndarray | None = None) -> np.ndarray
     return image_azimuth(cam, aop_direction(cam, a))
 
 
-def write_nersp(
-    ds,
-    out: str | os.PathLike,
-    frame: Frame = "world_z",
-    flavor: Flavor = "both",
-    bbox=None,
-    exposure: float = 1.0,
-) -> Path:
+def write_nersp(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavor: Flavor = "both", bbox=None,
+                   exposure: float = 1.0) -> Path:
     """Write a DatasetLike in NeRSP's SMVP3D/RMVP3D layout that the official NeRSP and PolGS loaders read.
 
     frame: the frame to store Stokes in ('world_z' for their models). flavor: 'nersp' writes image/ and
@@ -202,8 +198,7 @@ def write_nersp(
     cameras). exposure multiplies the stored Stokes (PolGS fits s0 with sigmoid colours: keep s0 <~ 1).
     Views are renamed 0000, 0001, ... in dataset order. Returns the output folder.
     """
-    out = Path(out)
-    _, S, z = export_cameras(ds, frame, bbox)
+    out, S, z = start_export(ds, out, frame, flavor, FLAVORS, bbox)
     img_dirs = {"both": ["image", "train"], "nersp": ["image"], "polgs": ["train"]}[flavor]
     az_dirs = {"both": ["input_azimuth_maps", "train_input_azimuth_maps"], "nersp": ["input_azimuth_maps"],
                "polgs": ["train_input_azimuth_maps"]}[flavor]
@@ -216,20 +211,14 @@ def write_nersp(
         for k in range(3):
             save_npy(out / f"s{k}" / f"{stem}.npy", to_rgb3(s[k]).astype(np.float32))
         mask = np.asarray(ds.mask(i), bool)
-        az = azimuth_map(ds, i, s_ours)
-        a16 = np.round(np.where(mask, az, 0.0) / np.pi * 65535).astype(np.uint16)
-        rgba = np.stack([a16, a16, a16, np.where(mask, 65535, 0).astype(np.uint16)], -1)
-        for d in az_dirs:
-            write_png(out / d / f"{stem}.png", rgba)
-        if white is None:
-            inside = to_rgb3(s[0])[mask]
-            white = float(np.percentile(inside, 99)) if inside.size else 1.0
+        write_azimuth_maps([out / d / f"{stem}.png" for d in az_dirs], azimuth_map(ds, i, s_ours), mask)
+        white = preview_white(s[0], mask) if white is None else white
         prev = preview_u8(s[0], white)
         for d in img_dirs:
             write_png(out / d / f"{stem}.png", prev)
         if has_kind(ds, i, "normal"):
             save_npy(out / "normal" / f"{stem}.npy", np.asarray(ds.normal(i), np.float32))
-        degenerate += export_view_camera(arrays, i, v.camera, S, frame, z, mask)
+        degenerate += export_view_camera(arrays, str(i), v.camera, S, frame, z, mask)
     save_npz(out / "cameras.npz", arrays)
     save_json(out / "polgs_export.json", {
         "written_by": "polgs.interop.write_nersp", "layout": LAYOUT, "stokes_frame": frame,

@@ -40,10 +40,11 @@ from typing import Literal
 import numpy as np
 
 from ..dataset import RGB, DatasetError
-from ._common import preview_u8, save_json, save_npz, to_rgb3
+from ._common import (export_view_camera, preview_u8, preview_white, save_json, save_npz, start_export, to_rgb3,
+                      write_azimuth_maps)
 from .codecs import read_hdr, read_png, write_hdr, write_png
-from .frames import FRAMES, Frame, from_frame, rotation_to_frame, to_frame, world_z_axis
-from .idr import read_cameras_npz, scale_mat_for, world_mat
+from .frames import check_frame, Frame, from_frame, to_frame, world_z_axis
+from .idr import read_cameras_npz
 from .memory import MemoryDataset, MemoryView, bbox_from_scale_mat
 from .nersp import azimuth_map
 
@@ -100,8 +101,7 @@ def read_pandora(root: str | os.PathLike, frame: Frame = "world_z", scale: float
     input_azimuth_maps/ or train_input_azimuth_maps/; without any, every pixel (meta says so).
     """
     root = Path(root)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    check_frame(frame)
     sdir = _stokes_dir(root)
     if sdir is None:
         raise DatasetError(f"{root} is not a PANDORA layout (needs images_stokes/ or train_images_stokes/ "
@@ -153,6 +153,7 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 
 
 Flavor = Literal["both", "nersp", "polgs", "pandora"]
+FLAVORS = ("both", "nersp", "polgs", "pandora")
 PANDORA_SENSOR = (2448, 2048)  # W, H that PANDORA dataio/Ours.py assumes (raw_H, raw_W = 2048, 2448)
 
 
@@ -176,31 +177,16 @@ def _object_points(ds, n_max: int = 20000) -> np.ndarray:
     return pts.astype(np.float32)
 
 
-def write_pandora(
-    ds,
-    out: str | os.PathLike,
-    frame: Frame = "world_z",
-    flavor: Flavor = "both",
-    bbox=None,
-    exposure: float = 1.0,
-) -> Path:
+def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavor: Flavor = "both", bbox=None,
+                     exposure: float = 1.0) -> Path:
     """Write a DatasetLike as PANDORA Stokes HDRs with the folder names NeRSP ('nersp') and/or PolGS
     ('polgs') read for PANDORA objects; 'both' (default) writes both (HDRs hard-linked when possible).
 
     s0 ≥ 0 and s0 ± s1, s0 ± s2 ≥ 0 for physical Stokes; negative values (noise) are clamped by RGBE and
     counted in polgs_export.json. RGBE keeps about 2^-8 of each pixel's largest channel.
     """
-    out = Path(out)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
-    cams = [v.camera for v in ds.views]
-    if flavor != "pandora" and any(not np.allclose(c.K, cams[0].K) for c in cams):
-        warnings.warn("views have different intrinsics; NeRSP's loader uses view 0's K for all views")
-    S = scale_mat_for(cams, bbox if bbox is not None else ds.meta.get("bbox"))
-    z = world_z_axis(S)
-    if flavor not in ("both", "nersp", "polgs", "pandora"):
-        raise ValueError(f"flavor must be both, nersp, polgs or pandora, got {flavor!r}")
-    own = flavor == "pandora"  # PANDORA's loader: 1-based names everywhere
+    own = flavor == "pandora"  # PANDORA's loader: 1-based names everywhere, its own K per view
+    out, S, z = start_export(ds, out, frame, flavor, FLAVORS, bbox, shared_k=not own)
     W, H = ds.views[0].camera.width, ds.views[0].camera.height
     if own and (PANDORA_SENSOR[0] * H != PANDORA_SENSOR[1] * W or PANDORA_SENSOR[1] % H):
         warnings.warn(f"PANDORA's loader assumes {PANDORA_SENSOR[0]}x{PANDORA_SENSOR[1]} / downscale; a "
@@ -223,24 +209,14 @@ def write_pandora(
                 _link_or_copy(out / sdirs[0] / f"{nn}_{kind}.hdr", out / d / f"{nn}_{kind}.hdr")
         mask = np.asarray(ds.mask(i), bool)
         if az_dirs:
-            az = azimuth_map(ds, i, s_ours)
-            a16 = np.round(np.where(mask, az, 0.0) / np.pi * 65535).astype(np.uint16)
-            rgba = np.stack([a16, a16, a16, np.where(mask, 65535, 0).astype(np.uint16)], -1)
-            for d in az_dirs:
-                write_png(out / d / f"{stem}.png", rgba)
-        if white is None:
-            inside = s[0][mask]
-            white = float(np.percentile(inside, 99)) if inside.size else 1.0
+            write_azimuth_maps([out / d / f"{stem}.png" for d in az_dirs], azimuth_map(ds, i, s_ours), mask)
+        white = preview_white(s[0], mask) if white is None else white
         for d in img_dirs:
             write_png(out / d / f"{nn if own else stem}.png", preview_u8(s[0], white))
         if own:  # PANDORA reads the alpha of mask/NN.png (> 0.5)
             a8 = np.where(mask, 255, 0).astype(np.uint8)
             write_png(out / "mask" / f"{nn}.png", np.stack([a8, a8, a8, a8], -1))
-        if frame == "world_z":
-            degenerate += int(rotation_to_frame(v.camera, frame, z)[1][mask].sum())
-        key = nn if own else str(i)
-        arrays[f"world_mat_{key}"] = world_mat(v.camera)
-        arrays[f"scale_mat_{key}"] = S
+        degenerate += export_view_camera(arrays, nn if own else str(i), v.camera, S, frame, z, mask)
     save_npz(out / "cameras.npz", arrays)
     if own:
         save_npz(out / "pts3d.npz", {"pts3d": _object_points(ds)})

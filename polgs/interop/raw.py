@@ -53,7 +53,7 @@ from ..camera import Camera
 from ..dataset import RGB, DatasetError
 from ..stokes import stokes_from_polarizer_lsq
 from .codecs import read_png
-from .frames import FRAMES, Frame, from_frame
+from .frames import check_frame, Frame, from_frame
 from .idr import read_cameras_npz
 from .memory import MemoryDataset, MemoryView
 
@@ -236,8 +236,7 @@ def read_raw(
     Arguments override raw.json; frame is the frame the sensor is taken to measure in ('ours', default;
     see the module docstring)."""
     root = Path(root)
-    if frame not in FRAMES:
-        raise ValueError(f"frame must be one of {FRAMES}, got {frame!r}")
+    check_frame(frame)
     if not is_raw(root):
         raise DatasetError(f"{root} is not a raw layout (needs raw/ with .png/.npy mosaics and cameras.npz)")
     cfg = {"pattern": DEFAULT_PATTERN, "demosaic": "bilinear", "color": "mono", "black_level": 0.0,
