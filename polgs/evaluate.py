@@ -1,12 +1,13 @@
 """`polgs eval run/ --gt dataset/`: compare a reconstruction with the dataset's ground truth.
 
 Writes run/metrics.json (protocols in polgs.metrics), a normal-error heat map per view
-(run/eval/<view>_normal_err.png) and a one-page summary (run/eval/summary.html with summary.png).
+(run/eval/<view>_normal_err.png) and a one-page summary (run/eval/summary.html with summary.png: metrics,
+loss curve, config and timing; polgs.summary).
 """
 
 from __future__ import annotations
 
-import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from . import metrics as M
 from .atomic import write_json_atomic
 from .dataset import Dataset, DatasetError
 from .outputs import read_render
+from .summary import write_summary
 
 
 def _heat(err_deg: np.ndarray, mask: np.ndarray, vmax: float = 45.0) -> np.ndarray:
@@ -28,6 +30,7 @@ def _heat(err_deg: np.ndarray, mask: np.ndarray, vmax: float = 45.0) -> np.ndarr
 def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     from PIL import Image
 
+    t0 = time.perf_counter()
     run_dir = Path(run_dir)
     if not (run_dir / "renders").is_dir():
         raise DatasetError(f"{run_dir} has no renders/ (is it the output folder of `polgs fit`?)")
@@ -98,24 +101,5 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     write_json_atomic(run_dir / "metrics.json", out)  # strict JSON: NaN/inf (e.g. PSNR of a perfect s0) -> null
     if tiles:
         Image.fromarray(np.concatenate(tiles, 0)).save(eval_dir / "summary.png")
-    _summary_html(eval_dir / "summary.html", out)
+    write_summary(eval_dir / "summary.html", out, run_dir, eval_seconds=time.perf_counter() - t0)
     return out
-
-
-def _summary_html(path: Path, m: dict) -> None:
-    rows = "".join(f"<tr><td>{k}</td><td>{v:.4g}</td></tr>" for k, v in m.items()
-                   if isinstance(v, float))
-    def f(x, fmt):
-        return "–" if x is None else format(x, fmt)
-
-    views = "".join(f"<tr><td>{p['view']}</td><td>{f(p['normal_mae_deg'], '.2f')}</td><td>{f(p['psnr_s0'], '.2f')}</td>"
-                    f"<td>{f(p['aop_err_deg'], '.2f')}</td><td>{f(p['aop_flip_frac'], '.3f')}</td>"
-                    f"<td>{f(p['dop_err'], '.4f')}</td><td>{f(p['specular_share'], '.3f')}</td></tr>"
-                    for p in m["per_view"])
-    path.write_text(f"""<!doctype html><html><head><meta charset="utf-8"><title>polgs eval</title>
-<style>body{{font-family:sans-serif;margin:2em}} td,th{{padding:2px 10px;text-align:right}}</style></head>
-<body><h1>polgs evaluation</h1><table>{rows}</table>
-<p>Rows of summary.png: GT normals | rendered normals | angular error (blue 0°, red ≥ 45°).</p>
-<img src="summary.png" style="image-rendering:pixelated;width:60%">
-<h2>Per view</h2><table><tr><th>view</th><th>normal MAE °</th><th>PSNR s0</th><th>AoP err °</th>
-<th>AoP flip frac</th><th>DoP err</th><th>specular share</th></tr>{views}</table></body></html>""")

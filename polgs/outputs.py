@@ -2,16 +2,23 @@
 
 run/
   config.json            the resolved FitConfig
+  run.json               dataset fingerprint and render hashes (polgs.runinfo; docs/dataset-format.md)
   log.jsonl              one JSON line per logged iteration
   checkpoint.npz         resumable state
   surfels.ply            surfels in the 3DGS attribute layout (opens in 3DGS viewers)
   envmap.exr             the learned environment, lat-long in polgs.latlong's convention (as the dataset's)
   envmap_mitsuba.exr     the same environment in Mitsuba's lat-long layout (polgs.latlong), for scene.xml
-  mesh.ply               triangle mesh (TSDF fusion of the rendered depth; Poisson as an option)
+  mesh.ply               triangle mesh (TSDF fusion of the rendered depth; Poisson as an option); with
+                         envmap_mitsuba.exr and scene.xml not written under --mesh none
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z, alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
-  fit_summary.json       surfels, train_seconds, iterations, peak_rss_mb (written by `polgs fit`)
+  fit_summary.json       views, surfels, mesh_faces, train_seconds, iterations, peak_rss_mb (`polgs fit`)
+`polgs eval` adds (polgs.evaluate, polgs.summary):
+  metrics.json           the metrics (protocols in polgs.metrics)
+  eval/summary.html      metrics, per-view table, loss curve (log.jsonl), config, timing
+  eval/summary.png       GT normals | rendered normals | angular error, for up to six views
+  eval/<view>_normal_err.png
 """
 
 from __future__ import annotations

@@ -1,8 +1,10 @@
 """The trainer end to end on the analytic sphere: smoke run, resume, NaN stop, bad input, CLI."""
 
 import json
+import re
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -105,6 +107,17 @@ def test_cli_fit_and_eval(sphere, tmp_path):
     m = json.loads((run / "metrics.json").read_text())
     assert 0 <= m["normal_mae_deg"] <= 90 and m["chamfer"] > 0 and len(m["per_view"]) == 4
     assert (run / "eval" / "summary.html").is_file() and (run / "eval" / "000_normal_err.png").is_file()
+    page = (run / "eval" / "summary.html").read_text()  # the page reads the run's log, config and timing
+    assert 'data-series="loss"' in page and "<td>n_init</td><td>500</td>" in page and "training (s)" in page
+    # README's run-folder paragraph names every file the run folder holds
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    previews = re.search(r"<view>_\{([\w,]+)\}\.png", readme).group(1).split(",")
+    for p in run.rglob("*"):
+        if p.is_file():
+            name = re.sub(r"^00\d", "<view>", p.name) if p.parent.name in ("renders", "eval") else p.name
+            kind = re.fullmatch(r"<view>_(\w+)\.png", name)
+            assert (p.parent.name == "renders" and kind and kind.group(1) in previews) or f"`{name}`" in readme \
+                or f"`{p.parent.name}/{name}`" in readme, p.relative_to(run)
 
 
 def test_cli_bad_dataset_is_one_line(tmp_path):
