@@ -36,3 +36,16 @@ def test_cited_docs_and_sections_exist():
             section = " ".join(section.split())  # a citation may wrap across lines
             assert any(h.startswith(section) for h in headings[doc]), f"{name}: no section {section!r} in docs/{doc}"
     assert n_sections >= 8  # the code does cite sections of docs/conventions.md
+
+
+def test_architecture_page_names_every_module_and_only_files_that_exist():
+    """docs/architecture.md stays a true map: every module of polgs/, polgs/raster/, polgs/interop/ and
+    polsynth/ has its line, and every source or test file it names exists."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    modules = [p for d in ("polgs", "polgs/raster", "polgs/interop", "polsynth") for p in (ROOT / d).glob("*.py")
+               if p.name != "__init__.py" or d == "polgs/raster"]
+    missing = [str(p.relative_to(ROOT)) for p in modules if f"`{p.name}`" not in text]
+    assert not missing, f"docs/architecture.md does not name {missing}"
+    cited = set(re.findall(r"`((?:polgs|polsynth|tests)/[\w/]+\.py)", text))
+    assert len(cited) > 30
+    assert not [c for c in cited if not (ROOT / c).is_file()], sorted(c for c in cited if not (ROOT / c).is_file())
