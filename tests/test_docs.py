@@ -21,6 +21,8 @@ def _tracked_text_files():
 def test_no_citation_of_a_file_outside_the_repository():
     citing = {name for name, text in _tracked_text_files() if "DESIGN" + ".md" in text}
     assert citing <= PENDING_DESIGN_CITATIONS, sorted(citing - PENDING_DESIGN_CITATIONS)
+    outside = re.compile(r"\.\./" + r"shared|(?<![\w.])/wo" + "rk/")  # the project's shared folder, the workspace
+    assert not [name for name, text in _tracked_text_files() if outside.search(text)]
 
 
 def test_cited_docs_and_sections_exist():
