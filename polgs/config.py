@@ -2,7 +2,7 @@
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
 published numbers) and the paper's value is named in the field's comment. The polarimetric model departs
-from both where it measured better (lobe, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
+from both where it measured better (lobe, roughness, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
 docs/roundtrip.md); `PRESETS["official"]` restores the official code's choices.
 """
 
@@ -41,7 +41,7 @@ class FitConfig:
     lambda_aop: float = 0.5  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware; 0: off)
     aop_branch: Literal["min", "pbrdf", "specular"] = "min"  # which AoP branch the azimuth loss enforces
     aop_dop_min: float = 0.02  # pixels with GT DoP below this carry no AoP (azimuth loss weight 0)
-    roughness: bool = False  # learned per-surfel GGX roughness picks a pre-filtered cube-map level (mip chain)
+    roughness: bool = True  # learned per-surfel GGX roughness picks a pre-filtered cube-map level (mip chain; official: off)
     lr_roughness: float = 0.01  # learning rate of the roughness logits (with --roughness)
     lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
     threads: int = 0  # Dr.Jit CPU threads (0: all cores); 1 makes LLVM runs bit-reproducible (no atomics races)
@@ -87,7 +87,7 @@ PRESETS: dict[str, dict] = {
     "fast": {"iterations": 3000},
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
-                 "lambda_aop": 0.0, "detach_pol_colors": True},
+                 "lambda_aop": 0.0, "detach_pol_colors": True, "roughness": False},
 }
 
 

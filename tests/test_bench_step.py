@@ -49,7 +49,7 @@ def test_staged_step_equals_trainer_step(sphere, tmp_path):
     # lambda_aop 0: the staged copy's AoP-azimuth stage does not reproduce the trainer's gradient (20 % off in
     # the geometry groups; the trainer's own gradient of that term matches finite differences:
     # tests/test_fit.py::test_azimuth_gradient_matches_finite_differences); open in the session note
-    kw = dict(hull_grid=32, env_resolution=8, warmup=2, iterations=20, lambda_aop=0.0)
+    kw = dict(hull_grid=32, env_resolution=8, warmup=2, iterations=20, lambda_aop=0.0, roughness=True)
     real = bs.make_trainer(sphere, 400, tmp_path / "a", **kw)
     staged = bs.make_trainer(sphere, 400, tmp_path / "b", **kw)
     gr, gs = _capture_grads(real), _capture_grads(staged)

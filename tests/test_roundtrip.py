@@ -57,8 +57,8 @@ def test_blob_round_trip_beats_the_visual_hull(hull_and_fit):
     appearance and polarization: the honest baseline (the official-style opacity-0.1 seeds with an
     untrained environment are far weaker and would prove little)."""
     hull, fit = hull_and_fit
-    # measured (2 cores): hull MAE 6.72°, chamfer_rel 0.0065, PSNR 16.2, AoP 47.5°;
-    # fit MAE 5.2°, chamfer_rel 0.018, PSNR 24.0
+    # measured (2 cores, default with roughness): hull MAE 6.72°, chamfer_rel 0.0065, PSNR 16.2, AoP 47.5°;
+    # fit MAE 5.2°, chamfer_rel 0.018, PSNR 25.4, AoP 7.9°
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -100,8 +100,8 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_small):
     for k, m in (("pol", pol), ("nopol", nopol), ("flipped", bad)):
         print(f"{k}: MAE {m['normal_mae_deg']:.2f} AoP {m['aop_err_deg']:.1f} flip {m['aop_flip_frac']:.3f} "
               f"chamfer_rel {m['chamfer_rel']:.4f}")
-    # measured (2 cores, one thread each): default MAE 5.21°, AoP 7.3°, flip 0.056; --no-pol 8.05°, AoP 23.0°,
-    # flip 0.207; mirrored data: AoP 36.1° against that data (and MAE 16.7° against the true normals)
+    # measured (2 cores, one thread each, roughness on): default MAE 4.87°, AoP 7.0°, flip 0.055; --no-pol 8.77°,
+    # AoP 24.6°, flip 0.218; mirrored data: AoP 36.8° against that data (and MAE 19.5° against the true normals)
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
     assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
     assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0
