@@ -10,7 +10,6 @@ summary.html; bench.json pins the fit options, and a rerun with other options is
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
 import html
@@ -27,9 +26,6 @@ RECORD = "bench_record.json"
 BENCH_JSON = "bench.json"
 COLUMNS = ("name", "status", "views", "width", "height", "normal_mae_deg", "chamfer_rel", "chamfer", "psnr_s0",
            "aop_err_deg", "dop_err", "fit_seconds", "eval_seconds", "peak_rss_mb", "iterations", "surfels", "error")
-# options of `polgs bench` itself; every other parsed option is a `polgs fit` option applied to all datasets
-BENCH_OPTIONS = ("command", "func", "root", "output", "executor", "address", "workers", "threads", "shared_fs",
-                 "retries", "points")
 
 
 class BenchError(ValueError):
@@ -63,9 +59,10 @@ def _peak_rss_mb() -> float:
 
 
 def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict:
-    """`polgs fit dataset -o run` with `fit_options` (resumed from a checkpoint), then the evaluation;
-    writes and returns the run's record."""
-    from .cli import cmd_fit
+    """`polgs fit dataset -o run` with the config `fit_options` (FitConfig.to_json; resumed from a
+    checkpoint), then the evaluation; writes and returns the run's record."""
+    from .cli import Fit, cmd_fit
+    from .config import FitConfig
     from .dataset import load_dataset
     from .evaluate import evaluate
 
@@ -73,8 +70,8 @@ def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict
     run_dir.mkdir(parents=True, exist_ok=True)
     resume = (run_dir / "checkpoint.npz").is_file()
     # the bench owns its run folders: one without a checkpoint (a failed attempt) is emptied and refitted
-    ns = argparse.Namespace(**{"preset": "default", **fit_options}, dataset=dataset, output=run, format=None,
-                            stokes_frame=None, quiet=True, resume=resume, force=not resume)
+    ns = Fit(dataset=dataset, output=run, quiet=True, force=not resume,
+             config=FitConfig.from_json({**fit_options, "resume": resume}))
     log = io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
@@ -156,25 +153,28 @@ def write_tables(out: Path, rows: list[dict], options: dict) -> None:
 
 
 def run_bench(args) -> int:
-    """The `polgs bench` command (args from polgs.cli's bench subparser)."""
+    """The `polgs bench` command (args: polgs.cli.Bench)."""
     import sys
 
     from .executor import ExecutorError, Unit, list_files, pack_files, ray_init, run_units, unpack_files
 
+    from .commandline import UsageError
+
     for name, v in (("--workers", args.workers), ("--threads", args.threads), ("--points", args.points)):
         if v is not None and v < 1:
-            raise BenchError(f"{name} must be at least 1")
+            raise UsageError(f"{name} must be at least 1")
     if args.retries < 0:
-        raise BenchError("--retries must be at least 0")
+        raise UsageError("--retries must be at least 0")
     root = Path(args.root)
     out = Path(args.output) if args.output else root / "bench"
-    fit_options = {k: v for k, v in vars(args).items() if k not in BENCH_OPTIONS}
-    from dataclasses import fields
-
     from .config import FitConfig
 
-    if args.threads and "threads" in {f.name for f in fields(FitConfig)}:  # a fit's own thread option, if any
+    # the config of every fit (`polgs fit`'s flags), pinned in bench.json; threads: each fit's share
+    fit_options = {k: v for k, v in args.config.to_json().items() if k != "resume"}
+    if args.threads:
         fit_options["threads"] = args.threads
+    default = FitConfig().to_json()
+    changed = {k: v for k, v in fit_options.items() if v != default.get(k)}
     datasets = find_datasets(root)
     try:
         (out / "runs").mkdir(parents=True, exist_ok=True)
@@ -217,7 +217,7 @@ def run_bench(args) -> int:
         if value["files"] is not None:
             unpack_files(run, dict(value["files"]), last=lambda n: n == RECORD)
         rows[unit.key] = {"name": unit.key, **value["record"]}
-        write_tables(out, list(rows.values()), fit_options)  # the table grows as fits finish
+        write_tables(out, list(rows.values()), changed)  # the table grows as fits finish
 
     try:
         outcomes = run_units(units, args.executor, workers=args.workers, threads=args.threads, retries=args.retries,
@@ -227,7 +227,7 @@ def run_bench(args) -> int:
     for o in outcomes:
         if not o.ok:
             rows[o.key] = {"name": o.key, "status": "failed", "error": o.errors[-1] if o.errors else "failed"}
-    write_tables(out, list(rows.values()), fit_options)
+    write_tables(out, list(rows.values()), changed)
     bad = [r for r in rows.values() if r["status"] != "done"]
     print(f"polgs bench: {len(rows) - len(bad)} of {len(rows)} datasets done; {out / 'results.md'}, "
           f"{out / 'summary.html'}", file=sys.stderr)

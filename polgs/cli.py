@@ -1,64 +1,173 @@
-"""The `polgs` command: `polgs fit dataset/ -o run/` and `polgs eval run/ --gt dataset/`."""
+"""The `polgs` command: reconstruct (`fit`), evaluate (`eval`), convert and benchmark polarimetric datasets.
+
+Each subcommand is a dataclass below that tyro turns into flags; `polgs fit` embeds the FitConfig
+(polgs/config.py): one flag per field, DensifyConfig's under --densify.*, the help from the field comments,
+defaults shown. `--preset NAME` picks the config the other flags change; `--resume` starts from the config
+the checkpoint was trained with instead. Exit status and error lines: polgs/commandline.py.
+"""
 
 from __future__ import annotations
 
-import argparse
+import dataclasses
 import json
 import math
-import os
 import sys
 import time
+from dataclasses import dataclass, field, fields
 from pathlib import Path
+from typing import Annotated, Literal, Optional
+
+import tyro
+from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
 
 from . import __version__
 from .atomic import clean_stale_parts, write_json_atomic
-from .config import PRESETS, FitConfig, add_config_arguments, config_from_args, preset_config, validate
+from .commandline import UsageError, run, tyro_cli
+from .config import FLAG_NAMES, PRESETS, FitConfig, preset_config, validate
 from .dataset import DatasetError
+from .densify import DensifyConfig
+
+Layout = Optional[Literal["polgs", "nersp", "pandora", "raw"]]
+StokesFrame = Optional[Literal["world_z", "camera", "ours"]]
+Preset = Literal[tuple(PRESETS)]
+Switch = Annotated[bool, FlagCreatePairsOff]  # a flag that turns something on (--force), no --no-force
 
 
-class UsageError(ValueError):
-    """A bad option or option value (exit status 2, as argparse's own errors)."""
+@dataclass
+class FitFlags(FitConfig):
+    """FitConfig as tyro parses it: the fields whose flag config.FLAG_NAMES renames."""
+
+    use_pol: Annotated[bool, arg(name=FLAG_NAMES["use_pol"])] = True  # supervise with s1, s2 (L_pol, the AoP azimuth loss); --no-pol: the paper's "w/o pol" ablation
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line on stderr, not usage + message
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+@dataclass
+class BenchFitFlags(FitFlags):
+    """FitFlags of `polgs bench`: the fit's --threads is the bench's own (each fit's share of the CPUs)."""
+
+    threads: Suppress[int] = 0
+    resume: Suppress[bool] = False  # the bench resumes every unfinished fit that has a checkpoint
 
 
-def _fit_config(args) -> FitConfig:
-    """The FitConfig of this fit: flags on top of the defaults, or (--resume) on top of the config the
-    checkpoint was trained with (config.json when the checkpoint predates storing it)."""
-    from .runinfo import checkpoint_meta
+def as_flags(cfg: FitConfig, cls: type = FitFlags) -> FitFlags:
+    """`cfg` as the dataclass tyro parses, to be the default that flags change."""
+    return cls(**{f.name: getattr(cfg, f.name) for f in fields(FitConfig)})
 
-    out = Path(args.output)
-    base = preset_config(getattr(args, "preset", "default"))
-    if args.resume:
-        ck = out / "checkpoint.npz"
-        if not ck.is_file():
-            raise FileNotFoundError(f"--resume: no checkpoint at {ck}")
-        meta = checkpoint_meta(ck)
-        src, d = (ck, meta.get("config")) if isinstance(meta.get("config"), dict) else (out / "config.json", None)
-        if d is None and src.is_file():
-            try:
-                d = json.loads(src.read_text())
-            except json.JSONDecodeError as e:
-                raise DatasetError(f"{src} is not valid JSON: {e}") from None
-        if d is not None:
-            if not isinstance(d, dict):
-                raise DatasetError(f"{src}: the config must be a JSON object")
-            try:
-                base = FitConfig.from_json(d)
-            except (TypeError, ValueError) as e:
-                raise DatasetError(f"{src}: {e}") from None
+
+def as_config(flags: FitConfig) -> FitConfig:
+    """Parsed flags as the FitConfig they stand for; a bad value is a UsageError naming its flag."""
+    d = {f.name: getattr(flags, f.name) for f in fields(FitConfig)}
+    d["densify"] = DensifyConfig(**dataclasses.asdict(d["densify"]))
     try:
-        cfg = config_from_args(args, base)
-        cfg.resume = bool(args.resume)
-        if args.no_pol:
-            cfg.use_pol = False
-        return validate(cfg)
+        return validate(FitConfig(**d))
     except ValueError as e:
         raise UsageError(str(e)) from None
+
+
+@dataclass
+class Fit:
+    """reconstruct a dataset with PolGS (run options, then the config: polgs/config.py, docs/method.md)"""
+
+    dataset: Annotated[Positional[str], arg(metavar="DATASET")]  # dataset folder (polgs format, or a foreign layout: --format)
+    output: Annotated[str, arg(aliases=("-o",), metavar="RUN")]  # run folder for the outputs
+    format: Layout = None  # dataset layout (None: detected)
+    stokes_frame: StokesFrame = None  # frame of a NeRSP/PANDORA dataset's Stokes (None: world_z, as their code assumes)
+    preset: Preset = "default"  # the config the other flags change: default (256² on 2 cores), fast (the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS code's model and 15k schedule); --resume: the checkpoint's config instead
+    force: Switch = False  # empty a non-empty run folder first (else refuse it)
+    quiet: Switch = False  # no progress bar
+    config: Annotated[FitFlags, arg(name="")] = field(default_factory=FitFlags)
+
+
+@dataclass
+class Convert:
+    """convert a dataset between layouts (polgs, nersp, pandora)"""
+
+    input: Annotated[Positional[str], arg(metavar="INPUT")]  # dataset folder of any known layout
+    output: Annotated[Positional[str], arg(metavar="OUTPUT")]  # folder to write
+    to: Literal["polgs", "nersp", "pandora"]  # layout to write
+    format: Layout = None  # input layout (None: detected)
+    stokes_frame: StokesFrame = None  # frame of a NeRSP/PANDORA input's Stokes (None: world_z)
+    flavor: Literal["both", "nersp", "polgs", "pandora"] = "both"  # folder names: NeRSP's, the official PolGS loader's, or both; pandora (with --to pandora): what PANDORA's own loader reads
+    exposure: float = 1.0  # multiply the written Stokes (keep s0 <~ 1 for PolGS)
+    force: Switch = False  # empty a non-empty output folder first (else refuse it)
+
+
+@dataclass
+class Eval:
+    """metrics of a run against the dataset's ground truth"""
+
+    run: Annotated[Positional[str], arg(metavar="RUN")]  # output folder of `polgs fit`
+    gt: str  # the ground-truth dataset folder
+    points: int = 100_000  # surface samples per mesh for Chamfer
+
+
+@dataclass
+class Bench:
+    """fit and evaluate every dataset of a suite (or a folder of datasets); every `polgs fit` config flag applies to all"""
+
+    root: Annotated[Positional[str], arg(metavar="ROOT")]  # a `polsynth suite` folder (manifest.json) or any folder of datasets
+    output: Annotated[Optional[str], arg(aliases=("-o",), metavar="BENCH")] = None  # bench folder (None: ROOT/bench): results.csv, results.md, summary.html, runs/<dataset>/
+    executor: Literal["local", "ray"] = "local"  # local: a process pool on this machine; ray: one task per dataset on a Ray cluster
+    address: Optional[str] = None  # Ray cluster address (None: start a local Ray cluster)
+    workers: int = 1  # local fits at a time
+    threads: Optional[int] = None  # threads per fit (None: local the CPUs / workers, Ray 1)
+    shared_fs: Switch = False  # Ray tasks read the datasets and write the runs in place instead of moving them through the object store
+    retries: int = 1  # retries of a failed fit before it is reported
+    points: int = 100_000  # surface samples per mesh for Chamfer
+    preset: Preset = "default"  # the config the other flags change (as `polgs fit --preset`)
+    config: Annotated[BenchFitFlags, arg(name="")] = field(default_factory=BenchFitFlags)
+
+
+COMMANDS = {"fit": Fit, "convert": Convert, "eval": Eval, "bench": Bench}
+
+
+def _resume_config(out: Path) -> FitConfig | None:
+    """The config the checkpoint in `out` was trained with (config.json when the checkpoint predates storing
+    it; None when neither has one)."""
+    from .runinfo import checkpoint_meta
+
+    ck = out / "checkpoint.npz"
+    if not ck.is_file():
+        raise FileNotFoundError(f"--resume: no checkpoint at {ck}")
+    meta = checkpoint_meta(ck)
+    src, d = (ck, meta.get("config")) if isinstance(meta.get("config"), dict) else (out / "config.json", None)
+    if d is None and src.is_file():
+        try:
+            d = json.loads(src.read_text())
+        except json.JSONDecodeError as e:
+            raise DatasetError(f"{src} is not valid JSON: {e}") from None
+    if d is None:
+        return None
+    if not isinstance(d, dict):
+        raise DatasetError(f"{src}: the config must be a JSON object")
+    try:
+        return FitConfig.from_json(d)
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{src}: {e}") from None
+
+
+def _parse(name: str, argv: list[str]):
+    """`polgs NAME argv` as its dataclass. The flags change the preset's config, or with --resume (fit) the
+    checkpoint's; `config` of the result is a validated FitConfig."""
+    cls = COMMANDS[name]
+    prog = f"polgs {name}"
+    args = tyro_cli(cls, argv, prog, description=cls.__doc__)
+    if not hasattr(args, "config"):
+        return args
+    flags_cls = type(args.config)
+    base = None
+    if getattr(args.config, "resume", False) and name == "fit":
+        base = _resume_config(Path(args.output))
+    if base is None and args.preset != "default":
+        base = preset_config(args.preset)
+    if base is not None:  # the same flags again, on top of that config
+        default = cls(**{f.name: tyro.MISSING for f in fields(cls) if _required(f)},
+                      config=as_flags(base, flags_cls))
+        args = tyro_cli(cls, argv, prog, default=default, description=cls.__doc__)
+    return dataclasses.replace(args, config=as_config(args.config))
+
+
+def _required(f) -> bool:
+    return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
 def _check_optional_dependencies(cfg: FitConfig) -> None:
@@ -72,23 +181,24 @@ def _check_optional_dependencies(cfg: FitConfig) -> None:
             raise UsageError(f"--mesh {cfg.mesh}: {e}; or pass --mesh none") from None
 
 
-def cmd_fit(args) -> int:
+def cmd_fit(args: Fit) -> int:
+    """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too)."""
     from . import runinfo
     from .fit import Trainer
     from .outputs import write_outputs
 
     out = Path(args.output)
-    if args.resume and args.force:
+    cfg = args.config
+    if cfg.resume and args.force:
         raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
-    cfg = _fit_config(args)
     _check_optional_dependencies(cfg)
-    if not args.resume:
+    if not cfg.resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
         runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
     ds = _open(args.dataset, args.format, args.stokes_frame)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)
-    if args.resume:  # refuse another dataset's checkpoint before anything in the run folder changes
+    if cfg.resume:  # refuse another dataset's checkpoint before anything in the run folder changes
         _, meta = runinfo.open_checkpoint(out / "checkpoint.npz", trainer.dataset_fp)
         runinfo.trim_log(out / "log.jsonl", int(meta["iteration"]))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
@@ -158,127 +268,44 @@ def cmd_eval(args) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="polgs", description=__doc__)
-    p.add_argument("--version", action="version", version=f"polgs {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
-    f = sub.add_parser("fit", help="reconstruct a dataset with PolGS")
-    f.add_argument("dataset", help="dataset folder (polgs format, or a foreign layout with --format)")
-    f.add_argument("-o", "--output", required=True, help="run folder for the outputs")
-    f.add_argument("--format", default=None, choices=["polgs", "nersp", "pandora", "raw"],
-                   help="dataset layout (default: detected)")
-    f.add_argument("--stokes-frame", default=None, choices=["world_z", "camera", "ours"],
-                   help="frame of a NeRSP/PANDORA dataset's Stokes (default world_z, as their code assumes)")
-    f.add_argument("--no-pol", action="store_true",
-                   help="train without the polarization terms (L_pol, AoP azimuth loss): the paper's ablation")
-    f.add_argument("--preset", choices=list(PRESETS), default="default",
-                   help="starting configuration that the other flags change: default (256² on 2 cores), fast "
-                        "(the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS "
-                        "code's model and 15k schedule) (default: default)")
-    f.add_argument("--resume", action="store_true",
-                   help="continue from run/checkpoint.npz (with the checkpoint's config; flags given override it)")
-    f.add_argument("--force", action="store_true", help="empty a non-empty run folder first (default: refuse it)")
-    f.add_argument("--quiet", action="store_true", help="no progress bar")
-    add_config_arguments(f, skip=("resume", "use_pol"))
-    f.set_defaults(func=cmd_fit)
-    c = sub.add_parser("convert", help="convert a dataset between layouts (polgs, nersp, pandora)")
-    c.add_argument("input", help="dataset folder of any known layout")
-    c.add_argument("output", help="folder to write")
-    c.add_argument("--to", required=True, choices=["polgs", "nersp", "pandora"])
-    c.add_argument("--format", default=None, choices=["polgs", "nersp", "pandora", "raw"],
-                   help="input layout (default: detected)")
-    c.add_argument("--stokes-frame", default=None, choices=["world_z", "camera", "ours"],
-                   help="frame of a NeRSP/PANDORA input's Stokes (default world_z)")
-    c.add_argument("--flavor", default="both", choices=["both", "nersp", "polgs", "pandora"],
-                   help="folder names: NeRSP's, the official PolGS loader's, or both; pandora (with --to pandora): "
-                   "what PANDORA's own loader reads")
-    c.add_argument("--exposure", type=float, default=1.0, help="multiply the written Stokes (keep s0 <~ 1 for PolGS)")
-    c.add_argument("--force", action="store_true", help="empty a non-empty output folder first (default: refuse it)")
-    c.set_defaults(func=cmd_convert)
-    e = sub.add_parser("eval", help="metrics of a run against the dataset's ground truth")
-    e.add_argument("run", help="output folder of `polgs fit`")
-    e.add_argument("--gt", required=True, help="the ground-truth dataset folder")
-    e.add_argument("--points", type=int, default=100_000, help="surface samples per mesh for Chamfer")
-    e.set_defaults(func=cmd_eval)
-    b = sub.add_parser("bench", help="fit and evaluate every dataset of a suite (or a folder of datasets)")
-    b.add_argument("root", help="a `polsynth suite` folder (manifest.json) or any folder of datasets")
-    b.add_argument("-o", "--output", default=None, help="bench folder (default ROOT/bench): results.csv, "
-                   "results.md, summary.html, runs/<dataset>/")
-    b.add_argument("--executor", choices=["local", "ray"], default="local",
-                   help="local: a process pool on this machine; ray: one task per dataset on a Ray cluster")
-    b.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray cluster)")
-    b.add_argument("--workers", type=int, default=1, help="local fits at a time (default 1)")
-    b.add_argument("--threads", type=int, default=None,
-                   help="threads per fit (default: local the CPUs / workers, Ray 1)")
-    b.add_argument("--shared-fs", action="store_true", help="Ray tasks read the datasets and write the runs in "
-                   "place instead of moving them through the object store")
-    b.add_argument("--retries", type=int, default=1, help="retries of a failed fit before it is reported")
-    b.add_argument("--points", type=int, default=100_000, help="surface samples per mesh for Chamfer")
-    b.add_argument("--no-pol", action="store_true", help="train every fit without L_pol")
-    add_config_arguments(b, skip=("resume", "use_pol", "threads"))  # --threads above is each fit's budget
-    b.set_defaults(func=cmd_bench)
-    return p
-
-
-def _os_error(e: OSError) -> str:
-    import errno
-
-    where = f"{e.filename}: " if e.filename else ""
-    msg = f"{where}{e.strerror or e}"
-    if e.errno == errno.ENOSPC:
-        msg += (" (every output is written to a temporary sibling and renamed, so a file needs its own size "
-                "free again while it is replaced: a checkpoint needs twice its size)")
-    return msg
-
-
 def cmd_bench(args) -> int:
     from .bench import run_bench
 
     return run_bench(args)
 
 
+def _usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: polgs [--version] [-h] COMMAND ...", "", __doc__.split(chr(10))[0], "", "commands:"]
+    lines += [f"  {n:<{width}}  {c.__doc__.split(' (')[0]}" for n, c in COMMANDS.items()]
+    lines += ["", "polgs COMMAND --help lists its options (and their defaults)."]
+    return "\n".join(lines)
+
+
+def _dispatch(argv: list[str]) -> int:
+    if not argv:
+        raise UsageError(f"a command is required: {', '.join(COMMANDS)} (polgs --help says more)")
+    if argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        print(f"polgs {__version__}")
+        return 0
+    if argv[0] not in COMMANDS:
+        raise UsageError(f"unknown command {argv[0]!r} (choose from {', '.join(COMMANDS)})")
+    args = _parse(argv[0], argv[1:])
+    return {"fit": cmd_fit, "convert": cmd_convert, "eval": cmd_eval, "bench": cmd_bench}[argv[0]](args)
+
+
 def main(argv=None) -> int:
-    """Every failure is one line on stderr: exit 2 for bad options, 1 for bad input or a failed fit,
-    130 for Ctrl-C. POLGS_DEBUG=1 shows tracebacks."""
+    """polgs's exit status and error lines follow polgs/commandline.py (POLGS_DEBUG=1 shows tracebacks)."""
     from .backend import BackendError
     from .fit import TrainingError, TrainingInterrupted
 
-    args = build_parser().parse_args(argv)
-    prefix = f"polgs {args.command}"
-    debug = bool(os.environ.get("POLGS_DEBUG"))
-    try:
-        return args.func(args)
-    except UsageError as e:
-        if debug:
-            raise
-        print(f"{prefix}: error: {e}", file=sys.stderr)
-        return 2
-    except TrainingInterrupted as e:
-        print(f"{prefix}: {e}", file=sys.stderr)
-        return 130
-    except KeyboardInterrupt:
-        print(f"{prefix}: interrupted", file=sys.stderr)
-        return 130
-    except (DatasetError, TrainingError, BackendError, FileNotFoundError, ValueError) as e:
-        if debug:
-            raise
-        print(f"{prefix}: error: {_one_line(e)}", file=sys.stderr)
-        return 1
-    except OSError as e:  # unwritable or full disk, read-only folder, ...
-        if debug:
-            raise
-        print(f"{prefix}: error: {_one_line(_os_error(e))}", file=sys.stderr)
-        return 1
-    except Exception as e:  # a bug or an unforeseen environment problem: still one line by default
-        if debug:
-            raise
-        print(f"{prefix}: internal error: {type(e).__name__}: {_one_line(e)} (POLGS_DEBUG=1 shows the "
-              "traceback)", file=sys.stderr)
-        return 1
-
-
-def _one_line(e) -> str:
-    return " ".join(str(e).split()) or type(e).__name__
+    argv = list(sys.argv[1:] if argv is None else argv)
+    prog = "polgs" + (f" {argv[0]}" if argv and argv[0] in COMMANDS else "")
+    return run(prog, _dispatch, argv, debug_env="POLGS_DEBUG", failures=(DatasetError, TrainingError, BackendError),
+               interrupted=(TrainingInterrupted,))
 
 
 if __name__ == "__main__":

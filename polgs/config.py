@@ -1,4 +1,4 @@
-"""Configuration of `polgs fit` as a dataclass: one documented field per knob, turned into CLI flags.
+"""Configuration of `polgs fit` as a dataclass: one documented field per knob, turned into CLI flags by tyro.
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
 published numbers) and the paper's value is named in the field's comment. The polarimetric model departs
@@ -8,7 +8,6 @@ docs/roundtrip.md); `PRESETS["official"]` restores the official code's choices.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 from dataclasses import dataclass, field, fields
@@ -94,63 +93,22 @@ def preset_config(name: str) -> "FitConfig":
     return FitConfig(**PRESETS[name])
 
 
-def _comments(cls) -> dict[str, str]:
-    """Field comments from the source, used as CLI help (one source of truth for the docs)."""
-    import inspect
-    import re
-
-    out = {}
-    for line in inspect.getsource(cls).splitlines():
-        m = re.match(r"\s+(\w+): [^=]+= .*?#\s*(.*)$", line)
-        if m:
-            out[m.group(1)] = m.group(2)
-    return out
+# ------------------------------------------------------------------------------------ command line
+# polgs.cli has tyro turn the dataclasses into flags: one per field, named as the field with '-' for '_',
+# DensifyConfig's under --densify.*, the help from the field's comment, the default shown. FLAG_NAMES renames
+# a field's flag (polgs.cli.FitFlags applies it); `flag` spells a field's flag for the messages.
+FLAG_NAMES = {"use_pol": "pol"}  # --pol / --no-pol
 
 
-def add_config_arguments(parser: argparse.ArgumentParser, skip: tuple[str, ...] = ()) -> None:
-    """One flag per FitConfig / DensifyConfig field (--no-X for booleans that default on)."""
-    import typing
-
-    for cls, prefix in ((FitConfig, ""), (DensifyConfig, "densify-")):
-        helps = _comments(cls)
-        hints = typing.get_type_hints(cls)
-        for f in fields(cls):
-            if f.name in skip or f.name == "densify":
-                continue
-            flag = "--" + prefix + f.name.replace("_", "-")
-            dest = (prefix.replace("-", "_") + f.name)
-            default = f.default if f.default is not dataclasses.MISSING else None
-            help_ = helps.get(f.name, "")
-            if isinstance(default, bool):
-                parser.add_argument(flag, dest=dest, action=argparse.BooleanOptionalAction, default=None,
-                                    help=f"{help_} (default: {default})")
-            else:
-                hint = hints[f.name]
-                choices = typing.get_args(hint) if typing.get_origin(hint) is Literal else None
-                args_ = [a for a in typing.get_args(hint) if a is not type(None)]  # Optional[X] -> X
-                base = args_[0] if (default is None and len(args_) == 1) else type(default)
-                typ = {int: int, float: float}.get(base, str)
-                parser.add_argument(flag, dest=dest, type=typ, default=None, choices=choices,
-                                    help=f"{help_} (default: {default})")
-
-
-def config_from_args(args: argparse.Namespace, base: FitConfig | None = None) -> FitConfig:
-    """FitConfig with every flag the user gave applied on top of `base` (default config)."""
-    cfg = base or FitConfig()
-    for f in fields(FitConfig):
-        v = getattr(args, f.name, None)
-        if v is not None and f.name != "densify":
-            setattr(cfg, f.name, v)
-    for f in fields(DensifyConfig):
-        v = getattr(args, "densify_" + f.name, None)
-        if v is not None:
-            setattr(cfg.densify, f.name, v)
-    return validate(cfg)
+def flag(name: str, group: str = "") -> str:
+    """The command-line flag of field `name` (of DensifyConfig with group="densify")."""
+    name = name if group else FLAG_NAMES.get(name, name)
+    return "--" + (group + "." if group else "") + name.replace("_", "-")
 
 
 # ------------------------------------------------------------------------------------ validation
-# One rule per field of FitConfig and DensifyConfig, checked when a config is built (config_from_args,
-# FitConfig.from_json); tests/test_config.py checks that every field has one.
+# One rule per field of FitConfig and DensifyConfig, checked when a config is built (polgs.cli's
+# parse, FitConfig.from_json); tests/test_config.py checks that every field has one.
 def _int(lo=None, hi=None, none=False):
     return ("int", lo, hi, none)
 
@@ -219,7 +177,7 @@ def _check(obj, name: str, rule: tuple, flag: str) -> None:
 def validate(cfg: FitConfig) -> FitConfig:
     """Check every field of `cfg` (and cfg.densify); ValueError naming the flag and the key otherwise."""
     for f in fields(FitConfig):
-        _check(cfg, f.name, RULES[f.name], "--" + f.name.replace("_", "-"))
+        _check(cfg, f.name, RULES[f.name], flag(f.name))
     for f in fields(DensifyConfig):
-        _check(cfg.densify, f.name, DENSIFY_RULES[f.name], "--densify-" + f.name.replace("_", "-"))
+        _check(cfg.densify, f.name, DENSIFY_RULES[f.name], flag(f.name, "densify"))
     return cfg

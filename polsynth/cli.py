@@ -1,8 +1,9 @@
 """`polsynth render SCENE.xml -o OUT`: render a ground-truth polarimetric dataset (format v1).
 
-Bad input (missing or malformed XML, unknown plugin, no shapes, unwritable output, bad options)
-prints one `polsynth: error: ...` line on stderr and exits with status 2; no traceback, and no view
-is ever half-written (DatasetWriter writes each view's marker last). Rerunning the same command
+Every failure is one `polsynth: error: ...` line on stderr, never a traceback, and no view is ever
+half-written (DatasetWriter writes each view's marker last). Exit status as `polgs` (polgs/commandline.py):
+2 for a bad option, 1 for bad input (missing or malformed XML, unknown plugin, no shapes, a folder holding
+another render, unwritable output) or a failed render, 130 for Ctrl-C. Rerunning the same command
 resumes: finished views are skipped. `--views-range a:b` renders a shard; the dataset is finalized
 (dataset.json, cameras.npz, mesh.ply, envmap.exr) by whichever run finds every view done.
 `polsynth suite SUITE.toml -o OUT` renders a benchmark suite as such shards (polsynth/suite.py, docs/suites.md).
@@ -10,10 +11,8 @@ resumes: finished views are skipped. `--views-range a:b` renders a shard; the da
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
-import os
 import sys
 import time
 from dataclasses import dataclass
@@ -22,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from polgs.camera import Camera
+from polgs.commandline import Parser, UsageError, run
 from polgs.dataset import DatasetError, DatasetWriter
 
 from . import __version__
@@ -34,14 +34,8 @@ _PINNED = ("scene_sha256", "scene_files_sha256", "variant", "width", "height", "
 MAX_VIEWS = 10000  # orbit rig views (a dataset of more views than this is a typo, not a plan)
 
 
-class CliError(RuntimeError):
-    """Bad command-line input; the message is one line."""
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, not usage + message
-        print(f"polsynth: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+class CliError(UsageError):
+    """A bad option or option value (exit status 2); the message is one line."""
 
 
 def _range(text: str, name: str, cast=float) -> tuple:
@@ -52,10 +46,10 @@ def _range(text: str, name: str, cast=float) -> tuple:
         raise CliError(f"{name} must look like a:b, got {text!r}") from None
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="polsynth", description="Ground-truth polarimetric datasets rendered with Mitsuba 3.")
+def build_parser() -> Parser:
+    p = Parser(prog="polsynth", description="Ground-truth polarimetric datasets rendered with Mitsuba 3.")
     p.add_argument("--version", action="version", version=f"polsynth {__version__}")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = p.add_subparsers(dest="command", required=True, parser_class=Parser)
     r = sub.add_parser("render", help="render SCENE.xml into a dataset folder (resumable)")
     r.add_argument("scene", help="Mitsuba 3 scene XML (meshes resolve relative to its folder)")
     r.add_argument("-o", "--output", required=True, help="dataset folder to write (created; resumed if present)")
@@ -64,8 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--width", type=int, default=None, help="image width (default: the sensors' film, else 256)")
     r.add_argument("--height", type=int, default=None, help="image height (default: the sensors' film, else 256)")
     r.add_argument("--spp", type=int, default=256, help="samples per pixel (256+ for unbiased-looking DoP)")
-    r.add_argument("--variant", default=DEFAULT_VARIANT, help=f"Mitsuba variant (default {DEFAULT_VARIANT}; "
-                   "cuda_ad_spectral_polarized on a GPU, *_mono_polarized for grey)")
+    r.add_argument("--variant", default=DEFAULT_VARIANT, help="Mitsuba variant (cuda_ad_spectral_polarized on a "
+                   "GPU, *_mono_polarized for grey)")
     r.add_argument("--seed", type=int, default=0, help="base seed (render noise and sensor noise)")
     r.add_argument("--max-depth", type=int, default=8, help="path length limit of the path integrator")
     r.add_argument("--views-range", default=None, metavar="A:B", help="render only views A..B-1 (a shard)")
@@ -74,7 +68,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "the Stokes in their world-z frame) for the official NeRSP/PolGS loaders")
     r.add_argument("--split", action="store_true", help="also write diffuse-only and specular-only Stokes")
     r.add_argument("--elevation", default="-10:60", metavar="LO:HI",
-                   help="orbit rig elevation band in degrees (clamped to +-85; default -10:60; write --elevation=-20:70 "
+                   help="orbit rig elevation band in degrees (clamped to +-85; write --elevation=-20:70 "
                    "when LO is negative)")
     r.add_argument("--fov", type=float, default=40.0, help="orbit rig horizontal field of view, degrees")
     r.add_argument("--camera", choices=("ideal", "sensor"), default="ideal",
@@ -109,39 +103,24 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_suite(args) -> int:
-    from .suite import SuiteError, run_suite
+    from .suite import run_suite
 
     for name, v in (("--workers", args.workers), ("--threads", args.threads)):
         if v is not None and v < 1:
             raise CliError(f"{name} must be at least 1")
-    try:
-        return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
-                         address=args.address, shared_fs=args.shared_fs, retries=args.retries,
-                         views_per_unit=args.views_per_unit, dry_run=args.dry_run)
-    except SuiteError as e:
-        raise CliError(str(e)) from None
+    return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
+                     address=args.address, shared_fs=args.shared_fs, retries=args.retries,
+                     views_per_unit=args.views_per_unit, dry_run=args.dry_run)
 
 
 def main(argv: list[str] | None = None) -> int:
+    """polsynth's exit status and error lines follow polgs/commandline.py (POLSYNTH_DEBUG=1 shows tracebacks)."""
     args = build_parser().parse_args(argv)
     from .scene import SceneError
+    from .suite import SuiteError
 
-    try:
-        return args.func(args)
-    except (CliError, SceneError, DatasetError) as e:
-        print(f"polsynth: error: {e}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("polsynth: interrupted; rerun the same command to resume", file=sys.stderr)
-        return 130
-    except Exception as e:  # a bug or an unforeseen environment problem: still one line by default
-        if os.environ.get("POLSYNTH_DEBUG"):
-            raise
-        from .scene import one_line
-
-        print(f"polsynth: internal error: {type(e).__name__}: {one_line(e)} (POLSYNTH_DEBUG=1 shows the "
-              "traceback)", file=sys.stderr)
-        return 1
+    return run("polsynth", args.func, args, debug_env="POLSYNTH_DEBUG", failures=(SceneError, SuiteError, DatasetError),
+               interrupt_note="interrupted; rerun the same command to resume")
 
 
 @dataclass
@@ -197,10 +176,10 @@ def _check_config(root: Path, config: dict) -> None:
         try:
             old = json.loads(path.read_text())
         except json.JSONDecodeError:
-            raise CliError(f"{path} is corrupt; remove it or use a new output folder") from None
+            raise DatasetError(f"{path} is corrupt; remove it or use a new output folder") from None
         diff = [k for k in _PINNED if old.get(k) != config.get(k)]
         if diff:
-            raise CliError(f"{root} holds a render with other settings ({', '.join(diff)}); "
+            raise DatasetError(f"{root} holds a render with other settings ({', '.join(diff)}); "
                            "use the same options or a new output folder")
     else:
         from polgs.atomic import save_json_atomic
@@ -249,9 +228,9 @@ def cmd_render(args) -> int:
     model = _sensor_model(args)
     out = Path(args.output)
     if out.exists() and not out.is_dir():
-        raise CliError(f"output path {out} exists and is not a folder")
+        raise DatasetError(f"output path {out} exists and is not a folder")
     if out.is_dir() and not (out / CONFIG_FILE).is_file() and _has_content(out):
-        raise CliError(f"{out} is not empty and holds no {CONFIG_FILE}, so it is not a polsynth render to resume; "
+        raise DatasetError(f"{out} is not empty and holds no {CONFIG_FILE}, so it is not a polsynth render to resume; "
                        "use a new output folder")
     scene_path = Path(args.scene)
     t0 = time.time()
@@ -285,7 +264,8 @@ def cmd_render(args) -> int:
     todo = [i for i in range(a, b) if not writer.is_done(names[i])]
     skipped = (b - a) - len(todo)
     print(f"polsynth: {loaded.path.name}: {n} views ({plan.source}), {W}x{H}, {args.spp} spp, {args.variant}; "
-          f"rendering {len(todo)} of views {a}:{b}" + (f" ({skipped} already done)" if skipped else ""))
+          f"rendering {len(todo)} of views {a}:{b}" + (f" ({skipped} already done)" if skipped else ""),
+          file=sys.stderr)
     for w in loaded.warnings:
         print(f"polsynth: warning: {w}", file=sys.stderr)
     if todo:
@@ -293,10 +273,10 @@ def cmd_render(args) -> int:
     done = sum(writer.is_done(nm) for nm in names)
     if done < n:
         print(f"polsynth: {n - done} of {n} views remain; run the other shards (or without --views-range) "
-              f"to finish {out}")
+              f"to finish {out}", file=sys.stderr)
         return 0
     _finalize(args, loaded, plan, names, writer, model, config)
-    print(f"polsynth: dataset complete: {out} ({n} views, {time.time() - t0:.1f} s)")
+    print(f"polsynth: dataset complete: {out} ({n} views, {time.time() - t0:.1f} s)", file=sys.stderr)
     return 0
 
 

@@ -609,7 +609,8 @@ def run_suite(suite_path, out, executor="local", workers=None, threads=None, add
     todo_views = sum(b - a for _, _, a, b in units)
     print(f"polsynth suite: {header['name']}: {len(entries)} entries, {total_views} views; {len(units)} units "
           f"({todo_views} views) to render" + (f", {total_views - todo_views} views already done"
-                                              if todo_views < total_views else "") + f"; executor {executor}")
+                                              if todo_views < total_views else "") + f"; executor {executor}",
+          file=sys.stderr)
     if dry_run:
         for e in entries:
             print(f"  {e.name}  seed {e.seed}  {e.n_views} views  {e.render['width']}x{e.render['height']} "
@@ -664,5 +665,6 @@ def run_suite(suite_path, out, executor="local", workers=None, threads=None, add
     if done < len(entries):
         raise SuiteError(f"{len(entries) - done} of {len(entries)} entries unfinished; {len(report)} unit(s) failed "
                          f"after {retries + 1} attempts (see {out / FAILURES}); rerun the same command to resume")
-    print(f"polsynth suite: all {len(entries)} datasets complete in {out} (manifest: {out / MANIFEST})")
+    print(f"polsynth suite: all {len(entries)} datasets complete in {out} (manifest: {out / MANIFEST})",
+          file=sys.stderr)
     return 0

@@ -267,7 +267,7 @@ def test_convert_pandora_round_trip_at_width_256(tmp_path):
     ("--iterations", "-5", "--iterations (iterations) must be at least 0"),
     ("--lr-means", "-1", "--lr-means (lr_means) must be greater than 0"),
     ("--eta", "nan", "--eta"),
-    ("--densify-interval", "0", "--densify-interval"),
+    ("--densify.interval", "0", "--densify.interval"),
 ])
 def test_bad_fit_settings_exit_2_before_reading_the_dataset(tmp_path, flag, value, needle):
     r = polgs("fit", tmp_path / "no-dataset", "-o", tmp_path / "run", flag, value)
@@ -347,9 +347,6 @@ def test_full_disk_message_names_the_file_and_the_space_needed(monkeypatch, caps
 
     monkeypatch.setattr(cli, "cmd_fit", full)
     monkeypatch.delenv("POLGS_DEBUG", raising=False)
-    parser = cli.build_parser()
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
-    parser._subparsers._group_actions[0].choices["fit"].set_defaults(func=full)
     assert cli.main(["fit", str(tmp_path), "-o", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "checkpoint.npz: No space left on device" in err and "twice its size" in err

@@ -38,7 +38,7 @@ def test_end_to_end_subprocess_sensor_camera(tmp_path):
     r = polsynth("render", xml, "-o", tmp_path / "ds", "--views", 2, *SMALL, "--camera", "sensor", "--bits", 8,
                  "--mosaic", "--read-noise", 1.5, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
-    assert "dataset complete" in r.stdout
+    assert "dataset complete" in r.stderr and r.stdout == ""  # status on stderr
     ds = load_dataset(tmp_path / "ds")
     assert len(ds) == 2 and ds.width == 32 and ds.height == 24
     assert ds.meta["camera_model"]["type"] == "sensor" and ds.meta["camera_model"]["bits"] == 8
@@ -59,7 +59,7 @@ def test_resume_skips_done_views_and_redoes_a_missing_marker(tmp_path, capsys):
     assert len(stamps) == 3
     capsys.readouterr()
     assert run_cli("render", xml, "-o", out, "--views", 3, *SMALL) == 0
-    assert "rendering 0 of views 0:3 (3 already done)" in capsys.readouterr().out
+    assert "rendering 0 of views 0:3 (3 already done)" in capsys.readouterr().err
     assert stamps == {p.name: p.stat().st_mtime_ns for p in (out / "stokes").glob("*.exr")}
     (out / "views" / "0001.json").unlink()  # as if the run died after the images, before the marker
     assert run_cli("render", xml, "-o", out, "--views", 3, *SMALL) == 0
@@ -67,8 +67,8 @@ def test_resume_skips_done_views_and_redoes_a_missing_marker(tmp_path, capsys):
     assert now["0000.exr"] == stamps["0000.exr"] and now["0002.exr"] == stamps["0002.exr"]
     assert now["0001.exr"] != stamps["0001.exr"]
     assert len(load_dataset(out)) == 3
-    # other settings into the same folder are refused
-    assert run_cli("render", xml, "-o", out, "--views", 3, "--width", 32, "--height", 24, "--spp", 8) == 2
+    # other settings into the same folder are refused (the folder, not the command line: exit status 1)
+    assert run_cli("render", xml, "-o", out, "--views", 3, "--width", 32, "--height", 24, "--spp", 8) == 1
     assert "other settings (spp)" in capsys.readouterr().err
 
 
@@ -76,12 +76,12 @@ def test_shards_then_finalize(tmp_path, capsys):
     xml = sphere_scene(tmp_path / "s.xml", DIFFUSE_PPLASTIC)
     out = tmp_path / "ds"
     assert run_cli("render", xml, "-o", out, "--views", 4, *SMALL, "--views-range", "2:4") == 0
-    assert "2 of 4 views remain" in capsys.readouterr().out
+    assert "2 of 4 views remain" in capsys.readouterr().err
     assert not (out / "dataset.json").exists()
     with pytest.raises(DatasetError, match="interrupted or sharded"):
         load_dataset(out)
     assert run_cli("render", xml, "-o", out, "--views", 4, *SMALL, "--views-range", "0:2") == 0
-    assert "dataset complete" in capsys.readouterr().out
+    assert "dataset complete" in capsys.readouterr().err
     ds = load_dataset(out)
     assert [v.name for v in ds.views] == ["0000", "0001", "0002", "0003"]
     cams = np.load(out / "cameras.npz")
@@ -124,12 +124,12 @@ def test_bad_input_one_line(tmp_path, case, capsys):
 
 
 def test_bad_input_in_a_subprocess(tmp_path):
-    """The same guarantee for the real process (argparse errors included)."""
+    """The same guarantee for the real process (argparse errors included); bad input exits 1, bad options 2."""
     cases = _bad(tmp_path)
-    for case in ("malformed", "unknown_plugin"):
+    for case, rc in (("malformed", 1), ("unknown_plugin", 1), ("bad_range", 2)):
         r = polsynth("render", *cases[case][0], *SMALL)
         lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-        assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+        assert r.returncode == rc and len(lines) == 1 and "Traceback" not in r.stderr, (case, r.stderr)
     r = polsynth("render", tmp_path / "ok.xml", "-o", tmp_path / "o", "--spp", "many")
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "--spp" in lines[0]

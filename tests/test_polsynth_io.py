@@ -26,9 +26,9 @@ def polsynth(*args, cwd=None):
                           text=True, cwd=cwd or ROOT, env=env)
 
 
-def refused(r, *needles):
+def refused(r, *needles, rc=2):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
-    assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert r.returncode == rc and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
 
@@ -46,7 +46,7 @@ def test_rerun_re_renders_a_truncated_or_deleted_file_and_cleans_debris(tmp_path
     os.utime(debris, (old, old))
     r = polsynth(xml, "-o", out, *SMALL)
     assert r.returncode == 0, r.stderr
-    assert "rendering 2 of views 0:2" in r.stdout and "dataset complete" in r.stdout
+    assert "rendering 2 of views 0:2" in r.stderr and "dataset complete" in r.stderr
     ds = load_dataset(out)
     assert ds.stokes(1).shape == (4, 16, 16, 3) and ds.mask(0).any()
     assert not debris.exists()
@@ -65,11 +65,11 @@ def test_sensor_settings_and_referenced_files_are_pinned(tmp_path):
     out = tmp_path / "ds"
     sensor = ("--camera", "sensor", "--bits", 8)
     r = polsynth(xml, "-o", out, *SMALL, *sensor, "--views-range", "0:1", cwd=tmp_path)
-    assert r.returncode == 0 and "1 of 2 views remain" in r.stdout, r.stderr
-    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--mosaic", cwd=tmp_path), "other settings (mosaic)")
-    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--read-noise", 5, cwd=tmp_path), "sensor_model")
+    assert r.returncode == 0 and "1 of 2 views remain" in r.stderr, r.stderr
+    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--mosaic", cwd=tmp_path), "other settings (mosaic)", rc=1)
+    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--read-noise", 5, cwd=tmp_path), "sensor_model", rc=1)
     trimesh.creation.icosphere(3).export(tmp_path / "meshes" / "ball.ply")  # the mesh changed between shards
-    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--views-range", "1:2", cwd=tmp_path), "scene_files_sha256")
+    refused(polsynth(xml, "-o", out, *SMALL, *sensor, "--views-range", "1:2", cwd=tmp_path), "scene_files_sha256", rc=1)
 
 
 @pytest.mark.parametrize("args, needle", [

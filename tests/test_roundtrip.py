@@ -34,7 +34,7 @@ def blob_small(tmp_path_factory):
 def _fit_eval(ds, run, iterations, *extra):
     _cli("polgs.cli", "fit", ds, "-o", run, "--iterations", iterations, "--n-init", 4000, "--hull-grid", 64,
          "--warmup", min(150, iterations), "--env-resolution", 16, "--mesh-resolution", 128,
-         "--densify-start", 50, "--densify-interval", 50, "--quiet", *extra)
+         "--densify.start", 50, "--densify.interval", 50, "--quiet", *extra)
     _cli("polgs.cli", "eval", run, "--gt", ds, "--points", 20000)
     return json.loads((run / "metrics.json").read_text())
 

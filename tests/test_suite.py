@@ -167,7 +167,7 @@ def test_bad_suite_one_line_error(tmp_path, capsys, text, message):
     from polsynth.cli import main
 
     suite = write_suite(tmp_path, text)
-    assert main(["suite", str(suite), "-o", str(tmp_path / "out")]) == 2
+    assert main(["suite", str(suite), "-o", str(tmp_path / "out")]) == 1  # a bad input file
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and message in err and str(suite) in err and "Traceback" not in err
 
@@ -267,7 +267,7 @@ def test_resume_after_killing_the_driver(tmp_path):
     assert 0 < len(before) < 12, "the suite should have been killed part-way"
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert f"{12 - len(before)} views) to render, {len(before)} views already done" in r.stdout
+    assert f"{12 - len(before)} views) to render, {len(before)} views already done" in r.stderr
     assert all(m.stat().st_mtime_ns == t for m, t in before.items())  # finished views were not redone
     for n in NAMES:
         assert len(load_dataset(out / n)) == 6
@@ -296,7 +296,7 @@ def test_bench_local_tables_rerun_skips_and_pins_options(local_suite, tmp_path, 
     for r in rows:
         assert 0 <= float(r["normal_mae_deg"]) <= 180 and float(r["fit_seconds"]) > 0
         assert float(r["peak_rss_mb"]) > 50 and r["iterations"] == "3"
-    assert json.loads((bench / "bench.json").read_text())["fit_options"]["no_pol"] is True
+    assert json.loads((bench / "bench.json").read_text())["fit_options"]["use_pol"] is False
     assert json.loads((bench / "runs" / NAMES[0] / "config.json").read_text())["use_pol"] is False
     md = (bench / "results.md").read_text()
     assert md.startswith("| name | status |") and NAMES[1] in md
@@ -308,8 +308,8 @@ def test_bench_local_tables_rerun_skips_and_pins_options(local_suite, tmp_path, 
     assert (bench / "runs" / NAMES[0] / "bench_record.json").stat().st_mtime_ns == stamp
     assert polgs("bench", out, "-o", bench, *TINY_FIT) == 1  # without --no-pol: other options
     err = capsys.readouterr().err
-    assert "other fit options (no_pol)" in err and err.count("\n") == 1
-    assert polgs("bench", out, "-o", bench, "--workers", 0) == 1
+    assert "other fit options (use_pol)" in err and err.count("\n") == 1
+    assert polgs("bench", out, "-o", bench, "--workers", 0) == 2  # a usage error
     assert capsys.readouterr().err == "polgs bench: error: --workers must be at least 1\n"
     assert polgs("bench", tmp_path / "nowhere") == 1
     assert "no folder at" in capsys.readouterr().err
@@ -333,8 +333,9 @@ def test_shipped_12_object_suite_dry_run(tmp_path, capsys):
     from polsynth.cli import main
 
     assert main(["suite", str(ROOT / "scenes" / "suites" / "objects12.toml"), "-o", str(tmp_path), "--dry-run"]) == 0
-    out = capsys.readouterr().out
-    assert "objects12: 12 entries, 432 views; 36 units (432 views) to render" in out
+    cap = capsys.readouterr()
+    assert "objects12: 12 entries, 432 views; 36 units (432 views) to render" in cap.err
+    assert "blob-s0__plastic__sky  seed" in cap.out  # the dry run lists the entries on stdout
     m = json.loads((tmp_path / MANIFEST).read_text())
     names = [e["name"] for e in m["entries"]]
     assert names[0] == "blob-s0__plastic__sky" and names[-1] == "vase-s2__plastic__sky" and len(set(names)) == 12
