@@ -66,6 +66,7 @@ def run_a(data):
     """A finished 2-iteration fit of A (copy it before changing it)."""
     r = polgs("fit", data / "A", "-o", data / "run_a", *TINY, "--lambda-pol", "0.3")
     assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and "polgs fit: done" in r.stderr  # status on stderr
     return data / "run_a"
 
 
@@ -241,7 +242,7 @@ def test_polsynth_render_refuses_a_folder_it_did_not_write(data, tmp_path):
     scene = sphere_scene(tmp_path / "s.xml", DIFFUSE_PPLASTIC)
     r = subprocess.run([sys.executable, "-m", "polsynth.cli", "render", str(scene), "-o", str(out), "--views", "2",
                         "--width", "16", "--height", "16", "--spp", "1"], capture_output=True, text=True, cwd=ROOT)
-    one_line_error(r, 2, str(out), "not a polsynth render")
+    one_line_error(r, 1, str(out), "not a polsynth render")  # the folder, not the command line: 1 as polgs
     assert json.loads((out / "dataset.json").read_text())["views"][0]["name"] == "000"  # untouched
 
 
