@@ -37,7 +37,7 @@ Switch = Annotated[bool, FlagCreatePairsOff]  # a flag that turns something on (
 class FitFlags(FitConfig):
     """FitConfig as tyro parses it: the fields whose flag config.FLAG_NAMES renames."""
 
-    use_pol: Annotated[bool, arg(name=FLAG_NAMES["use_pol"])] = True  # supervise with s1, s2 (L_pol, the AoP azimuth loss); --no-pol: the paper's "w/o pol" ablation
+    use_pol: Annotated[bool, arg(name=FLAG_NAMES["use_pol"])] = True  # supervise with s1, s2 (L_pol, AoP loss); --no-pol: the "w/o pol" ablation
 
 
 @dataclass
@@ -155,7 +155,8 @@ def _parse(name: str, argv: list[str]):
         return args
     flags_cls = type(args.config)
     base = None
-    if getattr(args.config, "resume", False) and name == "fit":
+    if name == "fit" and args.config.resume:
+        _refuse_contradictions(args)  # before reading the checkpoint
         base = _resume_config(Path(args.output))
     if base is None and args.preset != "default":
         base = preset_config(args.preset)
@@ -164,6 +165,11 @@ def _parse(name: str, argv: list[str]):
                       config=as_flags(base, flags_cls))
         args = tyro_cli(cls, argv, prog, default=default, description=cls.__doc__)
     return dataclasses.replace(args, config=as_config(args.config))
+
+
+def _refuse_contradictions(args: Fit) -> None:
+    if args.config.resume and args.force:
+        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
 
 
 def _required(f) -> bool:
@@ -189,8 +195,7 @@ def cmd_fit(args: Fit) -> int:
 
     out = Path(args.output)
     cfg = args.config
-    if cfg.resume and args.force:
-        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
+    _refuse_contradictions(args)
     _check_optional_dependencies(cfg)
     if not cfg.resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
