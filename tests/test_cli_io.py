@@ -66,6 +66,7 @@ def run_a(data):
     """A finished 2-iteration fit of A (copy it before changing it)."""
     r = polgs("fit", data / "A", "-o", data / "run_a", *TINY, "--lambda-pol", "0.3")
     assert r.returncode == 0, r.stderr
+    assert r.stdout == "" and "polgs fit: done" in r.stderr  # status on stderr
     return data / "run_a"
 
 
@@ -241,7 +242,7 @@ def test_polsynth_render_refuses_a_folder_it_did_not_write(data, tmp_path):
     scene = sphere_scene(tmp_path / "s.xml", DIFFUSE_PPLASTIC)
     r = subprocess.run([sys.executable, "-m", "polsynth.cli", "render", str(scene), "-o", str(out), "--views", "2",
                         "--width", "16", "--height", "16", "--spp", "1"], capture_output=True, text=True, cwd=ROOT)
-    one_line_error(r, 2, str(out), "not a polsynth render")
+    one_line_error(r, 1, str(out), "not a polsynth render")  # the folder, not the command line: 1 as polgs
     assert json.loads((out / "dataset.json").read_text())["views"][0]["name"] == "000"  # untouched
 
 
@@ -267,7 +268,7 @@ def test_convert_pandora_round_trip_at_width_256(tmp_path):
     ("--iterations", "-5", "--iterations (iterations) must be at least 0"),
     ("--lr-means", "-1", "--lr-means (lr_means) must be greater than 0"),
     ("--eta", "nan", "--eta"),
-    ("--densify-interval", "0", "--densify-interval"),
+    ("--densify.interval", "0", "--densify.interval"),
 ])
 def test_bad_fit_settings_exit_2_before_reading_the_dataset(tmp_path, flag, value, needle):
     r = polgs("fit", tmp_path / "no-dataset", "-o", tmp_path / "run", flag, value)
@@ -347,9 +348,6 @@ def test_full_disk_message_names_the_file_and_the_space_needed(monkeypatch, caps
 
     monkeypatch.setattr(cli, "cmd_fit", full)
     monkeypatch.delenv("POLGS_DEBUG", raising=False)
-    parser = cli.build_parser()
-    monkeypatch.setattr(cli, "build_parser", lambda: parser)
-    parser._subparsers._group_actions[0].choices["fit"].set_defaults(func=full)
     assert cli.main(["fit", str(tmp_path), "-o", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "checkpoint.npz: No space left on device" in err and "twice its size" in err
