@@ -97,6 +97,24 @@ class Densifier:
         s.count[vis] += 1
         s.max_radius = np.maximum(s.max_radius, radii)
 
+    def state_dict(self) -> dict:
+        """The per-surfel accumulators, the reset count and the split rng (what a resume needs)."""
+        s = self.state
+        return {"grad_accum": s.grad_accum.copy(), "count": s.count.copy(), "max_radius": s.max_radius.copy(),
+                "resets": int(self.resets), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        """ValueError when a field is missing or the accumulators differ in length."""
+        missing = [k for k in ("grad_accum", "count", "max_radius", "resets", "rng") if k not in state]
+        if missing:
+            raise ValueError(f"the density-control state lacks {', '.join(missing)}")
+        acc = [np.array(state[k], np.float64).reshape(-1) for k in ("grad_accum", "count", "max_radius")]
+        if len({len(a) for a in acc}) != 1:
+            raise ValueError("the density-control accumulators differ in length")
+        self.state = DensifyState(*acc)
+        self.resets = int(state["resets"])
+        self.rng.bit_generator.state = state["rng"]
+
     def step(self, it: int, model: SurfelModel, opt: Adam, n_views: int, iterations: int) -> dict | None:
         """Densify/prune/reset when due; returns counts of what was done, or None."""
         c = self.cfg

@@ -323,3 +323,24 @@ class EnvironmentCubemap:
         """Optimizable Dr.Jit leaves by name (for an Adam over {name: array})."""
         return {"envmap": self.texels}
 
+
+    def state_dict(self) -> dict:
+        """The raw texels [6, R, R, 3] on the host, with the resolution and activation they mean."""
+        R = self.resolution
+        return {"texels": np.array(self.texels.numpy(), copy=True).reshape(6, R, R, 3),
+                "resolution": R, "activation": self.activation}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Replace the texels (ValueError when they are of another resolution or activation, or not finite)."""
+        R = self.resolution
+        for key, mine in (("resolution", R), ("activation", self.activation)):
+            if key in state and state[key] != mine:
+                raise ValueError(f"the environment state has {key} {state[key]!r}, this cube map {mine!r}")
+        tex = np.asarray(state["texels"])
+        if tex.size != 6 * R * R * 3:
+            raise ValueError(f"the environment state holds {tex.size} texel values, a {R}^2 cube map "
+                             f"{6 * R * R * 3}")
+        if not np.isfinite(tex).all():
+            raise ValueError("the environment state contains NaN or inf")
+        dtype = np.float64 if self._Float is self._m.Float64 else np.float32
+        self.texels = self._Float(np.array(tex, dtype).reshape(-1))

@@ -26,11 +26,13 @@ import numpy as np
 
 from . import backend, runinfo
 from .config import FitConfig
-from .densify import Densifier, DensifyState
+from .dataset import DatasetError
+from .densify import Densifier
 from .atomic import save_npz_atomic
 from .init_hull import HullInit, hull_points
 from .model import GROUPS, SurfelModel
 from .optim import Adam
+from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
 
 
@@ -135,28 +137,30 @@ class Trainer:
         cams = [v.camera for v in self.views]
         self.centre, self.extent = scene_extent(cams)
         self.progress = progress
-        self.rng = np.random.default_rng(cfg.seed)
-
-        pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
-                                        HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
-        colors = self._initial_colors(pts)
-        self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed)
+        self.sampler = ViewSampler(len(self.dev), seed=cfg.seed)
+        self.start_it, states = 0, None
+        if cfg.resume:  # the checkpoint replaces the hull carving and every initial state
+            self.start_it, states = self._read_checkpoint(self.out / "checkpoint.npz")
+            self.model = self._from_checkpoint(lambda: SurfelModel(states["model"]))
+        else:
+            pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
+                                            HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
+            colors = self._initial_colors(pts)
+            self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed)
         self.env = EnvironmentCubemap(cfg.env_resolution, activation=self.env_activation, seed=cfg.seed)
         self.aop_targets = None
         if cfg.lambda_aop > 0:
             from .azimuth import make_target
 
             self.aop_targets = [make_target(v, cfg.aop_dop_min) for v in self.views]
-        params = dict(self.model.params)
         dr.enable_grad(self.env.texels)
-        params["envmap"] = self.env.texels
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
                "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env}
-        self.opt = Adam(params, lrs, {**GROUPS, "envmap": 3})
-        self.model.params = self.opt.params
+        self.opt = Adam({**self.model.params, "envmap": self.env.texels}, lrs, {**GROUPS, "envmap": 3})
+        self._share_params()
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
-        self.start_it = 0
-        self.order: list[int] = []
+        if states is not None:
+            self._from_checkpoint(lambda: self.load_state_dict(states))
         self.log_path = self.out / "log.jsonl"
         self._stop = False
 
@@ -186,9 +190,7 @@ class Trainer:
 
     # ---------------------------------------------------------------------------------- stepping
     def _next_view(self) -> int:
-        if not self.order:
-            self.order = list(self.rng.permutation(len(self.dev)))
-        return int(self.order.pop())
+        return self.sampler.next()
 
     def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
         """Forward pass of one view (it: the iteration, None after training: everything on)."""
@@ -271,57 +273,81 @@ class Trainer:
                          scalar(l_aop) if l_aop is not None else 0.0)
 
     # ------------------------------------------------------------------------------ checkpoints
+    def _share_params(self) -> None:
+        """The model and the environment render from the optimizer's leaves (it owns copies)."""
+        self.model.params = self.opt.params
+        self.env.texels = self.opt.params["envmap"]
+
+    def state_dict(self) -> dict[str, dict]:
+        """Every component's state: surfels, environment, optimizer, density control, view sampler."""
+        return {"model": self.model.state_dict(), "env": self.env.state_dict(), "opt": self.opt.state_dict(),
+                "dens": self.densifier.state_dict(), "views": self.sampler.state_dict()}
+
+    def load_state_dict(self, states: dict[str, dict]) -> None:
+        """ValueError when a component is missing or its state does not fit this configuration."""
+        missing = [c for c in ("model", "env", "opt", "dens", "views") if c not in states]
+        if missing:
+            raise ValueError(f"it has no {', '.join(missing)} state")
+        self.model.load_state_dict(states["model"])
+        self.env.load_state_dict(states["env"])
+        self.opt.update({**self.model.params, "envmap": self.env.texels})
+        self.opt.load_state_dict(states["opt"])
+        self._share_params()
+        self.densifier.load_state_dict(states["dens"])
+        if len(self.densifier.state.count) != self.model.n:
+            raise ValueError(f"its density-control state covers {len(self.densifier.state.count)} surfels, "
+                             f"the model {self.model.n}")
+        self.sampler.load_state_dict(states["views"])
+
     def save_checkpoint(self, it: int) -> Path:
-        """Everything needed to continue exactly: model, environment, optimizer, densifier, RNGs."""
-        arrays = {f"model.{k}": v for k, v in self.model.to_host().items()}
-        arrays["envmap"] = backend.host(self.opt.params["envmap"])
-        arrays.update({f"opt.{k}": v for k, v in self.opt.state().items()})
-        s = self.densifier.state
-        arrays.update({"dens.grad_accum": s.grad_accum, "dens.count": s.count, "dens.max_radius": s.max_radius,
-                       "dens.resets": np.array(self.densifier.resets)})
+        """Everything needed to continue exactly (state_dict), written atomically to run/checkpoint.npz."""
+        meta = {"iteration": it, "config": self.cfg.to_json(), "dataset": self.dataset_fp}
+        arrays = runinfo.pack_checkpoint(self.state_dict(), meta)
         for k, v in arrays.items():
             if v.dtype.kind == "f" and not np.isfinite(v).all():
                 raise TrainingError(f"refusing to write a checkpoint with NaN/inf in {k} (iteration {it})")
-        meta = {"iteration": it, "order": [int(i) for i in self.order],
-                "rng": self.rng.bit_generator.state, "densify_rng": self.densifier.rng.bit_generator.state,
-                "config": self.cfg.to_json(), "dataset": self.dataset_fp}
-        arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
         path = self.out / "checkpoint.npz"
         save_npz_atomic(path, arrays)
         return path
 
-    def load_checkpoint(self, path: Path | None = None) -> int:
-        path = path or self.out / "checkpoint.npz"
+    def _read_checkpoint(self, path: Path) -> tuple[int, dict[str, dict]]:
+        """(iteration, component states) of a checkpoint of this dataset (DatasetError naming the file)."""
         data, meta = runinfo.open_checkpoint(path, self.dataset_fp)  # refuses another dataset's checkpoint
-        host = {k: data[f"model.{k}"] for k in GROUPS}
-        self.model.load_host(host)
-        env = backend.device(data["envmap"])
-        dr.enable_grad(env)
-        params = dict(self.model.params)
-        params["envmap"] = env
-        self.opt.params.clear()
-        self.opt.params.update(params)
-        self.opt.load_state({k[4:]: data[k] for k in data.files if k.startswith("opt.")})
-        self.model.params = self.opt.params
-        self.env.texels = env
-        self.densifier.state = DensifyState(data["dens.grad_accum"], data["dens.count"], data["dens.max_radius"])
-        self.densifier.resets = int(data["dens.resets"])
-        self.order = list(meta["order"])
-        self.rng.bit_generator.state = meta["rng"]
-        self.densifier.rng.bit_generator.state = meta["densify_rng"]
-        return int(meta["iteration"])
+        return int(meta["iteration"]), runinfo.checkpoint_states(path, data, meta)
+
+    def _from_checkpoint(self, fn, path: Path | None = None):
+        """fn() with its KeyError/ValueError turned into one DatasetError naming the checkpoint."""
+        path = path or self.out / "checkpoint.npz"
+        try:
+            return fn()
+        except (KeyError, ValueError, TypeError) as e:
+            if isinstance(e, DatasetError):
+                raise
+            what = f"it has no {e.args[0]}" if isinstance(e, KeyError) else str(e)
+            raise DatasetError(f"{path} does not fit this fit ({what}); resume it with the config it was made "
+                               "with, or fit into a new folder") from None
+
+    def load_checkpoint(self, path: Path | None = None) -> int:
+        """Load every component's state from a checkpoint; returns its iteration (where run() goes on)."""
+        path = path or self.out / "checkpoint.npz"
+        it, states = self._read_checkpoint(path)
+        self._from_checkpoint(lambda: self.load_state_dict(states), path)
+        self.start_it = it
+        return it
 
     # ------------------------------------------------------------------------------------- loop
     def _on_signal(self, signum, frame):  # noqa: ARG002
         self._stop = True
 
     def run(self, until: int | None = None) -> "Trainer":
-        """Train (or resume) up to iteration `until` (default: cfg.iterations), checkpointing on the way."""
+        """Train up to iteration `until` (default: cfg.iterations) from start_it (0, or the iteration of
+        the checkpoint cfg.resume loaded), checkpointing on the way; Ctrl-C / SIGTERM stop after the step
+        in progress with one checkpoint written (TrainingInterrupted)."""
         cfg = self.cfg
         until = cfg.iterations if until is None else min(until, cfg.iterations)
-        it = 0
-        if cfg.resume:
-            it = self.load_checkpoint()
+        it = self.start_it
+        saved = None  # the iteration of the last checkpoint written
+        self._stop = False
         old = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
         for s in old:
             signal.signal(s, self._on_signal)
@@ -333,7 +359,7 @@ class Trainer:
         t0, it0 = time.perf_counter(), it
         try:
             with open(self.log_path, "a") as log:
-                while it < until:
+                while it < until and not self._stop:
                     stats = self.step(it)
                     it += 1
                     if bar is not None:
@@ -346,19 +372,18 @@ class Trainer:
                         log.flush()
                         if bar is not None:
                             bar.set_postfix(loss=f"{stats.loss:.4f}", surfels=stats.n)
-                    if it % cfg.checkpoint_every == 0 or self._stop:
+                    if it % cfg.checkpoint_every == 0:
                         self.save_checkpoint(it)
-                    if self._stop:
-                        raise KeyboardInterrupt
-            self.save_checkpoint(it)
-        except KeyboardInterrupt:
-            self.save_checkpoint(it)
-            raise TrainingInterrupted(f"interrupted at iteration {it}; checkpoint written to "
-                                f"{self.out / 'checkpoint.npz'}; rerun with --resume to continue") from None
+                        saved = it
+            if saved != it:
+                self.save_checkpoint(it)
         finally:
             if bar is not None:
                 bar.close()
             for s, h in old.items():
                 signal.signal(s, h)
-        self.iterations_done = it
+        self.start_it = self.iterations_done = it
+        if self._stop:
+            raise TrainingInterrupted(f"interrupted at iteration {it}; checkpoint written to "
+                                      f"{self.out / 'checkpoint.npz'}; rerun with --resume to continue")
         return self

@@ -84,6 +84,17 @@ class SurfelModel:
     def to_host(self) -> dict[str, np.ndarray]:
         return {k: backend.host(self.params[k]).reshape(-1, r) for k, r in GROUPS.items()}
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The raw parameters on the host, [n, rows] float32 per group (what a checkpoint stores)."""
+        return self.to_host()
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Replace every group (ValueError when one is missing, of another length, or not finite)."""
+        missing = [k for k in GROUPS if k not in state]
+        if missing:
+            raise ValueError(f"the surfel state lacks {', '.join(missing)}")
+        self.load_host(state)
+
     def activated(self) -> Activated:
         m = backend.ad()
         p = self.params

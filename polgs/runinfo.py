@@ -131,6 +131,48 @@ def open_checkpoint(path: Path, fingerprint: dict | None = None) -> tuple[_Array
     return arrays, meta
 
 
+CHECKPOINT_VERSION = 2  # meta["version"]; absent: version 1, the layout before components owned their state
+
+
+def pack_checkpoint(states: dict[str, dict], meta: dict) -> dict[str, np.ndarray]:
+    """The members of checkpoint.npz from each component's state_dict(): its arrays as
+    '<component>.<key>', every other value (numbers, strings, rng states) in the JSON member 'meta' under
+    meta['state'][component][key], next to `meta` (iteration, config, dataset fingerprint)."""
+    arrays, rest = {}, {}
+    for comp, st in states.items():
+        for k, v in st.items():
+            if isinstance(v, np.ndarray):
+                arrays[f"{comp}.{k}"] = v
+            else:
+                rest.setdefault(comp, {})[k] = v
+    meta = {**meta, "version": CHECKPOINT_VERSION, "state": rest}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    return arrays
+
+
+def checkpoint_states(path: Path, arrays: dict, meta: dict) -> dict[str, dict]:
+    """Each component's state (the inverse of pack_checkpoint) from open_checkpoint's (arrays, meta);
+    reads version 1 too. DatasetError naming the file for a version this polgs does not know."""
+    version = meta.get("version", 1)
+    if version not in (1, CHECKPOINT_VERSION):
+        raise DatasetError(f"{path} is a version {version} checkpoint; this polgs reads versions 1 and "
+                           f"{CHECKPOINT_VERSION} (a newer polgs wrote it)")
+    arrays = {k: v for k, v in arrays.items() if k != "meta"}
+    states: dict[str, dict] = {}
+    if version == 1:  # envmap -> env.texels; the rngs and the view order lived in meta
+        if "envmap" in arrays:
+            arrays["env.texels"] = arrays.pop("envmap")
+        old = {"views": {"order": "order", "rng": "rng"}, "dens": {"rng": "densify_rng"}}
+        for comp, keys in old.items():
+            states[comp] = {k: meta[m] for k, m in keys.items() if m in meta}
+    else:
+        states = {comp: dict(st) for comp, st in meta.get("state", {}).items()}
+    for name, a in arrays.items():
+        comp, _, key = name.partition(".")
+        states.setdefault(comp, {})[key] = a
+    return states
+
+
 def checkpoint_meta(path: Path) -> dict:
     """The meta record (iteration, config, dataset fingerprint, ...) of a checkpoint."""
     return open_checkpoint(path)[1]

@@ -51,7 +51,8 @@ def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):
     h = tr.model.to_host()
     h["color_dc"][:] = 1e30  # overflows to inf in the colours -> inf/NaN loss
     tr.model.load_host(h)
-    tr.opt.params.update(tr.model.params)
+    tr.opt.update(tr.model.params)  # the optimizer owns copies: give it the damaged ones, render from them
+    tr._share_params()
     with pytest.raises(TrainingError, match="iteration 0"):
         tr.run()
 
@@ -151,7 +152,7 @@ def test_step_gradients_are_reproducible(sphere, tmp_path):
     for _ in range(8):
         for p in tr.opt.params.values():
             dr.clear_grad(p)
-        tr.order = [0]
+        tr.sampler.order = [0]
         tr.step(5)
         grads.append({k: np.asarray(dr.grad(p)).copy() for k, p in tr.opt.params.items()})
     for g in grads[1:]:
