@@ -6,6 +6,9 @@
 - run/run.json (`RUN_FILE`): the fingerprint of the dataset a run was fitted on, and once the fit has
   finished the SHA-256 of every render it wrote. `polgs eval` refuses a GT dataset with another
   fingerprint and renders that are not the ones its fit wrote (docs/dataset-format.md, "Run folder").
+- run/checkpoint.npz: `pack_checkpoint` merges the components' state dicts (docs/dataset-format.md,
+  "Run folder"); `open_checkpoint` reads one back, refusing another dataset's, `checkpoint_states` splits
+  it into the components' states again (reading the version-1 layout too).
 - `prepare_output`: a command that writes a folder refuses a non-empty one unless told `--force`,
   which empties it first (never a folder that holds the input or the working directory).
 """

@@ -1,4 +1,5 @@
-"""The trainer end to end on the analytic sphere: smoke run, resume, NaN stop, bad input, CLI."""
+"""The trainer end to end on the analytic sphere: smoke run, NaN stop, bad input, CLI, Ctrl-C + resume
+(tests/test_resume_state.py compares a resumed fit with an uninterrupted one component by component)."""
 
 import json
 import subprocess
@@ -33,17 +34,6 @@ def test_smoke_two_iterations_with_pol_and_specular(sphere, tmp_path):
     assert [r["iteration"] for r in log] == [1, 2, 3]
     assert log[-1]["l_pol"] > 0 and all(np.isfinite(r["loss"]) for r in log)
     assert (tmp_path / "run" / "checkpoint.npz").is_file() and tr.model.n > 0
-
-
-def test_resume_continues_the_same_run(sphere, tmp_path):
-    ds = load_dataset(sphere)
-    a = Trainer(ds, tmp_path / "a", tiny(iterations=6), progress=False).run()
-    b = Trainer(ds, tmp_path / "b", tiny(iterations=6), progress=False).run(until=3)  # "interrupted"
-    b2 = Trainer(ds, tmp_path / "b", tiny(iterations=6, resume=True), progress=False).run()
-    ha, hb = a.model.to_host(), b2.model.to_host()
-    for k in ha:
-        np.testing.assert_allclose(ha[k], hb[k], rtol=1e-4, atol=1e-5, err_msg=k)
-    assert b.iterations_done == 3 and b2.iterations_done == 6
 
 
 def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):

@@ -1,0 +1,160 @@
+"""Checkpoints as the merge of the components' states: a resumed fit equals the uninterrupted one in every
+component (surfels, environment, optimizer moments, density control and its rng, view sampler), across a
+densification step and an opacity reset; a resume does not carve the hull again; a stop signal writes
+one checkpoint; checkpoints of the previous layout still load; one that does not fit is one clear error."""
+
+import json
+import signal
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from analytic_scene import make_sphere_dataset
+from polgs import fit as fit_mod
+from polgs.atomic import save_npz_atomic
+from polgs.config import FitConfig
+from polgs.dataset import DatasetError, load_dataset
+from polgs.densify import DensifyConfig
+from polgs.fit import Trainer, TrainingInterrupted
+
+COMPONENTS = ("model", "env", "opt", "dens", "views")
+
+
+def cfg(**kw):
+    # 4 views: densification every 4 iterations (at 4 and 8), an opacity reset at 6
+    base = dict(iterations=10, n_init=500, hull_grid=32, warmup=2, env_resolution=8, log_every=1,
+                checkpoint_every=1000, mesh_resolution=64, threads=1,
+                densify=DensifyConfig(start=2, interval=4, stop=10, grad_threshold=1e-6, opacity_reset_every=6,
+                                      budget_per_pixel=4.0))
+    base.update(kw)
+    return FitConfig(**base)
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    root = tmp_path_factory.mktemp("sphere")
+    make_sphere_dataset(root / "ds", n_views=4, size=32)
+    return load_dataset(root / "ds")
+
+
+@pytest.fixture
+def one_thread():
+    old = dr.thread_count()  # before the Trainer sets 1 (a process left at 1 thread hangs Mitsuba's loader)
+    yield
+    dr.set_thread_count(old)
+
+
+def assert_same_state(a: dict, b: dict, where: str) -> None:
+    """Every component's state equal, bit for bit (arrays) or exactly (counts, rng states, view order)."""
+    assert set(a) == set(b) == set(COMPONENTS), where
+    for comp in COMPONENTS:
+        assert a[comp].keys() == b[comp].keys(), (where, comp)
+        for k, va in a[comp].items():
+            vb = b[comp][k]
+            if isinstance(va, np.ndarray):
+                assert va.shape == vb.shape and np.array_equal(va, vb), f"{where}: {comp}.{k} differs"
+            else:
+                assert va == vb, f"{where}: {comp}.{k} differs"
+
+
+def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path, one_thread, monkeypatch):
+    # the uninterrupted run, its states taken where the other run is interrupted
+    a = Trainer(sphere, tmp_path / "a", cfg(), progress=False)
+    want = {}
+    for stop in (5, 7, 10):
+        a.run(until=stop)
+        want[stop] = a.state_dict()
+    # the schedule did what the test is about: a densification before 5, the reset at 6, one at 8
+    assert want[5]["model"]["means"].shape[0] != 500 and want[5]["dens"]["resets"] == 0
+    assert want[7]["dens"]["resets"] == 1 and want[10]["dens"]["resets"] == 1
+    assert want[10]["model"]["means"].shape[0] != want[7]["model"]["means"].shape[0]
+    assert np.any(want[5]["dens"]["count"] > 0)  # interrupted with the accumulators half full
+    assert want[5]["dens"]["rng"] != want[10]["dens"]["rng"]  # the splits drew from it
+
+    b = Trainer(sphere, tmp_path / "b", cfg(), progress=False).run(until=5)
+    carved = []
+    monkeypatch.setattr(fit_mod, "hull_points", lambda *a, **k: carved.append(1) or 1 / 0)
+    for stop in (7, 10):  # two resumes from the checkpoint, each in a new trainer
+        r = Trainer(sphere, tmp_path / "b", cfg(resume=True), progress=False)
+        assert r.start_it == (5 if stop == 7 else 7)
+        assert_same_state(r.state_dict(), want[r.start_it], f"loaded at {r.start_it}")
+        r.run(until=stop)
+        assert_same_state(r.state_dict(), want[stop], f"resumed to {stop}")
+        assert r.iterations_done == stop
+    assert not carved  # a resume does not carve the hull again
+    assert b.iterations_done == 5
+
+
+def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, one_thread):
+    for every in (1000, 2):
+        tr = Trainer(sphere, tmp_path / f"run{every}", cfg(checkpoint_every=every, densify=DensifyConfig()),
+                     progress=False)
+        written = []
+        save, step = tr.save_checkpoint, tr.step
+        tr.save_checkpoint = lambda it: written.append(it) or save(it)
+
+        def stepping(it):
+            out = step(it)
+            if it == 3:  # Ctrl-C during the fourth step
+                signal.raise_signal(signal.SIGINT)
+            return out
+
+        tr.step = stepping
+        with pytest.raises(TrainingInterrupted, match="interrupted at iteration 4"):
+            tr.run()
+        assert written == ([4] if every == 1000 else [2, 4]), written
+        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+        meta = json.loads(bytes(np.load(tmp_path / f"run{every}" / "checkpoint.npz")["meta"]).decode())
+        assert meta["iteration"] == 4
+
+
+def _write_version1(tr: Trainer, it: int) -> None:
+    """A checkpoint in the layout polgs wrote before the components owned their state (no version)."""
+    st = tr.state_dict()
+    arrays = {f"model.{k}": v for k, v in st["model"].items()}
+    arrays["envmap"] = st["env"]["texels"].reshape(-1)
+    arrays.update({f"opt.{k}": v for k, v in st["opt"].items() if not k.startswith("lr.")})
+    d = st["dens"]
+    arrays.update({"dens.grad_accum": d["grad_accum"], "dens.count": d["count"], "dens.max_radius": d["max_radius"],
+                   "dens.resets": np.array(d["resets"])})
+    meta = {"iteration": it, "order": st["views"]["order"], "rng": st["views"]["rng"], "densify_rng": d["rng"],
+            "config": tr.cfg.to_json(), "dataset": tr.dataset_fp}
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    save_npz_atomic(tr.out / "checkpoint.npz", arrays)
+
+
+def test_a_version1_checkpoint_resumes(sphere, tmp_path, one_thread):
+    tr = Trainer(sphere, tmp_path / "run", cfg(), progress=False).run(until=5)
+    _write_version1(tr, 5)
+    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
+    got, want = r.state_dict(), tr.state_dict()
+    assert r.start_it == 5
+    for k in [k for k in want["opt"] if k.startswith("lr.")]:  # version 1 kept no learning rates
+        del got["opt"][k], want["opt"][k]
+    assert_same_state(got, want, "version 1")
+
+
+def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, one_thread):
+    Trainer(sphere, tmp_path / "run", cfg(iterations=2), progress=False).run()
+    ck = tmp_path / "run" / "checkpoint.npz"
+    with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*resolution 8"):
+        Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True, env_resolution=4), progress=False)
+    data = dict(np.load(ck))
+    del data["dens.count"]
+    save_npz_atomic(ck, data)
+    with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*lacks count"):
+        Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True), progress=False)
+
+
+def test_view_sampler_epochs_and_state():
+    from polgs.sampler import ViewSampler
+
+    s = ViewSampler(5, seed=3)
+    seq = [s.next() for _ in range(7)]
+    assert sorted(seq[:5]) == list(range(5))  # every view once per epoch
+    t = ViewSampler(5, seed=99)
+    t.load_state_dict(s.state_dict())
+    assert [t.next() for _ in range(12)] == [s.next() for _ in range(12)]
+    with pytest.raises(ValueError, match="outside 0..4"):
+        t.load_state_dict({**s.state_dict(), "order": [7]})
