@@ -66,10 +66,14 @@ class ViewRender:
     diffuse: object  # s0 of the diffuse lobe, TensorXf [H, W, 3]
     act: object
     normal: object  # Array3f [H*W], rendered (blended) world normal
-    specular_dominant: object  # Bool [H*W]: the model's polarized specular exceeds its polarized diffuse
+    polarized: object  # Array3f [H*W], signed polarized radiance of the pBRDF (pbrdf.Shading.polarized)
+    roughness: object = None  # Float [H*W], blended GGX roughness (with cfg.roughness), else None
 
-    def __iter__(self):  # (s0, s1, s2, raster, specular, diffuse), the tuple render_view used to return
-        return iter((self.s0, self.s1, self.s2, self.raster, self.specular, self.diffuse))
+    @property
+    def specular_dominant(self):
+        """Bool [H*W]: the model's polarized specular exceeds its polarized diffuse (the AoP branch it predicts)."""
+        pd = dr.detach(self.polarized)
+        return (pd[0] + pd[1] + pd[2]) < 0
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
@@ -146,7 +150,8 @@ class Trainer:
             pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
                                             HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
             colors = self._initial_colors(pts)
-            self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed)
+            self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed,
+                                                 opacity=cfg.init_opacity)
         self.env = EnvironmentCubemap(cfg.env_resolution, activation=self.env_activation, seed=cfg.seed)
         self.aop_targets = None
         if cfg.lambda_aop > 0:
@@ -155,7 +160,8 @@ class Trainer:
             self.aop_targets = [make_target(v, cfg.aop_dop_min) for v in self.views]
         dr.enable_grad(self.env.texels)
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
-               "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env}
+               "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env,
+               "roughness_logit": cfg.lr_roughness}
         self.opt = Adam({**self.model.params, "envmap": self.env.texels}, lrs, {**GROUPS, "envmap": 3})
         self._share_params()
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
@@ -200,26 +206,33 @@ class Trainer:
         m = backend.ad()
         act = self.model.activated()
         N = dr.width(act.opacities)
-        feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+        rough = self.cfg.roughness
+        if rough:  # a fourth feature channel: the blended roughness
+            feats = m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
+        else:
+            feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
         out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
         H, W = dv.camera.height, dv.camera.width
-        C = dr.unravel(m.Array3f, out.features.array)
-        nrm = dr.unravel(m.Array3f, out.normal.array)
         alpha = out.alpha.array
-        spec_on = it is None or it >= self.cfg.warmup
+        if rough:
+            f4 = dr.unravel(m.Array4f, out.features.array)
+            C = m.Array3f(f4[0], f4[1], f4[2])
+            roughness = dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)  # un-premultiplied
+        else:
+            C = dr.unravel(m.Array3f, out.features.array)
+            roughness = None
+        nrm = dr.unravel(m.Array3f, out.normal.array)
+        spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
         if spec_on:
-            L = self.env.specular(dv.ray_d, safe_normalize(nrm)) * alpha
+            L = self.env.specular(dv.ray_d, safe_normalize(nrm), roughness) * alpha
         else:
             L = dr.zeros(m.Array3f, H * W)
         sh = shade(nrm, dv.ray_d, dv.up, C, L, eta=self.eta, detach_pol_colors=self.cfg.detach_pol_colors,
                    fresnel_weights=self.cfg.lobe == "fresnel")
         T = m.TensorXf
         img = lambda v: T(dr.ravel(v), shape=(H, W, 3))  # noqa: E731
-        # the AoP branch the model predicts: the specular one where its polarized radiance dominates
-        pd = dr.detach(sh.polarized)
-        spec_dom = (pd[0] + pd[1] + pd[2]) < 0
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
-                          spec_dom)
+                          sh.polarized, roughness)
 
     def step(self, it: int) -> StepStats:
         from . import losses as Lo
@@ -242,7 +255,8 @@ class Trainer:
         if cfg.use_pol and self.aop_targets is not None and it >= cfg.warmup:
             from .azimuth import azimuth_loss
 
-            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch, r.specular_dominant)
+            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch,
+                                 r.specular_dominant if cfg.aop_branch == "pbrdf" else None)
             loss = loss + cfg.lambda_aop * l_aop
         if cfg.lambda_mask_bce > 0:
             loss = loss + cfg.lambda_mask_bce * Lo.alpha_bce(out.alpha.array, dv.mask.array)

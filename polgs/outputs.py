@@ -41,7 +41,8 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
     results = []
     with dr.suspend_grad():
         for v, dv in zip(trainer.views, trainer.dev):
-            s0, s1, s2, out, L, C = trainer.render_view(dv, None)
+            r = trainer.render_view(dv, None)
+            s0, s1, s2, out, L, C = r.s0, r.s1, r.s2, r.raster, r.specular, r.diffuse
             H, W = v.camera.height, v.camera.width
             a = np.asarray(out.alpha.array).reshape(H, W)
             nrm = np.asarray(out.normal.array).reshape(H, W, 3)
@@ -105,12 +106,15 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
             w = h["opacities"][:, None]
             diffuse = (h["colors"] * w).sum(0) / max(float(w.sum()), 1e-9)
             cams = [r["camera"] for r in renders]
+            extra = {}
+            if cfg.roughness:  # the learned roughness, opacity-weighted mean (pplastic has one alpha)
+                extra["roughness"] = float((h["roughness"] * w[:, 0]).sum() / max(float(w.sum()), 1e-9))
             try:
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,
-                                    ior=trainer.eta, cameras=cams)
+                                    ior=trainer.eta, cameras=cams, **extra)
             except ValueError:  # cameras Mitsuba's perspective sensor cannot express: scene without sensors
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,
-                                    ior=trainer.eta)
+                                    ior=trainer.eta, **extra)
         except ValueError as e:
             log(f"polgs fit: warning: no mesh written: {e}")
     return info
