@@ -30,7 +30,7 @@ from .dataset import DatasetError
 from .densify import Densifier
 from .atomic import save_npz_atomic
 from .init_hull import HullInit, hull_points
-from .model import GROUPS, SurfelModel
+from .model import DEFAULTS, GROUPS, SurfelModel
 from .optim import Adam
 from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
@@ -305,7 +305,7 @@ class Trainer:
         self.model.load_state_dict(states["model"])
         self.env.load_state_dict(states["env"])
         self.opt.update({**self.model.params, "envmap": self.env.texels})
-        self.opt.load_state_dict(states["opt"])
+        self.opt.load_state_dict(states["opt"], fresh=tuple(DEFAULTS))  # older checkpoints lack those groups
         self._share_params()
         self.densifier.load_state_dict(states["dens"])
         if len(self.densifier.state.count) != self.model.n:

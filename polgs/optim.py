@@ -142,13 +142,18 @@ class Adam(dr.opt.Adam):
             out[f"lr.{k}"] = np.array(float(lr), np.float64)
         return out
 
-    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+    def load_state_dict(self, state: dict[str, np.ndarray], fresh: tuple[str, ...] = ()) -> None:
         """Moments, step counts and (when present) learning rates of every registered group; the
-        parameters themselves are set beforehand (opt[name] = value). ValueError when a group is missing
-        or its moments do not fit its parameter."""
+        parameters themselves are set beforehand (opt[name] = value). A group in `fresh` that the state
+        lacks starts from zero moments; ValueError when another group is missing or its moments do not
+        fit its parameter."""
         new = {}
         for k, (value, promoted, lr, (t, m, v, vmax)) in self.state.items():
             if f"m.{k}" not in state or f"v.{k}" not in state or f"t.{k}" not in state:
+                if k in fresh:
+                    new[k] = (value, promoted, lr, (type(t)(0), dr.opaque(type(m), 0, dr.width(value)),
+                                                    dr.opaque(type(v), 0, dr.width(value)), vmax))
+                    continue
                 raise ValueError(f"the optimizer state has no moments for {k}")
             Float = type(m)
             mv = []

@@ -125,14 +125,27 @@ def _write_version1(tr: Trainer, it: int) -> None:
 
 
 def test_a_version1_checkpoint_resumes(sphere, tmp_path, one_thread):
+    from polgs.model import DEFAULTS
+
     tr = Trainer(sphere, tmp_path / "run", cfg(), progress=False).run(until=5)
+    want = tr.state_dict()
+    for k in [k for k in want["opt"] if k.startswith("lr.")]:  # version 1 kept no learning rates
+        del want["opt"][k]
     _write_version1(tr, 5)
     r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
-    got, want = r.state_dict(), tr.state_dict()
+    got = r.state_dict()
     assert r.start_it == 5
-    for k in [k for k in want["opt"] if k.startswith("lr.")]:  # version 1 kept no learning rates
-        del got["opt"][k], want["opt"][k]
-    assert_same_state(got, want, "version 1")
+    assert_same_state({**got, "opt": {k: v for k, v in got["opt"].items() if k in want["opt"]}}, want, "version 1")
+    # one written before the roughness group existed: default roughness, fresh moments
+    data = dict(np.load(tr.out / "checkpoint.npz"))
+    old = {k: v for k, v in data.items() if "roughness_logit" not in k}
+    assert len(old) == len(data) - 4  # model + m, v, t
+    save_npz_atomic(tr.out / "checkpoint.npz", old)
+    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
+    got = r.state_dict()
+    np.testing.assert_array_equal(got["model"]["roughness_logit"], np.float32(DEFAULTS["roughness_logit"]))
+    assert not got["opt"]["m.roughness_logit"].any() and int(got["opt"]["t.roughness_logit"]) == 0
+    np.testing.assert_array_equal(got["model"]["means"], want["model"]["means"])
 
 
 def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, one_thread):
