@@ -1,4 +1,5 @@
-"""The trainer end to end on the analytic sphere: smoke run, resume, NaN stop, bad input, CLI."""
+"""The trainer end to end on the analytic sphere: smoke run, NaN stop, bad input, CLI, Ctrl-C + resume
+(tests/test_resume_state.py compares a resumed fit with an uninterrupted one component by component)."""
 
 import json
 import re
@@ -37,23 +38,13 @@ def test_smoke_two_iterations_with_pol_and_specular(sphere, tmp_path):
     assert (tmp_path / "run" / "checkpoint.npz").is_file() and tr.model.n > 0
 
 
-def test_resume_continues_the_same_run(sphere, tmp_path):
-    ds = load_dataset(sphere)
-    a = Trainer(ds, tmp_path / "a", tiny(iterations=6), progress=False).run()
-    b = Trainer(ds, tmp_path / "b", tiny(iterations=6), progress=False).run(until=3)  # "interrupted"
-    b2 = Trainer(ds, tmp_path / "b", tiny(iterations=6, resume=True), progress=False).run()
-    ha, hb = a.model.to_host(), b2.model.to_host()
-    for k in ha:
-        np.testing.assert_allclose(ha[k], hb[k], rtol=1e-4, atol=1e-5, err_msg=k)
-    assert b.iterations_done == 3 and b2.iterations_done == 6
-
-
 def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):
     tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=5), progress=False)
     h = tr.model.to_host()
     h["color_dc"][:] = 1e30  # overflows to inf in the colours -> inf/NaN loss
     tr.model.load_host(h)
-    tr.opt.params.update(tr.model.params)
+    tr.opt.update(tr.model.params)  # the optimizer owns copies: give it the damaged ones, render from them
+    tr._share_params()
     with pytest.raises(TrainingError, match="iteration 0"):
         tr.run()
 
@@ -164,7 +155,7 @@ def test_step_gradients_are_reproducible(sphere, tmp_path):
     for _ in range(8):
         for p in tr.opt.params.values():
             dr.clear_grad(p)
-        tr.order = [0]
+        tr.sampler.order = [0]
         tr.step(5)
         grads.append({k: np.asarray(dr.grad(p)).copy() for k, p in tr.opt.params.items()})
     for g in grads[1:]:
