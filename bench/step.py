@@ -26,11 +26,11 @@ work only for ratios within one run, and report the load average it prints.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
 from collections import defaultdict
+from types import SimpleNamespace
 
 import numpy as np
 
@@ -158,38 +158,17 @@ def staged_step(tr, it: int, S: StageTimer):
     Simg = S("pBRDF + environment fwd", shade)
     s0_l, s1_l, s2_l = (_leaf(x) for x in Simg)
 
-    # ---- loss terms: forward, then backward into the leaves, one term at a time
-    only = lambda **kw: dataclasses.replace(cfg, **kw)  # noqa: E731
-    terms = [("L1 + D-SSIM", lambda: fit.windowed_losses(only(lambda_dn=0, lambda_curv=0), it, s0_l, dv.s0, n_l, d_l,
-                                                         a_l, dv.camera, dv.crop, dv.s0_crop)[0])]
-    if cfg.lambda_dn > 0:
-        terms.append(("depth-normal", lambda: fit.windowed_losses(only(lambda_dssim=0, lambda_curv=0), it, s0_l, dv.s0,
-                                                                  n_l, d_l, a_l, dv.camera, dv.crop, dv.s0_crop)[1]))
-    if cfg.lambda_curv > 0:
-        terms.append(("curvature", lambda: fit.windowed_losses(only(lambda_dssim=0, lambda_dn=0), it, s0_l, dv.s0,
-                                                               n_l, d_l, a_l, dv.camera, dv.crop, dv.s0_crop)[1]))
-    if cfg.use_pol and it >= cfg.warmup:
-        if cfg.pol_loss == "normalized":
-            terms.append(("L_pol", lambda: cfg.lambda_pol * Lo.normalized_stokes_loss(s1_l, s2_l, dv.s1, dv.s2, dv.s0,
-                                                                                      dv.mask)))
-        else:
-            terms.append(("L_pol", lambda: cfg.lambda_pol * Lo.stokes_loss(s1_l, s2_l, dv.s1, dv.s2, dv.mask)))
-    if cfg.use_pol and tr.aop_targets is not None and it >= cfg.warmup:
-        from polgs.azimuth import azimuth_loss
-
-        terms.append(("AoP azimuth", lambda: cfg.lambda_aop * azimuth_loss(
-            Lo._split3(n_l), tr.aop_targets[idx], cfg.aop_branch, spec_dom[-1])))
-    if cfg.lambda_mask_bce > 0:
-        terms.append(("mask BCE", lambda: cfg.lambda_mask_bce * Lo.alpha_bce(a_l.array, dv.mask.array)))
-    if cfg.lambda_mask > 0:
-        terms.append(("mask", lambda: cfg.lambda_mask * dr.mean(a_l.array * dv.outside, axis=None)))
+    # ---- loss terms: the trainer's objective (polgs.losses.objective) on the leaves, then backward into
+    # the leaves one term at a time
     op_l = _leaf(act.opacities)
-    if cfg.lambda_opacity > 0:
-        terms.append(("opacity reg", lambda: cfg.lambda_opacity * Lo.opacity_loss(op_l)))
-    values = []
-    for name, fn in terms:
-        v = S(f"loss: {name} fwd", fn)
-        values.append(v)
+    staged = SimpleNamespace(s0=s0_l, s1=s1_l, s2=s2_l, normal=Lo._split3(n_l),
+                             raster=SimpleNamespace(normal=n_l, depth=d_l, alpha=a_l),
+                             act=SimpleNamespace(opacities=op_l),
+                             specular_dominant=spec_dom[-1] if spec_dom else None)
+    aop = tr.aop_targets[idx] if tr.aop_targets is not None else None
+    _, terms = S("loss: all terms fwd", lambda: Lo.objective(cfg, it, staged, dv, aop),
+                 lambda r: list(r[1].values()))
+    for name, v in terms.items():
         S(f"loss: {name} bwd", lambda v=v: dr.backward(v),
           lambda r: [dr.grad(x) for x in (s0_l, s1_l, s2_l, f_l, a_l, d_l, n_l, op_l)])
 
@@ -208,6 +187,7 @@ def staged_step(tr, it: int, S: StageTimer):
 
     # ---- host side, optimizer, density control (as Trainer.step)
     def host():
+        values = list(terms.values())
         tot = values[0]
         for v in values[1:]:
             tot = tot + v

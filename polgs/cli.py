@@ -203,14 +203,14 @@ def cmd_fit(args: Fit) -> int:
     ds = _open(args.dataset, args.format, args.stokes_frame)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)
-    if cfg.resume:  # refuse another dataset's checkpoint before anything in the run folder changes
-        _, meta = runinfo.open_checkpoint(out / "checkpoint.npz", trainer.dataset_fp)
-        runinfo.trim_log(out / "log.jsonl", int(meta["iteration"]))
+    if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
+        runinfo.trim_log(out / "log.jsonl", int(trainer.start_it))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
     runinfo.write_run_record(out, trainer.dataset_fp)
     write_json_atomic(out / "config.json", cfg.to_json())
     print(f"polgs fit: {len(trainer.views)} views {trainer.views[0].camera.width}x"
-          f"{trainer.views[0].camera.height}, {trainer.model.n} surfels from the visual hull, "
+          f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
+          f"{f'from the checkpoint (iteration {trainer.start_it})' if cfg.resume else 'from the visual hull'}, "
           f"Dr.Jit backend {trainer.backend}", file=sys.stderr)
     trainer.run()
     t_train = time.perf_counter() - t0

@@ -32,7 +32,7 @@ from typing import Literal
 import numpy as np
 
 from polgs._xp import is_drjit, xp
-from polgs.activation import expit, sigmoid
+from polgs.activation import expit, inverse_sigmoid, sigmoid
 
 Activation = Literal["sigmoid", "exp", "none"]
 
@@ -208,12 +208,6 @@ def _latlong_sample(img, dirs, to_world, convention):
     raise ValueError(f"unknown lat-long convention {convention!r}")
 
 
-def _logit(p, eps=1e-4):
-    from .activation import inverse_sigmoid
-
-    return inverse_sigmoid(p, eps)
-
-
 # ---------------------------------------------------------------------------------------- the map
 class EnvironmentCubemap:
     """A learnable RGB cube map: `texels` (raw, AD leaf), seamless bilinear `lookup`, lat-long I/O.
@@ -289,7 +283,7 @@ class EnvironmentCubemap:
         if img.ndim != 3 or img.shape[2] != 3:
             raise ValueError(f"lat-long image must be [H, W, 3], got {img.shape}")
         vals = _latlong_sample(img, texel_directions(resolution), to_world, convention)
-        raw = _logit(vals) if activation == "sigmoid" else np.log(np.maximum(vals, 1e-4)) if activation == "exp" else vals
+        raw = inverse_sigmoid(vals, 1e-4) if activation == "sigmoid" else np.log(np.maximum(vals, 1e-4)) if activation == "exp" else vals
         return cls(resolution, activation, texels=raw, dtype=dtype)
 
     def to_latlong(self, height: int = 256, width: int | None = None, to_world: np.ndarray | None = None,

@@ -46,11 +46,17 @@ class TrainingInterrupted(TrainingError):
 
 @dataclass
 class StepStats:
+    """One step: the total loss, the surfel count, the objective's weighted terms (Dr.Jit scalars, read
+    only when logged: losses.objective) and what density control did (None: nothing this step)."""
+
     loss: float
-    l_rgb: float
-    l_pol: float
     n: int
-    l_aop: float = 0.0
+    terms: dict
+    densify: dict | None = None
+
+    def log_terms(self) -> dict[str, float]:
+        """{"l_<term>": weighted value} (they sum to `loss`)."""
+        return {f"l_{k}": float(v.array[0]) if hasattr(v, "array") else float(v[0]) for k, v in self.terms.items()}
 
 
 @dataclass
@@ -81,45 +87,6 @@ def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     t = min(max(it / max(cfg.iterations, 1), 0.0), 1.0)
     lr0, lr1 = cfg.lr_means * extent, cfg.lr_means * extent * 0.01
     return float(math.exp(math.log(lr0) * (1 - t) + math.log(lr1) * t))
-
-
-def windowed_losses(cfg: FitConfig, it: int, s0, gt0, normal, depth, alpha, camera, crop, gt0_crop=None):
-    """(L_rgb, depth-normal + curvature terms) with the windowed terms evaluated on `crop` only.
-
-    SSIM, depth-normal and curvature are computed inside crop = (y0, y1, x0, x1) and rescaled to the
-    full-image mean, so the official weights keep their meaning; where the rendered and GT images are zero
-    outside the crop this equals the full-image computation (tests/test_fit.py checks it).
-    s0, gt0, normal: TensorXf [H, W, C]; depth, alpha: TensorXf [H, W] (depth alpha-weighted, as rendered).
-    """
-    from . import losses as Lo
-
-    m = backend.ad()
-    T = m.TensorXf
-    H, W = alpha.shape[0], alpha.shape[1]
-    y0, y1, x0, x1 = crop
-    h, w = y1 - y0, x1 - x0
-    area = h * w / float(H * W)
-    gt0_crop = gt0[y0:y1, x0:x1] if gt0_crop is None else gt0_crop
-    l_rgb = (1 - cfg.lambda_dssim) * Lo.l1(s0, gt0)
-    if cfg.lambda_dssim > 0:
-        l_rgb = l_rgb + cfg.lambda_dssim * area * Lo.dssim(s0[y0:y1, x0:x1], gt0_crop)
-    extra = dr.zeros(m.Float, 1)
-    if cfg.lambda_dn > 0 or cfg.lambda_curv > 0:
-        a_c = alpha[y0:y1, x0:x1]
-        vis = Lo.visibility_mask(T(a_c.array, shape=(h, w, 1)))
-        n_c = normal[y0:y1, x0:x1]
-    if cfg.lambda_dn > 0:
-        # opaque: a weight that changes every step must not be compiled into the kernel
-        wdn = dr.opaque(m.Float, (0.01 + 0.1 * it / max(cfg.iterations, 1)) * cfg.lambda_dn * area)
-        d_c = depth[y0:y1, x0:x1].array / dr.maximum(a_c.array, 1e-6)
-        Kc = camera.K.copy()
-        Kc[0, 2] -= x0
-        Kc[1, 2] -= y0
-        extra = extra + wdn * Lo.depth_normal_loss(T(d_c, shape=(h, w, 1)), n_c, Kc, vis,
-                                                   world_to_camera=camera.w2c)
-    if cfg.lambda_curv > 0:
-        extra = extra + cfg.lambda_curv * area * Lo.curvature_loss(n_c, vis)
-    return l_rgb, extra
 
 
 class Trainer:
@@ -241,29 +208,10 @@ class Trainer:
         idx = self._next_view()
         dv = self.dev[idx]
         r = self.render_view(dv, it)
-        s0, s1, s2, out = r.s0, r.s1, r.s2, r.raster
-        l_rgb, l_win = windowed_losses(cfg, it, s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
-                                       dv.s0_crop)
-        loss = l_rgb + l_win
-        l_pol = l_aop = None
-        if cfg.use_pol and it >= cfg.warmup:
-            if cfg.pol_loss == "normalized":
-                l_pol = Lo.normalized_stokes_loss(s1, s2, dv.s1, dv.s2, dv.s0, dv.mask)
-            else:
-                l_pol = Lo.stokes_loss(s1, s2, dv.s1, dv.s2, dv.mask)
-            loss = loss + cfg.lambda_pol * l_pol
-        if cfg.use_pol and self.aop_targets is not None and it >= cfg.warmup:
-            from .azimuth import azimuth_loss
-
-            l_aop = azimuth_loss(r.normal, self.aop_targets[idx], cfg.aop_branch,
-                                 r.specular_dominant if cfg.aop_branch == "pbrdf" else None)
-            loss = loss + cfg.lambda_aop * l_aop
-        if cfg.lambda_mask_bce > 0:
-            loss = loss + cfg.lambda_mask_bce * Lo.alpha_bce(out.alpha.array, dv.mask.array)
-        if cfg.lambda_mask > 0:  # opacity rendered outside the dilated GT mask (official)
-            loss = loss + cfg.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
-        if cfg.lambda_opacity > 0:
-            loss = loss + cfg.lambda_opacity * Lo.opacity_loss(r.act.opacities)
+        out = r.raster
+        aop = self.aop_targets[idx] if self.aop_targets is not None else None
+        loss, terms = Lo.objective(cfg, it, r, dv, aop)
+        dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         dr.backward(loss)
 
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
@@ -282,9 +230,7 @@ class Trainer:
             self.env.texels = self.opt.params["envmap"]
         if self.model.n == 0:
             raise TrainingError(f"every surfel was pruned at iteration {it}")
-        scalar = lambda x: float(x.array[0]) if hasattr(x, "array") else float(x[0])  # noqa: E731
-        return StepStats(lv, scalar(l_rgb), scalar(l_pol) if l_pol is not None else 0.0, self.model.n,
-                         scalar(l_aop) if l_aop is not None else 0.0)
+        return StepStats(lv, self.model.n, terms, info)
 
     # ------------------------------------------------------------------------------ checkpoints
     def _share_params(self) -> None:
@@ -373,15 +319,21 @@ class Trainer:
         t0, it0 = time.perf_counter(), it
         try:
             with open(self.log_path, "a") as log:
+                dens = {"cloned": 0, "split": 0, "pruned": 0, "opacity_resets": 0}  # since the last log line
                 while it < until and not self._stop:
                     stats = self.step(it)
                     it += 1
+                    if stats.densify:
+                        for k in ("cloned", "split", "pruned"):
+                            dens[k] += int(stats.densify.get(k, 0))
+                        dens["opacity_resets"] += int(bool(stats.densify.get("opacity_reset")))
                     if bar is not None:
                         bar.update(1)
                     if it % cfg.log_every == 0 or it == cfg.iterations:
                         rate = (it - it0) / max(time.perf_counter() - t0, 1e-9)
-                        rec = {"iteration": it, "loss": stats.loss, "l_rgb": stats.l_rgb, "l_pol": stats.l_pol,
-                               "l_aop": stats.l_aop, "surfels": stats.n, "it_per_s": rate}
+                        rec = {"iteration": it, "loss": stats.loss, **stats.log_terms(), "surfels": stats.n,
+                               **dens, "it_per_s": rate}
+                        dens = dict.fromkeys(dens, 0)
                         log.write(json.dumps(rec) + "\n")
                         log.flush()
                         if bar is not None:

@@ -4,8 +4,8 @@ Why: the solver needs the photometric, polarimetric and geometric terms of PolGS
 separately tested functions, all in Dr.Jit so a training step never leaves the JIT. Each loss
 returns a Dr.Jit Float of width 1 (read it with `float(loss[0])`).
 
-What the official PolGS train.py does (read, not copied), per term, with its weight and warm-up;
-`LossWeights` holds the same numbers:
+What the official PolGS train.py does (read, not copied), per term, with its weight and warm-up
+(FitConfig holds the weights, `objective` sums the terms of one step):
 
 | term | code | weight | active | here |
 | --- | --- | --- | --- | --- |
@@ -18,7 +18,7 @@ What the official PolGS train.py does (read, not copied), per term, with its wei
 
 Before iteration 1000 the official rgb term compares the *diffuse* rasterized colour (no specular,
 no cube map) with s0; afterwards it compares C + L_r (pbrdf's s0). That stage switch is the
-trainer's business; `LossWeights.at(iteration)` only returns the weights.
+renderer's business (Trainer.render_view); `objective` applies the warm-up to L_pol and the AoP term.
 
 Differences between the official code and this module (the paper names the terms but does not
 spell out these details):
@@ -43,7 +43,6 @@ spell out these details):
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
@@ -488,47 +487,89 @@ def opacity_loss(opacity):
     return _mean(dr.exp(-20.0 * (a - 0.5) * (a - 0.5)) * w)
 
 
-# ---------------------------------------------------------------------------------------- weights
-@dataclass(frozen=True)
-class LossWeights:
-    """Weights of the PolGS objective (defaults: the official train.py / run.bash)."""
+# -------------------------------------------------------------------------------- the objective
+def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, gt0_crop=None) -> dict:
+    """{"rgb", "depth_normal", "curvature"} (weighted) with the windowed terms evaluated on `crop` only.
 
-    rgb: float = 1.0
-    """weight of the s0 term (1 - lambda_dssim) L1 + lambda_dssim (1 - SSIM)."""
-    lambda_dssim: float = 0.2
-    """SSIM share inside the rgb term."""
-    stokes: float = 0.1
-    """L_pol weight: 0.1 in the official run script (arguments default 0; the paper states 1)."""
-    stokes_from: int = 1000
-    """L_pol (and the specular branch) are active for iteration > stokes_from (official 1000)."""
-    mask: float = 0.1
-    """weight of mean(opacity (1 - maxpool9(mask)))."""
-    depth_normal_start: float = 0.01
-    depth_normal_ramp: float = 0.1
-    depth_normal_scale: float = 5.0
-    """depth-normal weight (start + ramp * it / iterations) * scale, official (0.01 + 0.1 it/N) * 5."""
-    curvature: float = 0.005
-    """weight of the normal-Laplacian L1."""
-    opacity: float = 0.01
-    """weight of the per-Gaussian opacity regularizer."""
+    SSIM, depth-normal and curvature are computed inside crop = (y0, y1, x0, x1) and rescaled to the
+    full-image mean, so the official weights keep their meaning; where the rendered and GT images are zero
+    outside the crop this equals the full-image computation (tests/test_fit.py checks it against
+    `rgb_loss` and the full-image terms). cfg: FitConfig. s0, gt0, normal: TensorXf [H, W, C]; depth,
+    alpha: TensorXf [H, W] (depth alpha-weighted, as rendered). A term whose weight is 0 is left out.
+    """
+    import drjit as dr
 
-    def at(self, iteration: int, iterations: int) -> dict[str, float]:
-        """The weights in effect at `iteration` (1-based) of `iterations`."""
-        if iterations <= 0:
-            raise ValueError("iterations must be positive")
-        return {
-            "rgb": self.rgb,
-            "stokes": self.stokes if iteration > self.stokes_from else 0.0,
-            "mask": self.mask,
-            "depth_normal": (self.depth_normal_start + self.depth_normal_ramp * iteration / iterations)
-            * self.depth_normal_scale,
-            "curvature": self.curvature,
-            "opacity": self.opacity,
-        }
+    m = _mod(s0)
+    T = m.TensorXf
+    H, W = alpha.shape[0], alpha.shape[1]
+    y0, y1, x0, x1 = crop
+    h, w = y1 - y0, x1 - x0
+    area = h * w / float(H * W)
+    gt0_crop = gt0[y0:y1, x0:x1] if gt0_crop is None else gt0_crop
+    l_rgb = (1 - cfg.lambda_dssim) * l1(s0, gt0)
+    if cfg.lambda_dssim > 0:
+        l_rgb = l_rgb + cfg.lambda_dssim * area * dssim(s0[y0:y1, x0:x1], gt0_crop)
+    terms = {"rgb": l_rgb}
+    if cfg.lambda_dn > 0 or cfg.lambda_curv > 0:
+        a_c = alpha[y0:y1, x0:x1]
+        vis = visibility_mask(T(a_c.array, shape=(h, w, 1)))
+        n_c = normal[y0:y1, x0:x1]
+    if cfg.lambda_dn > 0:
+        # opaque: a weight that changes every step must not be compiled into the kernel
+        wdn = dr.opaque(m.Float, (0.01 + 0.1 * it / max(cfg.iterations, 1)) * cfg.lambda_dn * area)
+        d_c = depth[y0:y1, x0:x1].array / dr.maximum(a_c.array, 1e-6)
+        Kc = camera.K.copy()
+        Kc[0, 2] -= x0
+        Kc[1, 2] -= y0
+        terms["depth_normal"] = wdn * depth_normal_loss(T(d_c, shape=(h, w, 1)), n_c, Kc, vis,
+                                                        world_to_camera=camera.w2c)
+    if cfg.lambda_curv > 0:
+        terms["curvature"] = cfg.lambda_curv * area * curvature_loss(n_c, vis)
+    return terms
+
+
+def objective(cfg, it: int, r, dv, aop_target=None):
+    """The training objective of one step: (total, {name: weighted term}), the terms summing to the total.
+
+    cfg: FitConfig (weights and schedule: docs/method.md, "Losses and schedule"); r: the trainer's
+    ViewRender of view dv (polgs.views.DeviceView); aop_target: that view's polgs.azimuth target (None: no
+    AoP term). Terms: rgb, depth_normal, curvature (`windowed_losses`); after the warm-up with
+    polarization on, pol (L_pol, `normalized_stokes_loss` or the official `stokes_loss`) and aop (the
+    azimuth loss); mask_bce; mask (the official dilated-mask term: `mask_loss` with the dilation
+    precomputed per view); opacity. Terms with weight 0 are left out.
+    """
+    import drjit as dr
+
+    out = r.raster
+    terms = windowed_losses(cfg, it, r.s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
+                            dv.s0_crop)
+    pol_on = cfg.use_pol and it >= cfg.warmup
+    if pol_on:
+        if cfg.pol_loss == "normalized":
+            l_pol = normalized_stokes_loss(r.s1, r.s2, dv.s1, dv.s2, dv.s0, dv.mask)
+        else:
+            l_pol = stokes_loss(r.s1, r.s2, dv.s1, dv.s2, dv.mask)
+        terms["pol"] = cfg.lambda_pol * l_pol
+    if pol_on and aop_target is not None and cfg.lambda_aop > 0:
+        from .azimuth import azimuth_loss
+
+        terms["aop"] = cfg.lambda_aop * azimuth_loss(r.normal, aop_target, cfg.aop_branch,
+                                                     r.specular_dominant if cfg.aop_branch == "pbrdf" else None)
+    if cfg.lambda_mask_bce > 0:
+        terms["mask_bce"] = cfg.lambda_mask_bce * alpha_bce(out.alpha.array, dv.mask.array)
+    if cfg.lambda_mask > 0:  # opacity rendered outside the 9x9-dilated GT mask (official)
+        terms["mask"] = cfg.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
+    if cfg.lambda_opacity > 0:
+        terms["opacity"] = cfg.lambda_opacity * opacity_loss(r.act.opacities)
+    total = None
+    for v in terms.values():
+        total = v if total is None else total + v
+    return total, terms
 
 
 __all__ = [
-    "LossWeights",
+    "objective",
+    "windowed_losses",
     "curvature_loss",
     "depth_normal_loss",
     "depth_to_normal",

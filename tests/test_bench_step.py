@@ -65,9 +65,9 @@ def test_staged_step_equals_trainer_step(sphere, tmp_path):
         if k == "roughness_logit" and not real.cfg.roughness:  # only `--roughness` renders it
             continue
         assert np.linalg.norm(gr[-1][k]) > 0, f"no gradient reached {k}: the comparison would be vacuous"
-    assert {"raster fwd", "raster bwd", "pBRDF + environment bwd", "loss: L_pol bwd", "optimizer (Adam, all groups)"} \
+    assert {"raster fwd", "raster bwd", "pBRDF + environment bwd", "loss: pol bwd", "optimizer (Adam, all groups)"} \
         <= set(S.order)
-    assert all(len(S.rec[n]) == 3 for n in S.order if not n.startswith("loss: L_pol"))
+    assert all(len(S.rec[n]) == 3 for n in S.order if n not in ("loss: pol bwd", "loss: aop bwd"))
 
 
 def test_cli_bad_dataset_one_line(tmp_path):

@@ -171,7 +171,7 @@ def test_windowed_losses_on_the_crop_equal_the_full_image():
 
     from polgs import backend
     from polgs.camera import Camera, intrinsics_from_fov, look_at
-    from polgs.fit import windowed_losses
+    from polgs.losses import windowed_losses
     from polgs.views import loss_crop
 
     m = backend.ad()
@@ -193,7 +193,8 @@ def test_windowed_losses_on_the_crop_equal_the_full_image():
     for c in (crop, (0, H, 0, W)):
         xs = [m.TensorXf(a) for a in (s0, nrm, depth)]
         dr.enable_grad(*xs)
-        l_rgb, l_win = windowed_losses(cfg, 50, xs[0], m.TensorXf(gt), xs[1], xs[2], m.TensorXf(alpha), cam, c)
+        t = windowed_losses(cfg, 50, xs[0], m.TensorXf(gt), xs[1], xs[2], m.TensorXf(alpha), cam, c)
+        l_rgb, l_win = t["rgb"], t["depth_normal"] + t["curvature"]
         dr.backward(l_rgb + l_win)
         out.append((float(l_rgb[0]), float(l_win[0]), [np.asarray(dr.grad(x).array) for x in xs]))
     (a1, b1, g1), (a2, b2, g2) = out

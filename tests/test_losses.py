@@ -288,15 +288,6 @@ def test_curvature_and_opacity_losses(name):
     assert np.all(np.isfinite(dr.grad(x).numpy()))
 
 
-def test_loss_weights_schedule():
-    w = L.LossWeights()
-    a, b = w.at(1000, 15000), w.at(1001, 15000)
-    assert a["stokes"] == 0.0 and b["stokes"] == 0.1
-    assert abs(w.at(15000, 15000)["depth_normal"] - 0.55) < 1e-12
-    assert abs(w.at(0, 15000)["depth_normal"] - 0.05) < 1e-12
-    assert a["mask"] == 0.1 and a["curvature"] == 0.005 and a["opacity"] == 0.01
-
-
 @pytest.mark.parametrize("name", BACKENDS)
 def test_normalized_stokes_loss_matches_numpy(name):
     """Σ_mask (|Δs1| + |Δs2|) / max(g0, 0.02) / (#mask · C), against a direct numpy evaluation."""
