@@ -143,6 +143,20 @@ def _lane_pixels(K, cam, n_tiles):
     return tile, pixs
 
 
+def _entries_left(end):
+    """While-loop condition of the forward passes: list entries left (i < end) and some pixel of the lane
+    not done (state S[k][1] is each pixel's done flag)."""
+    m = _b.ad()
+
+    def cond(i, S):
+        live = m.Bool(False)
+        for st in S:
+            live = live | ~st[1]
+        return (i < end) & live
+
+    return cond
+
+
 def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
     """Front-to-back compositing. Returns image buffers and the state the backward pass needs."""
     m = _b.ad()
@@ -154,11 +168,7 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
     end = dr.gather(U, bins.end, tile)
     ids = bins.ids
 
-    def cond(i, S):
-        live = m.Bool(False)
-        for st in S:
-            live = live | ~st[1]
-        return (i < end) & live
+    cond = _entries_left(end)
 
     def body(i, S):
         sid = dr.gather(U, ids, i) if C > 3 else None
@@ -244,11 +254,7 @@ def median_depth_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
     start = dr.gather(U, bins.start, tile)
     end = dr.gather(U, bins.end, tile)
 
-    def cond(i, S):
-        live = m.Bool(False)
-        for st in S:
-            live = live | ~st[1]
-        return (i < end) & live
+    cond = _entries_left(end)
 
     def body(i, S):
         s4 = i * 4
