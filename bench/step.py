@@ -118,10 +118,7 @@ def staged_step(tr, it: int, S: StageTimer):
     act, cam, proj = S("activate + project fwd", activate_project,
                        lambda r: [r[2].xy, r[2].conic, r[2].opacity, r[2].plane, r[2].qmin, r[2].normal,
                                   r[2].depth, r[2].radius, r[2].visible, r[0].colors])
-    N = dr.width(act.opacities)
-    rough = cfg.roughness  # as Trainer.render_view: the roughness rides as a fourth feature channel
-    feats = (T(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4)) if rough
-             else T(dr.ravel(act.colors), shape=(N, 3)))
+    feats = fit.surfel_features(act, cfg.roughness)
     S("validate inputs (host sync)", lambda: _validate(act.means, act.quats, act.scales, act.opacities, feats),
       lambda r: None)
     P = Projected(xy=_leaf(proj.xy), conic=_leaf(proj.conic), opacity=_leaf(proj.opacity),
@@ -138,12 +135,7 @@ def staged_step(tr, it: int, S: StageTimer):
     spec_dom = []  # the AoP branch the model predicts (Trainer.render_view's specular_dominant)
 
     def shade():
-        if rough:
-            f4 = dr.unravel(m.Array4f, f_l.array)
-            C = m.Array3f(f4[0], f4[1], f4[2])
-            rgh = dr.clip(f4[3] / dr.maximum(a_l.array, 1e-4), 0.0, 1.0)
-        else:
-            C, rgh = dr.unravel(m.Array3f, f_l.array), None
+        C, rgh = fit.pixel_features(f_l.array, a_l.array, cfg.roughness)
         nrm = dr.unravel(m.Array3f, n_l.array)
         if spec_on:
             L = tr.env.specular(dv.ray_d, safe_normalize(nrm), rgh) * a_l.array

@@ -82,6 +82,26 @@ class ViewRender:
         return (pd[0] + pd[1] + pd[2]) < 0
 
 
+def surfel_features(act, roughness: bool):
+    """The rasterizer's feature channels per surfel, TensorXf [N, 3 or 4]: the diffuse colour, and with
+    `roughness` the GGX roughness as a fourth channel (blended like a colour)."""
+    m = backend.ad()
+    N = dr.width(act.opacities)
+    if roughness:
+        return m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
+    return m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+
+
+def pixel_features(features, alpha, roughness: bool):
+    """(C Array3f, roughness Float or None) per pixel from the blended features (flat Float) and alpha:
+    the colour stays premultiplied (as the pBRDF takes it), the roughness is divided by alpha."""
+    m = backend.ad()
+    if not roughness:
+        return dr.unravel(m.Array3f, features), None
+    f4 = dr.unravel(m.Array4f, features)
+    return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)
+
+
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     """3DGS's exponential decay of the position learning rate, from lr×extent to lr×extent/100."""
     t = min(max(it / max(cfg.iterations, 1), 0.0), 1.0)
@@ -172,22 +192,11 @@ class Trainer:
 
         m = backend.ad()
         act = self.model.activated()
-        N = dr.width(act.opacities)
-        rough = self.cfg.roughness
-        if rough:  # a fourth feature channel: the blended roughness
-            feats = m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
-        else:
-            feats = m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+        feats = surfel_features(act, self.cfg.roughness)
         out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
         H, W = dv.camera.height, dv.camera.width
         alpha = out.alpha.array
-        if rough:
-            f4 = dr.unravel(m.Array4f, out.features.array)
-            C = m.Array3f(f4[0], f4[1], f4[2])
-            roughness = dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)  # un-premultiplied
-        else:
-            C = dr.unravel(m.Array3f, out.features.array)
-            roughness = None
+        C, roughness = pixel_features(out.features.array, alpha, self.cfg.roughness)
         nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
         if spec_on:
