@@ -20,3 +20,32 @@ def knot_dataset(tmp_path_factory):
     assert run_cli("render", tmp / "knot.xml", "-o", tmp / "ds", "--views", 3, "--width", 48, "--height", 40,
                    "--spp", 16, "--split", "--elevation=-20:70") == 0
     return load_dataset(tmp / "ds")
+
+
+@pytest.fixture(scope="session")
+def sphere_dir(tmp_path_factory):
+    """The analytic sphere dataset (4 views, 32²) shared by the trainer tests: its folder."""
+    from analytic_scene import make_sphere_dataset
+
+    root = tmp_path_factory.mktemp("sphere")
+    make_sphere_dataset(root / "ds", n_views=4, size=32)
+    return root / "ds"
+
+
+@pytest.fixture(scope="session")
+def sphere(sphere_dir):
+    """The analytic sphere dataset, loaded (tests/test_fit.py overrides this name with the folder)."""
+    from polgs.dataset import load_dataset
+
+    return load_dataset(sphere_dir)
+
+
+@pytest.fixture
+def restore_threads():
+    """Dr.Jit's thread count taken before a Trainer sets one thread, restored after (a process left at one
+    thread hangs Mitsuba's scene loader)."""
+    import drjit as dr
+
+    old = dr.thread_count()
+    yield
+    dr.set_thread_count(old)

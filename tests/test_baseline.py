@@ -6,17 +6,8 @@ import drjit as dr
 import numpy as np
 import pytest
 
-from analytic_scene import make_sphere_dataset
 from polgs.config import FitConfig, validate
-from polgs.dataset import load_dataset
 from polgs.fit import Trainer
-
-
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere_base")
-    make_sphere_dataset(root / "ds", n_views=4, size=32)
-    return load_dataset(root / "ds")
 
 
 def _cfg(**kw):

@@ -23,11 +23,9 @@ def tiny(**kw):
     return FitConfig(**base)
 
 
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere")
-    make_sphere_dataset(root / "ds", n_views=4, size=32)
-    return root / "ds"
+@pytest.fixture
+def sphere(sphere_dir):  # this module's tests take the dataset folder
+    return sphere_dir
 
 
 def test_smoke_two_iterations_with_pol_and_specular(sphere, tmp_path):

@@ -7,19 +7,10 @@ import json
 import drjit as dr
 import pytest
 
-from analytic_scene import make_sphere_dataset
 from polgs import losses as Lo
 from polgs.config import FitConfig
-from polgs.dataset import load_dataset
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer
-
-
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere_obj")
-    make_sphere_dataset(root / "ds", n_views=4, size=32)
-    return load_dataset(root / "ds")
 
 
 def _cfg(**kw):
@@ -31,18 +22,11 @@ def _cfg(**kw):
     return FitConfig(**base)
 
 
-@pytest.fixture
-def keep_threads():
-    n = dr.thread_count()
-    yield
-    dr.set_thread_count(n)
-
-
 def _f(x):
     return float(x.array[0]) if hasattr(x, "array") else float(x[0])
 
 
-def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, keep_threads):
+def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restore_threads):
     tr = Trainer(sphere, tmp_path / "run", _cfg(), progress=False)
     dv = tr.dev[0]
     with dr.suspend_grad():
@@ -65,7 +49,7 @@ def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, keep_t
     assert _f(t2["pol"]) == pytest.approx(2 * _f(terms["pol"]), rel=1e-5)
 
 
-def test_the_log_has_every_term_and_the_density_counts(sphere, tmp_path, keep_threads):
+def test_the_log_has_every_term_and_the_density_counts(sphere, tmp_path, restore_threads):
     Trainer(sphere, tmp_path / "run", _cfg(), progress=False).run()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert len(log) == 8

@@ -6,15 +6,13 @@ one checkpoint; checkpoints of the previous layout still load; one that does not
 import json
 import signal
 
-import drjit as dr
 import numpy as np
 import pytest
 
-from analytic_scene import make_sphere_dataset
 from polgs import fit as fit_mod
 from polgs.atomic import save_npz_atomic
 from polgs.config import FitConfig
-from polgs.dataset import DatasetError, load_dataset
+from polgs.dataset import DatasetError
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer, TrainingInterrupted
 
@@ -31,20 +29,6 @@ def cfg(**kw):
     return FitConfig(**base)
 
 
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere")
-    make_sphere_dataset(root / "ds", n_views=4, size=32)
-    return load_dataset(root / "ds")
-
-
-@pytest.fixture
-def one_thread():
-    old = dr.thread_count()  # before the Trainer sets 1 (a process left at 1 thread hangs Mitsuba's loader)
-    yield
-    dr.set_thread_count(old)
-
-
 def assert_same_state(a: dict, b: dict, where: str) -> None:
     """Every component's state equal, bit for bit (arrays) or exactly (counts, rng states, view order)."""
     assert set(a) == set(b) == set(COMPONENTS), where
@@ -58,7 +42,7 @@ def assert_same_state(a: dict, b: dict, where: str) -> None:
                 assert va == vb, f"{where}: {comp}.{k} differs"
 
 
-def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path, one_thread, monkeypatch):
+def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path, restore_threads, monkeypatch):
     # the uninterrupted run, its states taken where the other run is interrupted
     a = Trainer(sphere, tmp_path / "a", cfg(), progress=False)
     want = {}
@@ -86,7 +70,7 @@ def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path
     assert b.iterations_done == 5
 
 
-def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, one_thread):
+def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, restore_threads):
     for every in (1000, 2):
         tr = Trainer(sphere, tmp_path / f"run{every}", cfg(checkpoint_every=every, densify=DensifyConfig()),
                      progress=False)
@@ -124,7 +108,7 @@ def _write_version1(tr: Trainer, it: int) -> None:
     save_npz_atomic(tr.out / "checkpoint.npz", arrays)
 
 
-def test_a_version1_checkpoint_resumes(sphere, tmp_path, one_thread):
+def test_a_version1_checkpoint_resumes(sphere, tmp_path, restore_threads):
     from polgs.model import DEFAULTS
 
     tr = Trainer(sphere, tmp_path / "run", cfg(), progress=False).run(until=5)
@@ -148,7 +132,7 @@ def test_a_version1_checkpoint_resumes(sphere, tmp_path, one_thread):
     np.testing.assert_array_equal(got["model"]["means"], want["model"]["means"])
 
 
-def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, one_thread):
+def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, restore_threads):
     Trainer(sphere, tmp_path / "run", cfg(iterations=2), progress=False).run()
     ck = tmp_path / "run" / "checkpoint.npz"
     with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*resolution 8"):

@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-import drjit as dr
 import numpy as np
-import pytest
 
-from analytic_scene import make_sphere_dataset
 from polgs.config import FitConfig
-from polgs.dataset import load_dataset
 from polgs.fit import Trainer
 from polgs.model import ROUGHNESS_INIT, SurfelModel
 
@@ -20,25 +16,11 @@ def _cfg(**kw):
     return FitConfig(**base)
 
 
-@pytest.fixture(scope="module")
-def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere_rough")
-    make_sphere_dataset(root / "ds", n_views=4, size=32)
-    return load_dataset(root / "ds")
-
-
-@pytest.fixture
-def keep_threads():
-    n = dr.thread_count()
-    yield
-    dr.set_thread_count(n)
-
-
 def _rough(tr):
     return tr.model.host_activated()["roughness"]
 
 
-def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, keep_threads):
+def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, restore_threads):
     tr = Trainer(sphere, tmp_path / "run", _cfg(), progress=False)
     np.testing.assert_allclose(_rough(tr), ROUGHNESS_INIT, rtol=1e-5)
     # one shared roughness r: the blended roughness is r wherever the surface covers the pixel, and the
@@ -65,7 +47,7 @@ def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, ke
     np.testing.assert_array_equal(_rough(tr2), _rough(tr))
 
 
-def test_without_the_flag_roughness_has_no_effect(sphere, tmp_path, keep_threads):
+def test_without_the_flag_roughness_has_no_effect(sphere, tmp_path, restore_threads):
     tr = Trainer(sphere, tmp_path / "run", _cfg(roughness=False, iterations=3), progress=False).run()
     np.testing.assert_allclose(_rough(tr), ROUGHNESS_INIT, rtol=1e-5)  # no gradient reached it
 
