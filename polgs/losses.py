@@ -37,7 +37,8 @@ spell out these details):
 - SSIM: 11x11 Gaussian window, sigma 1.5, zero padding, C1 = 0.01^2, C2 = 0.03^2, mean over all
   pixels and channels, exactly as 3DGS. The blur is a separable Dr.Jit gather kernel wrapped in
   a `dr.CustomOp` whose backward is the same blur (a symmetric zero-padded blur is self-adjoint),
-  so the backward pass needs no scatter-adds.
+  so the backward pass needs no scatter-adds. The trainer uses `ssim_fused` (the target's blurs cached
+  per view, a hand-written backward: docs/method.md, "Fused SSIM"); `ssim` is its reference.
 """
 
 from __future__ import annotations
@@ -260,6 +261,102 @@ def ssim(pred, gt, size: int = 11, sigma: float = 1.5):
 def dssim(pred, gt):
     """1 - SSIM (3DGS/PolGS convention; 0 for identical images)."""
     return 1.0 - ssim(pred, gt)
+
+
+# Fused SSIM against a fixed target. `ssim` above is the obviously-correct form (five blurs, Dr.Jit's AD
+# through them); the trainer's target never changes, so its two blurs are computed once per view
+# (`ssim_target`) and the prediction's three blurs run as one kernel per pass, with a backward written
+# out (docs/method.md, "Fused SSIM"): with S the SSIM map of mu1 = B x, e11 = B x^2, e12 = B (x y),
+# dL/dx = B(g dS/dmu1) + 2 x B(g dS/de11) + y B(g dS/de12), B self-adjoint. tests/test_losses.py
+# compares value and gradients with `ssim`.
+class SSIMTarget:
+    """A fixed SSIM target image y (TensorXf [H, W, C]) with its blurred mean and second moment."""
+
+    def __init__(self, gt, size: int = 11, sigma: float = 1.5):
+        import drjit as dr
+
+        self.H, self.W, self.C = _shape3(gt, "gt")
+        self.taps = tuple(float(t) for t in gaussian_window(size, sigma))
+        y = dr.detach(gt.array)
+        self.y = y
+        self.mu, self.e2 = _blur_many([y, y * y], self.H, self.W, self.C, self.taps)
+        dr.eval(self.mu, self.e2)
+
+
+def _blur_many(srcs, H, W, C, taps):
+    """Zero-padded separable blur of several flat [H*W*C] arrays: one kernel per pass for all of them
+    (the vertical pass is left unevaluated, to fuse with what uses it)."""
+    import drjit as dr
+
+    hs = [_blur_pass(s, H, W, C, taps, axis=1) for s in srcs]
+    dr.eval(*hs)
+    return [_blur_pass(h, H, W, C, taps, axis=0) for h in hs]
+
+
+_SSIM_C1, _SSIM_C2 = 0.01**2, 0.03**2
+
+
+def _make_fused_ssim_op():
+    import drjit as dr
+
+    class _FusedSSIM(dr.CustomOp):
+        def eval(self, x, tgt):
+            self.x, self.tgt = x, tgt
+            H, W, C, taps = tgt.H, tgt.W, tgt.C, tgt.taps
+            y, mu2, e22 = tgt.y, tgt.mu, tgt.e2
+            # horizontal pass of x, x^2 and x y from the taps of x and y (two gathers a tap, not three)
+            r = len(taps) // 2
+            hx = hxx = hxy = 0.0
+            for k, w in enumerate(taps):
+                xs, ys = (_shifted(a, H, W, C, 0, k - r) for a in (x, y))
+                hx, hxx, hxy = hx + w * xs, hxx + w * (xs * xs), hxy + w * (xs * ys)
+            dr.eval(hx, hxx, hxy)
+            mu1, e11, e12 = (_blur_pass(h, H, W, C, taps, axis=0) for h in (hx, hxx, hxy))
+            A1 = 2.0 * mu1 * mu2 + _SSIM_C1
+            A2 = 2.0 * (e12 - mu1 * mu2) + _SSIM_C2
+            B1 = mu1 * mu1 + mu2 * mu2 + _SSIM_C1
+            B2 = (e11 - mu1 * mu1) + (e22 - mu2 * mu2) + _SSIM_C2
+            inv = 1.0 / (B1 * B2)
+            S = A1 * A2 * inv
+            n = float(H * W * C)
+            # dS/dmu1, dS/de11, dS/de12, each / n (the mean), kept for backward/forward
+            self.d = [(2.0 * mu2 * (A2 - A1) * inv - 2.0 * mu1 * S * (1.0 / B1 - 1.0 / B2)) / n,
+                      -S / (B2 * n), 2.0 * A1 * inv / n]
+            dr.schedule(*self.d)  # before the reduction: one kernel computes S and the derivatives
+            return dr.sum(S, axis=None) / n
+
+        def backward(self):
+            t = self.tgt
+            g = self.grad_out()
+            b1, b2, b3 = _blur_many(self.d, t.H, t.W, t.C, t.taps)
+            self.set_grad_in("x", g * (b1 + 2.0 * self.x * b2 + t.y * b3))
+
+        def forward(self):
+            t = self.tgt
+            dx = self.grad_in("x")
+            b1, b2, b3 = _blur_many([dx, 2.0 * self.x * dx, t.y * dx], t.H, t.W, t.C, t.taps)
+            self.set_grad_out(dr.sum(self.d[0] * b1 + self.d[1] * b2 + self.d[2] * b3, axis=None))
+
+        def name(self):
+            return "FusedSSIM"
+
+    return _FusedSSIM
+
+
+_SSIM_OP = None
+
+
+def ssim_fused(pred, target: SSIMTarget):
+    """Mean SSIM of TensorXf [H, W, C] `pred` against a fixed `target` (equal to `ssim(pred, gt)`)."""
+    import drjit as dr
+
+    global _SSIM_OP
+    H, W, C = _shape3(pred, "pred")
+    if (H, W, C) != (target.H, target.W, target.C):
+        raise ValueError(f"ssim: shapes differ {pred.shape} vs {(target.H, target.W, target.C)}")
+    if _SSIM_OP is None:
+        _SSIM_OP = _make_fused_ssim_op()
+    return dr.custom(_SSIM_OP, pred.array, target)
 
 
 def rgb_loss(pred, gt, lambda_dssim: float = 0.2):
@@ -488,14 +585,15 @@ def opacity_loss(opacity):
 
 
 # -------------------------------------------------------------------------------- the objective
-def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, gt0_crop=None) -> dict:
+def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, ssim_target=None) -> dict:
     """{"rgb", "depth_normal", "curvature"} (weighted) with the windowed terms evaluated on `crop` only.
 
     SSIM, depth-normal and curvature are computed inside crop = (y0, y1, x0, x1) and rescaled to the
     full-image mean, so the official weights keep their meaning; where the rendered and GT images are zero
     outside the crop this equals the full-image computation (tests/test_fit.py checks it against
     `rgb_loss` and the full-image terms). cfg: FitConfig. s0, gt0, normal: TensorXf [H, W, C]; depth,
-    alpha: TensorXf [H, W] (depth alpha-weighted, as rendered). A term whose weight is 0 is left out.
+    alpha: TensorXf [H, W] (depth alpha-weighted, as rendered); ssim_target: the SSIMTarget of gt0's crop
+    (built here when None; the trainer keeps one per view). A term whose weight is 0 is left out.
     """
     import drjit as dr
 
@@ -505,10 +603,10 @@ def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, g
     y0, y1, x0, x1 = crop
     h, w = y1 - y0, x1 - x0
     area = h * w / float(H * W)
-    gt0_crop = gt0[y0:y1, x0:x1] if gt0_crop is None else gt0_crop
     l_rgb = (1 - cfg.lambda_dssim) * l1(s0, gt0)
     if cfg.lambda_dssim > 0:
-        l_rgb = l_rgb + cfg.lambda_dssim * area * dssim(s0[y0:y1, x0:x1], gt0_crop)
+        tgt = SSIMTarget(gt0[y0:y1, x0:x1]) if ssim_target is None else ssim_target
+        l_rgb = l_rgb + cfg.lambda_dssim * area * (1.0 - ssim_fused(s0[y0:y1, x0:x1], tgt))
     terms = {"rgb": l_rgb}
     if cfg.lambda_dn > 0 or cfg.lambda_curv > 0:
         a_c = alpha[y0:y1, x0:x1]
@@ -542,7 +640,7 @@ def objective(cfg, it: int, r, dv, aop_target=None):
 
     out = r.raster
     terms = windowed_losses(cfg, it, r.s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
-                            dv.s0_crop)
+                            dv.ssim_target)
     pol_on = cfg.use_pol and it >= cfg.warmup
     if pol_on:
         if cfg.pol_loss == "normalized":
@@ -585,6 +683,8 @@ __all__ = [
     "opacity_loss",
     "rgb_loss",
     "ssim",
+    "ssim_fused",
+    "SSIMTarget",
     "stokes_loss",
     "visibility_mask",
 ]

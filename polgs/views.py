@@ -14,6 +14,7 @@ import numpy as np
 from . import backend
 from .camera import Camera
 from .dataset import DatasetError
+from .losses import SSIMTarget
 
 
 @dataclass
@@ -71,7 +72,7 @@ class DeviceView:
     ray_d: object  # Array3f [H*W] world ray directions (row-major pixels)
     up: object  # Array3f [1]: the camera's up vector in world coordinates (opaque: no per-view kernel)
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
-    s0_crop: object  # TensorXf [y1-y0, x1-x0, C]: GT s0 (masked) inside the crop
+    ssim_target: object  # losses.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
 
 
 def to_device(v: TrainView) -> DeviceView:
@@ -97,7 +98,7 @@ def to_device(v: TrainView) -> DeviceView:
         ray_d=ray_d,
         up=m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)),
         crop=crop,
-        s0_crop=T(np.ascontiguousarray(s0c)),
+        ssim_target=SSIMTarget(T(np.ascontiguousarray(s0c))),
     )
 
 

@@ -118,6 +118,40 @@ def test_rgb_loss_gradient_vs_torch_and_fd(name):
 
 
 @pytest.mark.parametrize("name", BACKENDS)
+def test_fused_ssim_equals_the_reference_value_and_gradients(name):
+    """ssim_fused (cached target blurs, hand-written backward/forward) against ssim (Dr.Jit AD through
+    five blurs) and the float64 numpy reference, in float64 and float32."""
+    m = use_backend(name)
+    import drjit as dr
+
+    a, b = images(19, 26, seed=4)
+    for f64, tol in ((True, 1e-12), (False, 2e-5)):
+        ref = L.ssim(T(m, a, f64), T(m, b, f64))
+        p = T(m, a, f64)
+        dr.enable_grad(p)
+        fused = L.ssim_fused(p, L.SSIMTarget(T(m, b, f64)))
+        assert abs(val(fused) - ssim_ref(a, b)) < tol and abs(val(fused) - val(ref)) < tol
+        dr.backward_from(fused)
+        g = dr.grad(p).numpy()
+        q = T(m, a, f64)
+        dr.enable_grad(q)
+        dr.backward_from(L.ssim(q, T(m, b, f64)))
+        g_ref = dr.grad(q).numpy()
+        assert np.abs(g_ref).max() > 1e-5  # a gradient that can differ
+        assert np.abs(g - g_ref).max() < (1e-9 if f64 else 1e-4) * np.abs(g_ref).max()
+        g64 = g if f64 else g64
+    # forward mode: the directional derivative equals <grad, v>
+    v = np.random.default_rng(5).normal(size=a.shape)
+    p = T(m, a, True)
+    dr.enable_grad(p)
+    dr.set_grad(p, T(m, v, True))
+    out = L.ssim_fused(p, L.SSIMTarget(T(m, b, True)))
+    assert abs(float(dr.forward_to(out)[0]) - float(np.sum(g64 * v))) < 1e-12
+    with pytest.raises(ValueError, match="shapes differ"):
+        L.ssim_fused(T(m, a), L.SSIMTarget(T(m, b[:-1])))
+
+
+@pytest.mark.parametrize("name", BACKENDS)
 def test_masked_l1_and_stokes(name):
     m = use_backend(name)
     import drjit as dr

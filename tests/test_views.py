@@ -23,10 +23,11 @@ def test_device_view_fields():
     np.testing.assert_array_equal(np.array(dv.mask)[..., 0], mask)
     y0, y1, x0, x1 = dv.crop
     assert dv.crop == loss_crop(mask)
-    np.testing.assert_allclose(np.array(dv.s0_crop), (s[0] * mask[..., None])[y0:y1, x0:x1])
+    np.testing.assert_allclose(np.array(dv.ssim_target.y).reshape(y1 - y0, x1 - x0, 3),
+                               (s[0] * mask[..., None])[y0:y1, x0:x1])
     out = np.array(dv.outside).reshape(H, W)
     assert out[mask].max() == 0 and out[0, 0] == 1 and out[14, 8] == 0  # 4 px off the mask: inside the 9x9 dilation
     np.testing.assert_allclose(np.array(dv.ray_d).T.reshape(H, W, 3), cam.pixel_rays()[1], atol=1e-6)
     np.testing.assert_allclose(np.array(dv.up).ravel(), cam.up_world, atol=1e-6)
     with pytest.raises(TypeError):
-        DeviceView(cam, dv.s0, dv.s1, dv.s2, dv.mask, dv.outside, dv.ray_d, dv.up, dv.crop, dv.s0_crop)
+        DeviceView(cam, dv.s0, dv.s1, dv.s2, dv.mask, dv.outside, dv.ray_d, dv.up, dv.crop, dv.ssim_target)
