@@ -97,8 +97,6 @@ def staged_step(tr, it: int, S: StageTimer):
     """One Trainer.step(it), stage by stage (same update; see the module docstring)."""
     from polgs import fit
     from polgs import losses as Lo
-    from polgs.pbrdf import safe_normalize
-    from polgs.pbrdf import shade as pbrdf_shade
     from polgs.raster import RenderMeta, Projected, bin_tiles, camera_params, project, rasterize
     from polgs.raster import _validate
 
@@ -131,18 +129,12 @@ def staged_step(tr, it: int, S: StageTimer):
     R = S("raster fwd", lambda: rasterize(P, bins, cam, feats_l, None, meta), lambda r: list(r))
     f_l, a_l, d_l, n_l = (_leaf(x) for x in R)
 
-    spec_on = it >= cfg.warmup
+    spec_on = it >= cfg.warmup and cfg.lobe != "diffuse"
     spec_dom = []  # the AoP branch the model predicts (Trainer.render_view's specular_dominant)
 
     def shade():
-        C, rgh = fit.pixel_features(f_l.array, a_l.array, cfg.roughness)
         nrm = dr.unravel(m.Array3f, n_l.array)
-        if spec_on:
-            L = tr.env.specular(dv.ray_d, safe_normalize(nrm), rgh) * a_l.array
-        else:
-            L = dr.zeros(m.Array3f, H * W)
-        sh = pbrdf_shade(nrm, dv.ray_d, dv.up, C, L, eta=tr.eta, detach_pol_colors=cfg.detach_pol_colors,
-                         fresnel_weights=cfg.lobe == "fresnel")
+        sh, _ = fit.shade_pixels(cfg, tr.env, tr.eta, dv, f_l.array, a_l.array, nrm, spec_on)
         pd = dr.detach(sh.polarized)
         spec_dom.append((pd[0] + pd[1] + pd[2]) < 0)
         return [T(dr.ravel(v), shape=(H, W, 3)) for v in (sh.s0, sh.s1, sh.s2)]

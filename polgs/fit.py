@@ -102,6 +102,81 @@ def pixel_features(features, alpha, roughness: bool):
     return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)
 
 
+def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool,
+                 compact: bool = True):
+    """(pbrdf.Shading of every pixel, roughness Float [H*W] or None) from the rasterized features (flat
+    Float), alpha (Float [H*W]) and blended normal (Array3f [H*W]) of view dv.
+
+    The pBRDF and the cube-map lookup run on the covered pixels only (alpha > 0, compacted), their
+    results scattered into zero images: where no surfel reaches a pixel, C, L_r and n are 0, so every
+    Stokes component and lobe is 0 there, and the gradients at those pixels have no surfel to reach, so
+    this equals shading all pixels (`compact=False`; tests/test_fit.py compares the two) at the cost of the covered ones."""
+    from .pbrdf import Shading, safe_normalize, shade
+
+    m = backend.ad()
+    C, roughness = pixel_features(features, alpha, cfg.roughness)
+    n_px = dr.width(alpha)
+    px = dr.compress(dr.detach(alpha) > 0) if compact else None
+    if px is not None and (dr.width(px) == 0 or dr.width(px) == n_px):
+        px = None  # nothing to skip (or nothing to shade): the plain path
+
+    def sub(v):
+        return v if px is None or v is None else _pixels(v, px, dr.width(px), expand=False)
+
+    nrm_c, ray_c, C_c, a_c, r_c = sub(normal), sub(dv.ray_d), sub(C), sub(alpha), sub(roughness)
+    if spec_on:
+        L = env.specular(ray_c, safe_normalize(nrm_c), r_c) * a_c
+    else:
+        L = dr.zeros(m.Array3f, dr.width(a_c))
+    sh = shade(nrm_c, ray_c, dv.up, C_c, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
+               fresnel_weights=cfg.lobe == "fresnel")
+    if px is None:
+        return sh, roughness
+
+    outs = [_pixels(v, px, n_px, expand=True) for v in (sh.s0, sh.s1, sh.s2, sh.diffuse, sh.specular, sh.polarized)]
+    return Shading(*outs), roughness
+
+
+_PIXELS_OP = None
+
+
+def _pixels(v, px, n: int, expand: bool):
+    """expand=False: v (Array3f or Float over n pixels) at the pixels px (UInt32 [K], distinct);
+    expand=True: v over the K pixels px written into a zero image of n pixels. Each is the other's
+    adjoint. A CustomOp because Dr.Jit 1.5's AD of the plain gather/scatter here leaves the scatter-added
+    gradient dirty for a later kernel of the backward pass (jit_assemble aborts)."""
+    global _PIXELS_OP
+    if _PIXELS_OP is None:
+
+        def move(v, px, n, expand):
+            if not expand:
+                out = dr.gather(type(v), v, px)
+            else:
+                out = dr.zeros(type(v), n)
+                dr.scatter(out, v, px)
+            dr.eval(out)
+            return out
+
+        class _Pixels(dr.CustomOp):
+            def eval(self, v, px, n, expand):
+                self.args = (px, n, dr.width(v), expand)
+                return move(v, px, n, expand)
+
+            def forward(self):
+                px, n, _, expand = self.args
+                self.set_grad_out(move(self.grad_in("v"), px, n, expand))
+
+            def backward(self):
+                px, _, n_in, expand = self.args
+                self.set_grad_in("v", move(self.grad_out(), px, n_in, not expand))
+
+            def name(self):
+                return "polgs.fit.pixels"
+
+        _PIXELS_OP = _Pixels
+    return dr.custom(_PIXELS_OP, v, px, n, expand)
+
+
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     """3DGS's exponential decay of the position learning rate, from lr×extent to lr×extent/100."""
     t = min(max(it / max(cfg.iterations, 1), 0.0), 1.0)
@@ -187,7 +262,6 @@ class Trainer:
 
     def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
         """Forward pass of one view (it: the iteration, None after training: everything on)."""
-        from .pbrdf import safe_normalize, shade
         from .raster import render
 
         m = backend.ad()
@@ -195,16 +269,10 @@ class Trainer:
         feats = surfel_features(act, self.cfg.roughness)
         out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
         H, W = dv.camera.height, dv.camera.width
-        alpha = out.alpha.array
-        C, roughness = pixel_features(out.features.array, alpha, self.cfg.roughness)
         nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
-        if spec_on:
-            L = self.env.specular(dv.ray_d, safe_normalize(nrm), roughness) * alpha
-        else:
-            L = dr.zeros(m.Array3f, H * W)
-        sh = shade(nrm, dv.ray_d, dv.up, C, L, eta=self.eta, detach_pol_colors=self.cfg.detach_pol_colors,
-                   fresnel_weights=self.cfg.lobe == "fresnel")
+        sh, roughness = shade_pixels(self.cfg, self.env, self.eta, dv, out.features.array, out.alpha.array, nrm,
+                                     spec_on)
         T = m.TensorXf
         img = lambda v: T(dr.ravel(v), shape=(H, W, 3))  # noqa: E731
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,

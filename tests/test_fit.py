@@ -275,3 +275,43 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
             assert abs(g[j] - fd) <= 0.02 * abs(fd) + 1e-6, (j, g[j], fd)
     finally:
         dr.set_thread_count(old)
+
+
+def test_shading_the_covered_pixels_equals_shading_all(sphere, tmp_path):
+    """fit.shade_pixels compacts the pBRDF and the cube-map lookup to alpha > 0: the images and the
+    gradients of every parameter equal those of shading all pixels (specular lobe and roughness on)."""
+    import drjit as dr
+
+    import polgs.fit as F
+    from polgs import backend
+
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=2, warmup=0), progress=False)
+    tr.run()  # a few steps, so the cube map and the surfels are no longer at their seeds
+    dv = tr.dev[1]
+    orig = F.shade_pixels
+    results = []
+    for compact in (True, False):
+        F.shade_pixels = lambda *a, compact=compact, **k: orig(*a, compact=compact, **k)
+        try:
+            for p in tr.opt.params.values():
+                dr.clear_grad(p)
+            r = tr.render_view(dv, None)
+        finally:
+            F.shade_pixels = orig
+        imgs = [np.array(getattr(r, k)) for k in ("s0", "s1", "s2", "specular", "diffuse")]
+        imgs.append(np.array(dr.ravel(r.polarized)))
+        rng = np.random.default_rng(0)  # one fixed random weighting of every output
+        loss = sum(dr.sum(getattr(r, k).array * backend.ad().Float(rng.normal(size=imgs[0].size).astype(np.float32)))
+                   for k in ("s0", "s1", "s2", "specular", "diffuse"))
+        dr.backward(loss)
+        grads = {k: np.array(dr.grad(p)) for k, p in tr.opt.params.items()}
+        results.append((imgs, grads, np.array(r.raster.alpha)))
+    (a_imgs, a_grads, alpha), (b_imgs, b_grads, _) = results
+    assert 0 < (alpha > 0).mean() < 0.9  # the compacted path skipped pixels
+    for x, y in zip(a_imgs, b_imgs):
+        np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
+    assert np.abs(a_imgs[3]).max() > 0  # the specular lobe is on
+    for k in a_grads:
+        scale = np.abs(b_grads[k]).max()
+        assert scale > 0, k
+        assert np.abs(a_grads[k] - b_grads[k]).max() <= 1e-4 * scale, k
