@@ -2,6 +2,7 @@
 
     python bench/step.py DATASET                         # 20k and 100k surfels, 20 timed steps each
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
+    python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -222,9 +223,11 @@ def make_trainer(dataset_dir, n: int, out_dir, seed: int = 0, **cfg_kw):
     return Trainer(load_dataset(dataset_dir), out_dir, cfg, progress=False)
 
 
-def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir):
+def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None):
     tr = make_trainer(dataset_dir, n, out_dir)
     it0 = tr.cfg.warmup + 1  # past the warm-up: every term on
+    if checkpoint is not None:  # a trained state: its surfels, environment and optimizer, at its iteration
+        it0 = max(tr.load_checkpoint(checkpoint) - steps - max(warmup_steps, 2 * len(tr.dev)), it0)
     S = StageTimer()
     real = []
     # warm-up: every view once in each mode (crops differ per view, so shapes do)
@@ -245,6 +248,8 @@ def main() -> None:
     ap.add_argument("--warmup-steps", type=int, default=4, help="untimed steps first (at least 2 x views)")
     ap.add_argument("--threads", type=int, default=0, help="Dr.Jit worker threads (0 = one per core)")
     ap.add_argument("--out", default="/tmp/polgs-bench-step", help="scratch run directory")
+    ap.add_argument("--checkpoint", default=None, help="a fit's checkpoint.npz of this dataset (default config): "
+                    "profile its trained surfels instead of --surfels seeds")
     args = ap.parse_args()
     if not os.path.isdir(args.dataset):
         sys.exit(f"bench/step.py: no dataset directory at {args.dataset}")
@@ -252,13 +257,17 @@ def main() -> None:
         counts = [int(v) for v in args.surfels.split(",")]
     except ValueError:
         sys.exit(f"bench/step.py: --surfels must be comma-separated integers, got {args.surfels!r}")
+    if args.checkpoint is not None:
+        if not os.path.isfile(args.checkpoint):
+            sys.exit(f"bench/step.py: no checkpoint file at {args.checkpoint}")
+        counts = [0]  # the checkpoint's count
     if args.threads:
         dr.set_thread_count(args.threads)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
-        tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out)
+        tr, S, real = profile(args.dataset, max(n, 1), args.steps, args.warmup_steps, args.out, args.checkpoint)
         v = tr.views[0].camera
         print(f"\nN={tr.model.n} surfels, {len(tr.views)} views of {v.width}x{v.height}, {args.steps} steps "
               f"(medians; load_avg={os.getloadavg()[0]:.2f})")

@@ -120,61 +120,73 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
     if px is not None and (dr.width(px) == 0 or dr.width(px) == n_px):
         px = None  # nothing to skip (or nothing to shade): the plain path
 
-    def sub(v):
-        return v if px is None or v is None else _pixels(v, px, dr.width(px), expand=False)
-
-    nrm_c, ray_c, C_c, a_c, r_c = sub(normal), sub(dv.ray_d), sub(C), sub(alpha), sub(roughness)
-    if spec_on:
-        L = env.specular(ray_c, safe_normalize(nrm_c), r_c) * a_c
+    if px is not None:
+        ins = [normal, dv.ray_d, C, alpha] + ([roughness] if roughness is not None else [])
+        normal, ray_d, C, alpha, *rest = _pixels(ins, px, dr.width(px), expand=False)
+        rgh = rest[0] if rest else None
     else:
-        L = dr.zeros(m.Array3f, dr.width(a_c))
-    sh = shade(nrm_c, ray_c, dv.up, C_c, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
+        ray_d, rgh = dv.ray_d, roughness
+    if spec_on:
+        L = env.specular(ray_d, safe_normalize(normal), rgh) * alpha
+    else:
+        L = dr.zeros(m.Array3f, dr.width(alpha))
+    sh = shade(normal, ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
                fresnel_weights=cfg.lobe == "fresnel")
     if px is None:
         return sh, roughness
-
-    outs = [_pixels(v, px, n_px, expand=True) for v in (sh.s0, sh.s1, sh.s2, sh.diffuse, sh.specular, sh.polarized)]
+    outs = _pixels([sh.s0, sh.s1, sh.s2, sh.diffuse, sh.specular, sh.polarized], px, n_px, expand=True)
     return Shading(*outs), roughness
 
 
 _PIXELS_OP = None
 
 
-def _pixels(v, px, n: int, expand: bool):
-    """expand=False: v (Array3f or Float over n pixels) at the pixels px (UInt32 [K], distinct);
-    expand=True: v over the K pixels px written into a zero image of n pixels. Each is the other's
+def _move_pixels(vs, px, n: int, expand: bool) -> list:
+    """expand=False: each array of vs (Float / Array3f over the image) at the pixels px; expand=True: each
+    (over the pixels px) written into a zero image of n pixels. One kernel for all of them. A width-1
+    entry (an unused output's zero gradient) is broadcast."""
+    out = []
+    for v in vs:
+        if expand:
+            o = dr.zeros(type(v), n)
+            if dr.width(v) == dr.width(px):
+                dr.scatter(o, v, px)
+            else:
+                o = o + v
+        else:
+            o = dr.gather(type(v), v, px) if dr.width(v) > 1 else dr.zeros(type(v), n) + v
+        out.append(o)
+    dr.eval(out)
+    return out
+
+
+def _pixels(vs: list, px, n: int, expand: bool) -> list:
+    """expand=False: the arrays vs (Float or Array3f per image pixel) at the pixels px (UInt32 [K],
+    distinct); expand=True: vs (per pixel of px) written into zero images of n pixels. Each is the other's
     adjoint. A CustomOp because Dr.Jit 1.5's AD of the plain gather/scatter here leaves the scatter-added
-    gradient dirty for a later kernel of the backward pass (jit_assemble aborts)."""
+    gradient dirty for a later kernel of the backward pass (jit_assemble aborts); and one kernel moves
+    all of vs (they are evaluated together)."""
     global _PIXELS_OP
     if _PIXELS_OP is None:
 
-        def move(v, px, n, expand):
-            if not expand:
-                out = dr.gather(type(v), v, px)
-            else:
-                out = dr.zeros(type(v), n)
-                dr.scatter(out, v, px)
-            dr.eval(out)
-            return out
-
         class _Pixels(dr.CustomOp):
-            def eval(self, v, px, n, expand):
-                self.args = (px, n, dr.width(v), expand)
-                return move(v, px, n, expand)
+            def eval(self, vs, px, n, expand):
+                self.args = (px, n, dr.width(vs[0]), expand)
+                return _move_pixels(vs, px, n, expand)
 
             def forward(self):
                 px, n, _, expand = self.args
-                self.set_grad_out(move(self.grad_in("v"), px, n, expand))
+                self.set_grad_out(_move_pixels(self.grad_in("vs"), px, n, expand))
 
             def backward(self):
                 px, _, n_in, expand = self.args
-                self.set_grad_in("v", move(self.grad_out(), px, n_in, not expand))
+                self.set_grad_in("vs", _move_pixels(self.grad_out(), px, n_in, not expand))
 
             def name(self):
                 return "polgs.fit.pixels"
 
         _PIXELS_OP = _Pixels
-    return dr.custom(_PIXELS_OP, v, px, n, expand)
+    return dr.custom(_PIXELS_OP, list(vs), px, n, expand)
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
