@@ -102,91 +102,24 @@ def pixel_features(features, alpha, roughness: bool):
     return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)
 
 
-def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool,
-                 compact: bool = True):
-    """(pbrdf.Shading of every pixel, roughness Float [H*W] or None) from the rasterized features (flat
-    Float), alpha (Float [H*W]) and blended normal (Array3f [H*W]) of view dv.
+def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool):
+    """(pbrdf.Shading per pixel, roughness Float [H*W] or None) of view dv from the rasterized features
+    (flat Float), alpha (Float [H*W]) and blended normal (Array3f [H*W]): the diffuse colour and roughness
+    (`pixel_features`), the cube map's L_r along the reflection (after the warm-up: spec_on) and the pBRDF.
 
-    The pBRDF and the cube-map lookup run on the covered pixels only (alpha > 0, compacted), their
-    results scattered into zero images: where no surfel reaches a pixel, C, L_r and n are 0, so every
-    Stokes component and lobe is 0 there, and the gradients at those pixels have no surfel to reach, so
-    this equals shading all pixels (`compact=False`; tests/test_fit.py compares the two) at the cost of the covered ones."""
-    from .pbrdf import Shading, safe_normalize, shade
+    (Shading only the covered pixels, alpha > 0 compacted, was tried: on a trained blob at 256² it saved
+    0.5 ms of ~11 ms, within the noise, for a host sync per step; docs/bench.md.)"""
+    from .pbrdf import safe_normalize, shade
 
     m = backend.ad()
     C, roughness = pixel_features(features, alpha, cfg.roughness)
-    n_px = dr.width(alpha)
-    px = dr.compress(dr.detach(alpha) > 0) if compact else None
-    if px is not None and (dr.width(px) == 0 or dr.width(px) == n_px):
-        px = None  # nothing to skip (or nothing to shade): the plain path
-
-    if px is not None:
-        ins = [normal, dv.ray_d, C, alpha] + ([roughness] if roughness is not None else [])
-        normal, ray_d, C, alpha, *rest = _pixels(ins, px, dr.width(px), expand=False)
-        rgh = rest[0] if rest else None
-    else:
-        ray_d, rgh = dv.ray_d, roughness
     if spec_on:
-        L = env.specular(ray_d, safe_normalize(normal), rgh) * alpha
+        L = env.specular(dv.ray_d, safe_normalize(normal), roughness) * alpha
     else:
         L = dr.zeros(m.Array3f, dr.width(alpha))
-    sh = shade(normal, ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
+    sh = shade(normal, dv.ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
                fresnel_weights=cfg.lobe == "fresnel")
-    if px is None:
-        return sh, roughness
-    outs = _pixels([sh.s0, sh.s1, sh.s2, sh.diffuse, sh.specular, sh.polarized], px, n_px, expand=True)
-    return Shading(*outs), roughness
-
-
-_PIXELS_OP = None
-
-
-def _move_pixels(vs, px, n: int, expand: bool) -> list:
-    """expand=False: each array of vs (Float / Array3f over the image) at the pixels px; expand=True: each
-    (over the pixels px) written into a zero image of n pixels. One kernel for all of them. A width-1
-    entry (an unused output's zero gradient) is broadcast."""
-    out = []
-    for v in vs:
-        if expand:
-            o = dr.zeros(type(v), n)
-            if dr.width(v) == dr.width(px):
-                dr.scatter(o, v, px)
-            else:
-                o = o + v
-        else:
-            o = dr.gather(type(v), v, px) if dr.width(v) > 1 else dr.zeros(type(v), n) + v
-        out.append(o)
-    dr.eval(out)
-    return out
-
-
-def _pixels(vs: list, px, n: int, expand: bool) -> list:
-    """expand=False: the arrays vs (Float or Array3f per image pixel) at the pixels px (UInt32 [K],
-    distinct); expand=True: vs (per pixel of px) written into zero images of n pixels. Each is the other's
-    adjoint. A CustomOp because Dr.Jit 1.5's AD of the plain gather/scatter here leaves the scatter-added
-    gradient dirty for a later kernel of the backward pass (jit_assemble aborts); and one kernel moves
-    all of vs (they are evaluated together)."""
-    global _PIXELS_OP
-    if _PIXELS_OP is None:
-
-        class _Pixels(dr.CustomOp):
-            def eval(self, vs, px, n, expand):
-                self.args = (px, n, dr.width(vs[0]), expand)
-                return _move_pixels(vs, px, n, expand)
-
-            def forward(self):
-                px, n, _, expand = self.args
-                self.set_grad_out(_move_pixels(self.grad_in("vs"), px, n, expand))
-
-            def backward(self):
-                px, _, n_in, expand = self.args
-                self.set_grad_in("vs", _move_pixels(self.grad_out(), px, n_in, not expand))
-
-            def name(self):
-                return "polgs.fit.pixels"
-
-        _PIXELS_OP = _Pixels
-    return dr.custom(_PIXELS_OP, list(vs), px, n, expand)
+    return sh, roughness
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
