@@ -260,14 +260,14 @@ def main() -> None:
     if args.checkpoint is not None:
         if not os.path.isfile(args.checkpoint):
             sys.exit(f"bench/step.py: no checkpoint file at {args.checkpoint}")
-        counts = [0]  # the checkpoint's count
+        counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
-        tr, S, real = profile(args.dataset, max(n, 1), args.steps, args.warmup_steps, args.out, args.checkpoint)
+        tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint)
         v = tr.views[0].camera
         print(f"\nN={tr.model.n} surfels, {len(tr.views)} views of {v.width}x{v.height}, {args.steps} steps "
               f"(medians; load_avg={os.getloadavg()[0]:.2f})")

@@ -74,3 +74,23 @@ def test_cli_bad_dataset_one_line(tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(tmp_path / "nope")],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "no dataset directory" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
+    """--checkpoint: the profiled trainer holds the checkpoint's surfels (not the seeds), past the warm-up;
+    a missing checkpoint file is one line."""
+    from polgs.config import FitConfig
+    from polgs.dataset import load_dataset
+    from polgs.fit import Trainer
+
+    bs = _bench_step()
+    fit = Trainer(load_dataset(sphere), tmp_path / "fit", FitConfig(n_init=300, hull_grid=32, iterations=3),
+                  progress=False).run()
+    tr, S, real = bs.profile(sphere, 1000, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
+                             checkpoint=tmp_path / "fit" / "checkpoint.npz")
+    assert tr.model.n == fit.model.n != 1000 and len(real) == 2
+    np.testing.assert_array_equal(tr.densifier.state.count.shape, (fit.model.n,))
+    assert "loss: pol bwd" in S.order  # profiled past the warm-up
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--checkpoint",
+                        str(tmp_path / "none.npz")], capture_output=True, text=True)
+    assert r.returncode != 0 and "no checkpoint file" in r.stderr and "Traceback" not in r.stderr
