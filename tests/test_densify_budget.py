@@ -79,3 +79,25 @@ def test_gradient_threshold_scales_with_resolution():
     assert scaled_grad_threshold(cfg, 64, 64) == pytest.approx(4e-4)
     assert scaled_grad_threshold(cfg, 512, 128) == pytest.approx(1e-4)
     assert scaled_grad_threshold(DensifyConfig(grad_threshold=1e-4, grad_threshold_res=0), 64, 64) == 1e-4
+
+
+def test_observe_accumulates_visible_surfels_only():
+    """Densifier.observe (in-place np.add/where) equals the plain boolean-indexed accumulation."""
+    from polgs.densify import DensifyConfig, Densifier
+
+    rng = np.random.default_rng(0)
+    n = 1000
+    d = Densifier(DensifyConfig(), extent=1.0, n=n)
+    acc, cnt, mr = np.zeros(n), np.zeros(n), np.zeros(n)
+    for _ in range(3):
+        g = rng.uniform(size=n)
+        r = np.where(rng.uniform(size=n) < 0.6, rng.uniform(1, 5, n), 0.0)
+        d.observe(g, r)
+        vis = r > 0
+        acc[vis] += g[vis]
+        cnt[vis] += 1
+        mr = np.maximum(mr, r)
+    np.testing.assert_array_equal(d.state.grad_accum, acc)
+    np.testing.assert_array_equal(d.state.count, cnt)
+    np.testing.assert_array_equal(d.state.max_radius, mr)
+    assert set(np.unique(cnt)) == {0, 1, 2, 3}  # surfels hidden in none, some and all of the views
