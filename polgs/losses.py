@@ -190,12 +190,21 @@ def _blur_pass(src, H, W, C, taps, axis: int):
     return acc
 
 
-def _blur_primal(x, H, W, C, taps):
+def _blur_many(srcs, H, W, C, taps):
+    """Zero-padded separable blur of several flat [H*W*C] arrays: one kernel per pass for all of them
+    (the vertical pass is left unevaluated, to fuse with what uses it)."""
     import drjit as dr
 
-    h = _blur_pass(x, H, W, C, taps, axis=1)
-    dr.eval(h)
-    return _blur_pass(h, H, W, C, taps, axis=0)
+    hs = [_blur_pass(s, H, W, C, taps, axis=1) for s in srcs]
+    dr.eval(*hs)
+    return [_blur_pass(h, H, W, C, taps, axis=0) for h in hs]
+
+
+_SSIM_C1, _SSIM_C2 = 0.01**2, 0.03**2  # 3DGS's SSIM constants
+
+
+def _blur_primal(x, H, W, C, taps):
+    return _blur_many([x], H, W, C, taps)[0]
 
 
 def _make_blur_op():
@@ -252,7 +261,7 @@ def ssim(pred, gt, size: int = 11, sigma: float = 1.5):
     s11 = blur(x * x) - mu1_sq
     s22 = blur(y * y) - mu2_sq
     s12 = blur(x * y) - mu12
-    C1, C2 = 0.01**2, 0.03**2
+    C1, C2 = _SSIM_C1, _SSIM_C2
     num = (2.0 * mu12 + C1) * (2.0 * s12 + C2)
     den = (mu1_sq + mu2_sq + C1) * (s11 + s22 + C2)
     return _mean(num / den)
@@ -265,7 +274,7 @@ def dssim(pred, gt):
 
 # Fused SSIM against a fixed target. `ssim` above is the obviously-correct form (five blurs, Dr.Jit's AD
 # through them); the trainer's target never changes, so its two blurs are computed once per view
-# (`ssim_target`) and the prediction's three blurs run as one kernel per pass, with a backward written
+# (`SSIMTarget`) and the prediction's three blurs run as one kernel per pass, with a backward written
 # out (docs/method.md, "Fused SSIM"): with S the SSIM map of mu1 = B x, e11 = B x^2, e12 = B (x y),
 # dL/dx = B(g dS/dmu1) + 2 x B(g dS/de11) + y B(g dS/de12), B self-adjoint. tests/test_losses.py
 # compares value and gradients with `ssim`.
@@ -281,19 +290,6 @@ class SSIMTarget:
         self.y = y
         self.mu, self.e2 = _blur_many([y, y * y], self.H, self.W, self.C, self.taps)
         dr.eval(self.mu, self.e2)
-
-
-def _blur_many(srcs, H, W, C, taps):
-    """Zero-padded separable blur of several flat [H*W*C] arrays: one kernel per pass for all of them
-    (the vertical pass is left unevaluated, to fuse with what uses it)."""
-    import drjit as dr
-
-    hs = [_blur_pass(s, H, W, C, taps, axis=1) for s in srcs]
-    dr.eval(*hs)
-    return [_blur_pass(h, H, W, C, taps, axis=0) for h in hs]
-
-
-_SSIM_C1, _SSIM_C2 = 0.01**2, 0.03**2
 
 
 def _make_fused_ssim_op():

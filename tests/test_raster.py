@@ -108,8 +108,8 @@ def test_vjp_matches_reference(backend, seed):
 
 @pytest.mark.parametrize("c", [1, 4, 5, 8])
 def test_vjp_other_channel_counts(backend, c):
-    """C = 1, 4 (the trainer's colour + roughness), 5 and 8: channels beyond the three packed ones come from
-    per-entry rows of 4 (one or two) and their gradients from a second buffer (1, 2 or 8 wide)."""
+    """C = 1, 4 (the trainer's colour + roughness), 5 and 8 (channels beyond the three packed ones come from
+    a separate buffer)."""
     scene = random_scene(20 + c, n=24, c=c)
     out, ref, grads = _vjp_both(scene, 20 + c, background=list(np.linspace(0.1, 0.9, c)))
     _compare_forward(out, ref)
