@@ -138,7 +138,7 @@ DENSIFY_RULES: dict[str, tuple] = {
     "percent_dense": _num(0, lo_open=True), "min_opacity": _num(0, 1), "max_screen_radius": _num(0, lo_open=True),
     "max_world_scale": _num(0, lo_open=True), "opacity_reset_every": _int(1),
     "opacity_reset_factor": _num(0, 1, lo_open=True), "max_surfels": _int(1),
-    "budget_per_pixel": _num(0), "grad_threshold_res": _num(0),
+    "budget_per_pixel": _num(0), "grad_threshold_res": _num(0), "mask_prune": ("bool",), "mask_prune_px": _num(0),
 }
 
 

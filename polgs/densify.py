@@ -12,6 +12,13 @@ caps the count at `budget_per_pixel` surfels per observed mask pixel summed over
 scales the gradient threshold with the image size, `grad_threshold * grad_threshold_res / res`
 (res = sqrt(W H)): the NDC-scaled gradient of a surfel of a given size in pixels grows as the image
 shrinks, so a fixed threshold keeps splitting pixel-sized surfels on small images.
+
+With `mask_prune` the masks also police the surfels from the first densification on (the opacity-reset
+gated size pruning waits for the first reset): a background pixel means its whole ray is empty, so a
+surfel whose centre projects onto a training view's background (more than `mask_prune_px` pixels from the
+mask) is pruned, and one whose disc (centre ± 1σ along its two axes) reaches the background is split into
+two smaller ones, so that nothing keeps spanning the holes between thin parts (docs/method.md, "Density
+control").
 """
 
 from __future__ import annotations
@@ -21,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .activation import expit, inverse_sigmoid
+from .init_hull import mask_lookup
 from .model import SurfelModel
 from .rotation import quat_to_matrix
 from .optim import Adam
@@ -43,6 +51,8 @@ class DensifyConfig:
     max_surfels: int = 300000  # never grow beyond this (memory bound on small machines)
     budget_per_pixel: float = 0.5  # never grow beyond this many surfels per mask pixel, summed over the views (0: off)
     grad_threshold_res: float = 256.0  # image size sqrt(W*H) at which grad_threshold holds; scaled by this/size (0: off)
+    mask_prune: bool = False  # prune surfels whose centre falls on a view's background, split those whose disc (±1σ) reaches it
+    mask_prune_px: float = 1.5  # pixels off the mask that still count as on it (antialiased edges) for mask_prune
 
 
 @dataclass
@@ -83,11 +93,32 @@ class Densifier:
         self.resets = 0
         self.budget = int(cfg.max_surfels)
         self.grad_threshold = float(cfg.grad_threshold)
+        self.silhouettes: list = []  # (camera, mask grown by mask_prune_px) per view, with mask_prune
         if views is not None and len(views) > 0:
             self.budget = surfel_budget(cfg, [v.mask for v in views])
             w = np.mean([v.camera.width for v in views])
             h = np.mean([v.camera.height for v in views])
             self.grad_threshold = scaled_grad_threshold(cfg, w, h)
+            if cfg.mask_prune:
+                self.silhouettes = [(v.camera, grow_mask(v.mask, cfg.mask_prune_px)) for v in views]
+
+    def off_mask(self, pts: np.ndarray) -> np.ndarray:
+        """[N] int: the views in which points [N, 3] project into the image but off the grown mask."""
+        count = np.zeros(len(pts), np.int32)
+        for cam, mask in self.silhouettes:
+            _, in_image, on_mask = mask_lookup(cam, mask, pts)
+            count += in_image & ~on_mask
+        return count
+
+    def mask_violations(self, means: np.ndarray, quats: np.ndarray, scales: np.ndarray):
+        """(off-centre, spanning): [N] bool each; a surfel is off-centre when its centre falls on some view's
+        background, spanning when (not off-centre) a point at ±1σ along one of its two axes does."""
+        n = len(means)
+        axes = quat_to_matrix(quats.astype(np.float64))[:, :, :2] * scales[:, None, :]  # [N, 3, 2]
+        pts = np.concatenate([means, means + axes[:, :, 0], means - axes[:, :, 0],
+                              means + axes[:, :, 1], means - axes[:, :, 1]])
+        off = (self.off_mask(pts) > 0).reshape(5, n)
+        return off[0], off[1:].any(0) & ~off[0]
 
     def observe(self, grad2d_norm: np.ndarray, radii: np.ndarray) -> None:
         """Accumulate the gradient statistics of one rendered view (visible = radius > 0)."""
@@ -137,11 +168,15 @@ class Densifier:
         scales = np.exp(h["log_scales"])
         big = scales.max(1) > c.percent_dense * self.extent
         hot = grads >= self.grad_threshold
+        off_centre = spanning = np.zeros(n, bool)
+        if self.silhouettes:
+            off_centre, spanning = self.mask_violations(h["means"], h["quats"], scales)
         room = max(self.budget - n, 0)
-        clone = np.nonzero(hot & ~big)[0]
-        split = np.nonzero(hot & big)[0]
-        if len(clone) + len(split) > room:  # keep the hottest within the budget
-            order = np.argsort(-grads[np.concatenate([clone, split])])[:room]
+        clone = np.nonzero(hot & ~big & ~spanning)[0]
+        split = np.nonzero((hot & big) | spanning)[0]
+        if len(clone) + len(split) > room:  # keep the hottest within the budget, the spanning ones first
+            prio = np.where(spanning, np.inf, grads)
+            order = np.argsort(-prio[np.concatenate([clone, split])], kind="stable")[:room]
             keep = np.concatenate([clone, split])[order]
             clone, split = np.intersect1d(clone, keep), np.intersect1d(split, keep)
 
@@ -167,6 +202,12 @@ class Densifier:
 
         opac = expit(new["opacity_logit"][:, 0])
         prune = opac < c.min_opacity
+        if self.silhouettes:  # the clones share their parent's centre; the split children get their own test
+            born = n + len(clone)
+            prune[:born] |= off_centre[idx[:born]]
+            children_off = self.off_mask(new["means"][born:]) > 0
+            prune[born:] |= children_off
+            off_centre = np.concatenate([off_centre, children_off])  # for the count below
         is_parent_split = np.zeros(len(idx), bool)
         is_parent_split[split] = True  # the parents are replaced by their children
         prune |= is_parent_split
@@ -183,7 +224,8 @@ class Densifier:
         model.params = opt.params
         m = len(idx)
         self.state = DensifyState(np.zeros(m), np.zeros(m), np.zeros(m))
-        return {"cloned": int(len(clone)), "split": int(len(split)), "pruned": int(prune.sum()), "n": m}
+        return {"cloned": int(len(clone)), "split": int(len(split)), "pruned": int(prune.sum()), "n": m,
+                "off_mask": int(off_centre.sum()), "spanning": int(spanning.sum())}  # off_mask: parents + children
 
     def reset_opacity(self, model: SurfelModel, opt: Adam) -> None:
         h = model.to_host()
@@ -193,3 +235,13 @@ class Densifier:
         model.params = opt.params
         opt.reset_moments("opacity_logit")
         self.resets += 1
+
+
+def grow_mask(mask: np.ndarray, px: float) -> np.ndarray:
+    """The mask with every pixel within `px` pixels (Euclidean, centre to centre) of it added."""
+    from scipy.ndimage import distance_transform_edt
+
+    mask = np.asarray(mask, bool)
+    if px <= 0 or not mask.any():
+        return mask
+    return distance_transform_edt(~mask) <= px

@@ -61,6 +61,19 @@ def bounding_cube(cameras: list[Camera], masks: list[np.ndarray]) -> tuple[np.nd
     return c, half
 
 
+def mask_lookup(cam: Camera, mask: np.ndarray, pts: np.ndarray):
+    """Where points [N, 3] fall in one view: (in front of the camera, projected inside the image, on the
+    mask there), three [N] bool arrays; the pixel is the nearest one to the projection."""
+    uv, z = cam.project(pts)
+    ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    front = z > 0
+    in_image = front & (ui >= 0) & (ui < cam.width) & (vi >= 0) & (vi < cam.height)
+    on_mask = np.zeros(len(pts), bool)
+    idx = np.nonzero(in_image)[0]
+    on_mask[idx] = mask[vi[idx], ui[idx]]
+    return front, in_image, on_mask
+
+
 def carve(cameras: list[Camera], masks: list[np.ndarray], grid: int, min_views_inside: float = 1.0,
           outside_image_is_empty: bool = True):
     """Occupancy [grid]^3 (bool), voxel centres [grid^3, 3] and voxel size of the masks' visual hull.
@@ -76,12 +89,9 @@ def carve(cameras: list[Camera], masks: list[np.ndarray], grid: int, min_views_i
     inside = np.zeros(len(pts), np.int32)
     seen = np.zeros(len(pts), np.int32)
     for cam, m in zip(cameras, masks):
-        uv, z = cam.project(pts)
-        ui, vi = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-        ok = (z > 0) & (ui >= 0) & (ui < cam.width) & (vi >= 0) & (vi < cam.height)
-        seen += ok if not outside_image_is_empty else (z > 0)
-        idx = np.nonzero(ok)[0]
-        inside[idx] += m[vi[idx], ui[idx]]
+        front, in_image, on_mask = mask_lookup(cam, m, pts)
+        seen += in_image if not outside_image_is_empty else front
+        inside += on_mask
     occ = (seen > 0) & (inside >= np.ceil(min_views_inside * seen - 1e-9))
     if not occ.any():
         raise ValueError("visual hull is empty: the masks do not agree on any point (bad cameras or masks?)")
