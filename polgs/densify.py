@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .activation import expit, inverse_sigmoid
-from .init_hull import mask_lookup
+from .init_hull import grow_mask, mask_lookup
 from .model import SurfelModel
 from .rotation import quat_to_matrix
 from .optim import Adam
@@ -235,13 +235,3 @@ class Densifier:
         model.params = opt.params
         opt.reset_moments("opacity_logit")
         self.resets += 1
-
-
-def grow_mask(mask: np.ndarray, px: float) -> np.ndarray:
-    """The mask with every pixel within `px` pixels (Euclidean, centre to centre) of it added."""
-    from scipy.ndimage import distance_transform_edt
-
-    mask = np.asarray(mask, bool)
-    if px <= 0 or not mask.any():
-        return mask
-    return distance_transform_edt(~mask) <= px

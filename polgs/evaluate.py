@@ -37,7 +37,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     eval_dir = run_dir / "eval"
     eval_dir.mkdir(exist_ok=True)
     preds, gts, masks, per_view = [], [], [], []
-    pol_stats, psnrs, diff_s0, spec_s0, gt_diff, gt_spec = [], [], [], [], [], []
+    pol_stats, sil_stats, psnrs, diff_s0, spec_s0, gt_diff, gt_spec = [], [], [], [], [], [], []
     tiles = []
     for i, v in enumerate(gt.views):
         r = read_render(run_dir, v.name)
@@ -53,6 +53,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         st = M.polarization_stats(r["s"], s_gt, m)
         pol_stats.append(st)
         pv = M.pooled_polarization([st])
+        sil_stats.append(M.silhouette_stats(r["alpha"], m))
         diff_s0.append(r["diffuse"])
         spec_s0.append(r["specular"])
         gd, gs = gt.split_stokes(i, "diffuse"), gt.split_stokes(i, "specular")
@@ -61,7 +62,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
             gt_spec.append(gs[0])
         per_view.append({"view": v.name, "normal_mae_deg": float(err[m].mean()), "psnr_s0": psnrs[-1],
                          "aop_err_deg": pv["aop_err_deg"], "aop_flip_frac": pv["aop_flip_frac"],
-                         "dop_err": pv["dop_err"],
+                         "dop_err": pv["dop_err"], **M.pooled_silhouette(sil_stats[-1:]),
                          "specular_share": M.specular_share(r["diffuse"], r["specular"], m)})
         heat = _heat(err, m)
         Image.fromarray(heat).save(eval_dir / f"{v.name}_normal_err.png")
@@ -73,6 +74,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         "normal_mae_deg": M.normal_mae_deg(preds, gts, masks),
         "psnr_s0": float(np.mean(psnrs)),
         **M.pooled_polarization(pol_stats),
+        **M.pooled_silhouette(sil_stats),
         "specular_share": M.specular_share(diff_s0, spec_s0, masks),
         "gt_specular_share": (M.specular_share(gt_diff, gt_spec, masks) if len(gt_spec) == len(masks) else None),
         "views": len(gt.views),

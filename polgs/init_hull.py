@@ -74,6 +74,16 @@ def mask_lookup(cam: Camera, mask: np.ndarray, pts: np.ndarray):
     return front, in_image, on_mask
 
 
+def grow_mask(mask: np.ndarray, px: float) -> np.ndarray:
+    """The mask with every pixel within `px` pixels (Euclidean, centre to centre) of it added."""
+    from scipy.ndimage import distance_transform_edt
+
+    mask = np.asarray(mask, bool)
+    if px <= 0 or not mask.any():
+        return mask
+    return distance_transform_edt(~mask) <= px
+
+
 def carve(cameras: list[Camera], masks: list[np.ndarray], grid: int, min_views_inside: float = 1.0,
           outside_image_is_empty: bool = True):
     """Occupancy [grid]^3 (bool), voxel centres [grid^3, 3] and voxel size of the masks' visual hull.

@@ -14,6 +14,10 @@ The protocols are written here once, so every number in docs/ means the same thi
   aop_flip_frac: the share of those pixels with |ΔAoP| ≥ 75° (the diffuse/specular 90° ambiguity resolved
   the wrong way); DoP error: mean |ΔDoP| on the GT mask. Pooled over the pixels of all views.
 - specular share: Σ specular s0 / Σ s0 over the mask pixels of all views (the split between the lobes).
+- silhouette: the rendered coverage (alpha > 0.5) against the GT mask, pooled over the views.
+  silhouette_iou = |covered ∩ mask| / |covered ∪ mask|; hole_fill_frac = covered pixels farther than
+  `edge_px` (1.5 px) from the mask (filled holes between thin parts, floaters) per mask pixel; halo_frac =
+  covered pixels off the mask but within `edge_px` of it (a silhouette grown by its edge) per mask pixel.
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
+from .init_hull import grow_mask
 from .stokes import angle_diff, aop, dop
 
 
@@ -147,3 +152,23 @@ def specular_share(diffuse: np.ndarray, specular: np.ndarray, mask: np.ndarray) 
         num = float(np.asarray(specular, np.float64)[mask].sum())
         den = num + float(np.asarray(diffuse, np.float64)[mask].sum())
     return num / den if den > 0 else None
+
+
+def silhouette_stats(alpha: np.ndarray, mask: np.ndarray, edge_px: float = 1.5) -> dict:
+    """Counts behind the silhouette metrics of one view (alpha [H, W], mask [H, W] bool): inter and union
+    of the covered pixels (alpha > 0.5) with the mask, fill_n (covered, farther than edge_px from the mask),
+    halo_n (covered, off the mask within edge_px) and mask_n."""
+    mask = np.asarray(mask, bool)
+    cov = np.asarray(alpha) > 0.5
+    near = grow_mask(mask, edge_px)
+    return {"inter": int((cov & mask).sum()), "union": int((cov | mask).sum()),
+            "fill_n": int((cov & ~near).sum()), "halo_n": int((cov & near & ~mask).sum()), "mask_n": int(mask.sum())}
+
+
+def pooled_silhouette(stats: list[dict]) -> dict:
+    """silhouette_iou, hole_fill_frac and halo_frac pooled over views (pixel counts summed; None without
+    mask pixels)."""
+    u, mn = sum(s["union"] for s in stats), sum(s["mask_n"] for s in stats)
+    return {"silhouette_iou": sum(s["inter"] for s in stats) / u if u else None,
+            "hole_fill_frac": sum(s["fill_n"] for s in stats) / mn if mn else None,
+            "halo_frac": sum(s["halo_n"] for s in stats) / mn if mn else None}

@@ -166,7 +166,8 @@ def write_summary(path: Path, metrics: dict, run_dir: Path, eval_seconds: float 
     views = "".join(f"<tr><td>{_e(p['view'])}</td><td>{_fmt(p['normal_mae_deg'], '.2f')}</td>"
                     f"<td>{_fmt(p['psnr_s0'], '.2f')}</td><td>{_fmt(p['aop_err_deg'], '.2f')}</td>"
                     f"<td>{_fmt(p['aop_flip_frac'], '.3f')}</td><td>{_fmt(p['dop_err'], '.4f')}</td>"
-                    f"<td>{_fmt(p['specular_share'], '.3f')}</td></tr>" for p in metrics["per_view"])
+                    f"<td>{_fmt(p['specular_share'], '.3f')}</td><td>{_fmt(p.get('silhouette_iou'), '.4f')}</td>"
+                    f"<td>{_fmt(p.get('hole_fill_frac'), '.4f')}</td></tr>" for p in metrics["per_view"])
     note = "".join(f"<p>{_e(n)}</p>" for n in notes)
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>polgs eval: {_e(run_dir.name)}</title>
 <style>body{{font-family:sans-serif;margin:2em}} td,th{{padding:2px 10px;text-align:right}}
@@ -175,7 +176,7 @@ td:first-child,th:first-child{{text-align:left}}</style></head>
 <p>Rows of summary.png: GT normals | rendered normals | angular error (blue 0°, red ≥ 45°).</p>
 <img src="summary.png" style="image-rendering:pixelated;width:60%">
 <h2>Per view</h2><table><tr><th>view</th><th>normal MAE °</th><th>PSNR s0</th><th>AoP err °</th>
-<th>AoP flip frac</th><th>DoP err</th><th>specular share</th></tr>{views}</table>
+<th>AoP flip frac</th><th>DoP err</th><th>specular share</th><th>silhouette IoU</th><th>hole fill</th></tr>{views}</table>
 <h2>Loss (log.jsonl)</h2>{curve}{note}
 <h2>Timing (fit_summary.json)</h2>{timing}
 <h2>Config (config.json)</h2>{config}

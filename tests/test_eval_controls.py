@@ -51,6 +51,7 @@ def test_perfect_prediction_scores_zero(sphere_gt, tmp_path):
     # accuracy half also counts the predicted points on the sphere's unseen underside)
     assert m["chamfer_completeness"] / m["gt_bbox_diagonal"] < 5e-3 and m["chamfer_rel"] < 0.01
     assert m["specular_share"] == pytest.approx(0.25, abs=1e-6)
+    assert m["silhouette_iou"] == 1.0 and m["hole_fill_frac"] == 0.0 and m["halo_frac"] == 0.0
     json.loads((tmp_path / "run" / "metrics.json").read_text())
 
 

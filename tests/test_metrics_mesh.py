@@ -111,3 +111,26 @@ def test_flip_fraction_pooling_and_specular_share():
     assert specular_share(d, s, mask) == pytest.approx(0.25)
     assert specular_share([d, d], [s, 3 * s], [mask, mask]) == pytest.approx(0.4 / (0.6 + 0.4))
     assert specular_share(d, s, np.zeros((4, 6), bool)) is None
+
+
+def test_silhouette_metrics_count_halo_and_filled_holes():
+    """A 10x10 mask with a hole; the prediction covers the mask, a 1-px ring around it (halo) and the hole's
+    centre pixel, 3 px from the mask (a filled hole)."""
+    from polgs.metrics import pooled_silhouette, silhouette_stats
+
+    mask = np.zeros((20, 20), bool)
+    mask[5:15, 5:15] = True
+    mask[8:13, 8:13] = False  # a 5x5 hole: its centre (10, 10) is 3 px from the mask
+    alpha = np.zeros((20, 20))
+    alpha[4:16, 4:16] = 1.0  # mask + ring
+    alpha[8:13, 8:13] = 0.0
+    alpha[10, 10] = 0.9  # one filled-hole pixel
+    alpha[9, 9] = 0.4  # below 0.5: not covered
+    st = silhouette_stats(alpha, mask)
+    ring = 12 * 12 - 10 * 10
+    assert st["mask_n"] == 100 - 25 and st["halo_n"] == ring and st["fill_n"] == 1
+    assert st["inter"] == 75 and st["union"] == 75 + ring + 1
+    p = pooled_silhouette([st, silhouette_stats(mask.astype(float), mask)])
+    assert p["silhouette_iou"] == pytest.approx(150 / (150 + ring + 1))
+    assert p["hole_fill_frac"] == pytest.approx(1 / 150) and p["halo_frac"] == pytest.approx(ring / 150)
+    assert pooled_silhouette([silhouette_stats(alpha, np.zeros((20, 20), bool))])["hole_fill_frac"] is None
