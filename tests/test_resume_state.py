@@ -85,10 +85,11 @@ def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, restore_thread
             return out
 
         tr.step = stepping
+        before = signal.getsignal(signal.SIGINT)  # default_int_handler; SIG_IGN in a shell's background job
         with pytest.raises(TrainingInterrupted, match="interrupted at iteration 4"):
             tr.run()
         assert written == ([4] if every == 1000 else [2, 4]), written
-        assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+        assert signal.getsignal(signal.SIGINT) is before  # handlers restored
         meta = json.loads(bytes(np.load(tmp_path / f"run{every}" / "checkpoint.npz")["meta"]).decode())
         assert meta["iteration"] == 4
 
