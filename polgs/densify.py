@@ -169,6 +169,7 @@ class Densifier:
         big = scales.max(1) > c.percent_dense * self.extent
         hot = grads >= self.grad_threshold
         off_centre = spanning = np.zeros(n, bool)
+        n_off = 0  # centres the mask test found off the masks: existing surfels and new split children
         if self.silhouettes:
             off_centre, spanning = self.mask_violations(h["means"], h["quats"], scales)
         room = max(self.budget - n, 0)
@@ -207,7 +208,7 @@ class Densifier:
             prune[:born] |= off_centre[idx[:born]]
             children_off = self.off_mask(new["means"][born:]) > 0
             prune[born:] |= children_off
-            off_centre = np.concatenate([off_centre, children_off])  # for the count below
+            n_off = int(off_centre.sum() + children_off.sum())
         is_parent_split = np.zeros(len(idx), bool)
         is_parent_split[split] = True  # the parents are replaced by their children
         prune |= is_parent_split
@@ -225,7 +226,7 @@ class Densifier:
         m = len(idx)
         self.state = DensifyState(np.zeros(m), np.zeros(m), np.zeros(m))
         return {"cloned": int(len(clone)), "split": int(len(split)), "pruned": int(prune.sum()), "n": m,
-                "off_mask": int(off_centre.sum()), "spanning": int(spanning.sum())}  # off_mask: parents + children
+                "off_mask": n_off, "spanning": int(spanning.sum())}
 
     def reset_opacity(self, model: SurfelModel, opt: Adam) -> None:
         h = model.to_host()

@@ -341,13 +341,14 @@ class Trainer:
         t0, it0 = time.perf_counter(), it
         try:
             with open(self.log_path, "a") as log:
-                # since the last log line (off_mask, spanning: the mask tests of --densify.mask-prune)
-                dens = {"cloned": 0, "split": 0, "pruned": 0, "off_mask": 0, "spanning": 0, "opacity_resets": 0}
+                # density control since the last log line (off_mask, spanning: --densify.mask-prune's tests)
+                counts = ("cloned", "split", "pruned", "off_mask", "spanning")
+                dens = dict.fromkeys((*counts, "opacity_resets"), 0)
                 while it < until and not self._stop:
                     stats = self.step(it)
                     it += 1
                     if stats.densify:
-                        for k in ("cloned", "split", "pruned", "off_mask", "spanning"):
+                        for k in counts:
                             dens[k] += int(stats.densify.get(k, 0))
                         dens["opacity_resets"] += int(bool(stats.densify.get("opacity_reset")))
                     if bar is not None:
