@@ -204,8 +204,14 @@ def test_project_matches_reference(backend):
     assert ((n * view).sum(1)[vis] < 0).all()
 
 
+@pytest.mark.parametrize("layout", [None, (8, 1, 1, 1), (4, 4, 16, 16), (2, 8, 4, 4)])
 @pytest.mark.parametrize("cull", ["rect", "ellipse"])
-def test_bin_tiles_lists(backend, cull):
+def test_bin_tiles_lists(backend, cull, layout, monkeypatch):
+    """Brute-force lists for the backend's tile layout and others (row-major and grouped tile ids)."""
+    from polgs.raster import _project
+
+    if layout is not None:
+        monkeypatch.setitem(_project.LAYOUTS, backend, _project.TileLayout(*layout))
     cam, *arrs = random_scene(6, n=40, width=29, height=19)
     cp = camera_params(cam)
     proj = project(cp, *to_drjit(*arrs)[:4])
@@ -215,13 +221,17 @@ def test_bin_tiles_lists(backend, cull):
     a, b, c = np.asarray(proj.conic.numpy(), np.float64)
     t2 = 2 * np.log(np.maximum(255 * arrs[3], 1.0))
     z = proj.depth.numpy()
-    assert bins.n_tiles_x == 4 and bins.n_tiles_y == 3 and len(ids) == bins.n_entries
-    n_hit = 0
+    T = bins.layout.tile
+    assert bins.n_tiles_x == -(-29 // T) and bins.n_tiles_y == -(-19 // T) and len(ids) == bins.n_entries
+    n_hit, seen = 0, set()
     for t in range(bins.n_tiles):
-        tx, ty = t % bins.n_tiles_x, t // bins.n_tiles_x
         lst = bins.order.numpy()[ids[start[t]:end[t]]]
-        x0, x1 = 8 * tx, min(8 * tx + 7, cam.width - 1)
-        y0, y1 = 8 * ty, min(8 * ty + 7, cam.height - 1)
+        x0, x1, y0, y1 = bins.tile_rect(t)
+        if x0 >= cam.width or y0 >= cam.height:  # a padding id of the last tile group: nothing listed
+            assert len(lst) == 0, f"tile {t} lies off the image but lists surfels"
+            continue
+        seen.add((x0, y0))
+        x1, y1 = min(x1, cam.width - 1), min(y1, cam.height - 1)
         if cull == "rect":  # brute force: visible surfels whose radius box meets the tile's pixel centres
             hit = vis & (xy[:, 0] + r >= x0) & (xy[:, 0] - r <= x1) & (xy[:, 1] + r >= y0) & (xy[:, 1] - r <= y1)
             assert set(lst.tolist()) == set(np.nonzero(hit)[0].tolist()), f"tile {t}"
@@ -240,6 +250,7 @@ def test_bin_tiles_lists(backend, cull):
             n_hit += hit.sum()
         assert len(lst) == len(set(lst.tolist()))
         assert (np.diff(z[lst]) >= 0).all(), f"tile {t} not depth sorted"
+    assert len(seen) == bins.n_tiles_x * bins.n_tiles_y, "some tile of the image has no id"
     if cull == "ellipse":
         assert n_hit > 0
         rect = bin_tiles(proj, cp, cull="rect")
@@ -419,14 +430,18 @@ def test_no_recompilation_across_steps(backend):
     assert len(hist) > 0 and fresh == [], f"{len(fresh)} kernels compiled on steps with new N / camera"
 
 
-@pytest.mark.parametrize("k", [(1, 1), (2, 8), (8, 2), (16, 16)])
-def test_lane_layouts_agree(backend, k, monkeypatch):
-    """Every pixels-per-lane layout (CUDA uses 1, LLVM 4) gives the same images and gradients."""
-    from polgs.raster import _kernels
+@pytest.mark.parametrize("layout", [(8, 1, 1, 1), (8, 1, 16, 16), (8, 2, 2, 8), (4, 4, 16, 16), (4, 1, 8, 2),
+                                    (4, 2, 1, 1), (2, 8, 4, 4)])
+def test_tile_layouts_agree(backend, layout, monkeypatch):
+    """Every tile layout (tile size, tile grouping, pixels per lane; CUDA uses (8, 1, 1, 1), LLVM
+    (4, 4, 16, 16)) gives the same images and gradients, on an image that is not a whole number of
+    tiles or groups."""
+    from polgs.raster import _project
 
     scene = random_scene(14, n=30, width=21, height=18)
     base_out, _, base_grads = _vjp_both(scene, 14)
-    monkeypatch.setitem(_kernels.PIX_PER_LANE, backend, k)
+    monkeypatch.setitem(_project.LAYOUTS, backend, _project.TileLayout(*layout))
+    assert camera_params(scene[0]).layout == _project.TileLayout(*layout)
     out, _, grads = _vjp_both(scene, 14)
     for x, y in zip(_outputs(out), _outputs(base_out)):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)

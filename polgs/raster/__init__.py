@@ -4,7 +4,7 @@ Stages (public, separately tested, gsplat style) and the chain that uses them::
 
     cam  = camera_params(camera)                                  # opaque Dr.Jit scalars
     proj = project(cam, means, quats, scales, opacities)          # plain Dr.Jit AD
-    bins = bin_tiles(proj, cam)                                   # 8x8 tiles, depth order
+    bins = bin_tiles(proj, cam)                                   # tiles, depth order
     out  = rasterize(proj, bins, cam, features, background)       # dr.CustomOp (fwd + bwd)
     out  = render(camera, means, quats, scales, opacities, features, background=None)  # all of it
 
@@ -252,8 +252,10 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
         meta = RenderMeta(radii=m.Float(), visible=m.Bool(), width=cam.width, height=cam.height)
         empty = Projected(*(None,) * 9)
         empty.opacity = m.Float()
-        f, a, d, n = rasterize(empty, Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), 0, 0, 0), cam, features,
-                               background, meta)
+        ntx, nty, _, _ = cam.layout.counts(cam.width, cam.height)
+        none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout,
+                    cam.layout.n_slots(cam.width, cam.height))
+        f, a, d, n = rasterize(empty, none, cam, features, background, meta)
         return RenderOutput(f, a, d, n, meta)
     proj = project(cam, means, quats, scales, opacities)
     # evaluate once: binning, packing and the AD graph all read these

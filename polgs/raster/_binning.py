@@ -1,4 +1,4 @@
-"""Tile binning: 8x8 tiles, depth sort, per-tile surfel lists (no derivatives)."""
+"""Tile binning: the backend's tiles (`TileLayout`), depth sort, per-tile surfel lists (no derivatives)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import drjit as dr
 
 from .. import backend as _b
-from ._project import TILE, CameraParams, Projected
+from ._project import CameraParams, Projected, TileLayout
 
 CULL_MODES = ("ellipse", "rect")
 # The ellipse test runs in float32 like the kernels: widen its threshold by this relative and absolute
@@ -20,7 +20,9 @@ CULL_ABS_MARGIN = 1e-3
 class Bins:
     """Per-tile lists of surfels, front to back.
 
-    Tiles are numbered row-major (tile_x + tile_y * n_tiles_x). The list of tile t is
+    Tiles are numbered by ``layout.tile_id`` (row-major inside groups of tiles; ``layout.tile_xy`` maps
+    an id back), ``n_tiles`` ids in all (whole groups, so some may lie off the image, with empty
+    lists). The list of tile t is
     ``ids[start[t]:end[t]]``. List entries are depth ranks: the surfel is ``order[rank]``, where
     ``order`` sorts all surfels by centre depth (stable by index; culled surfels last), so a list is
     increasing in rank and the rasterizer keeps its per-surfel data in rank order (memory locality).
@@ -31,13 +33,17 @@ class Bins:
     rank_of: object  # UInt32 [N] inverse of order
     start: object  # UInt32 [n_tiles]
     end: object  # UInt32 [n_tiles]
-    n_tiles_x: int
+    n_tiles_x: int  # tiles per row and column of the image
     n_tiles_y: int
     n_entries: int  # M, total (surfel, tile) pairs
+    layout: TileLayout
+    n_tiles: int  # tile ids (layout.n_slots)
 
-    @property
-    def n_tiles(self) -> int:
-        return self.n_tiles_x * self.n_tiles_y
+    def tile_rect(self, t: int) -> tuple[int, int, int, int]:
+        """Host side: pixel columns x0..x1 and rows y0..y1 of tile t (not clipped to the image)."""
+        T, g = self.layout.tile, self.layout.group
+        tx, ty = self.layout.tile_xy(t, -(-self.n_tiles_x // g))
+        return T * tx, T * tx + T - 1, T * ty, T * ty + T - 1
 
 
 def _next_pow2(n: int) -> int:
@@ -49,10 +55,11 @@ def _ellipse_meets_tile(x, y, a, b, c, t2, tx, ty, cam):
     pixel centres of tile (tx, ty) (clipped to the image)? Exact for a convex quadratic: zero inside,
     else the minimum over the four edges, each a clamped 1D minimization."""
     Fl = type(x)
-    X0 = Fl(tx * TILE) - x
-    X1 = Fl(dr.minimum(tx * TILE + (TILE - 1), cam.W - 1)) - x
-    Y0 = Fl(ty * TILE) - y
-    Y1 = Fl(dr.minimum(ty * TILE + (TILE - 1), cam.H - 1)) - y
+    T = cam.layout.tile
+    X0 = Fl(tx * T) - x
+    X1 = Fl(dr.minimum(tx * T + (T - 1), cam.W - 1)) - x
+    Y0 = Fl(ty * T) - y
+    Y1 = Fl(dr.minimum(ty * T + (T - 1), cam.H - 1)) - y
     inside = (X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0)
     q = lambda dx, dy: a * dx * dx + 2.0 * b * dx * dy + c * dy * dy  # noqa: E731
     ia, ic = 1.0 / a, 1.0 / c
@@ -62,7 +69,7 @@ def _ellipse_meets_tile(x, y, a, b, c, t2, tx, ty, cam):
 
 
 def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins:
-    """Sort visible surfels by depth and emit one (tile, surfel) entry per overlapped 8x8 tile.
+    """Sort visible surfels by depth and emit one (tile, surfel) entry per overlapped tile.
 
     cull="ellipse" (default): a tile gets the surfel only if the surfel's cut-off ellipse (where
     opacity * G = 1/255, the projected conic) meets the rectangle of the tile's pixel centres, and the
@@ -73,12 +80,13 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
         raise ValueError(f"polgs.raster.bin_tiles: cull must be one of {CULL_MODES}, got {cull!r}")
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
-    ntx = (cam.width + TILE - 1) // TILE
-    nty = (cam.height + TILE - 1) // TILE
-    ntiles = ntx * nty
+    lay = cam.layout
+    TILE = lay.tile
+    ntx, nty, _, _ = lay.counts(cam.width, cam.height)
+    ntiles = lay.n_slots(cam.width, cam.height)
     N = dr.width(proj.depth) if proj.depth is not None else 0
     empty = Bins(ids=dr.zeros(U, 0), order=dr.zeros(U, 0), rank_of=dr.zeros(U, 0), start=dr.zeros(U, ntiles), end=dr.zeros(U, ntiles),
-                 n_tiles_x=ntx, n_tiles_y=nty, n_entries=0)
+                 n_tiles_x=ntx, n_tiles_y=nty, n_entries=0, layout=lay, n_tiles=ntiles)
     if N == 0:
         return empty
     x, y = dr.detach(proj.xy.x), dr.detach(proj.xy.y)
@@ -93,7 +101,7 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
         rx, ry = dr.sqrt(t2 * c * idet), dr.sqrt(t2 * a * idet)  # bounding box of the ellipse
     else:
         rx = ry = r
-    # Tiles whose pixel centres [8t, 8t+7] meet [x - rx, x + rx]: t from ceil((x-rx-7)/8) to floor((x+rx)/8).
+    # Tiles whose pixel centres [T t, T t + T - 1] meet [x - rx, x + rx]: t from ceil((x-rx-T+1)/T) to floor((x+rx)/T).
     ntx_f, nty_f = Fl(cam.ntx), Fl(U(cam.H + (TILE - 1)) // TILE)
     inv_t = 1.0 / TILE
     tx0 = U(dr.clip(dr.ceil((x - rx - (TILE - 1)) * inv_t), 0.0, ntx_f))
@@ -148,7 +156,7 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     def body(j, cx, cy, k):
         hit = emit(cx, cy)
         pos = offs + k
-        dr.scatter(tile_of, cy * cam.ntx + cx, pos, active=hit)
+        dr.scatter(tile_of, lay.tile_id(cx, cy, cam.ngx), pos, active=hit)
         dr.scatter(sid_of, rank_of, pos, active=hit)
         cx, cy = advance(cx, cy)
         return j + 1, cx, cy, dr.select(hit, k + 1, k)
@@ -164,4 +172,5 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     start = dr.prefix_sum(tcount)
     end = start + tcount
     dr.eval(ids, start, end)
-    return Bins(ids=ids, order=order, rank_of=rank_of, start=start, end=end, n_tiles_x=ntx, n_tiles_y=nty, n_entries=M)
+    return Bins(ids=ids, order=order, rank_of=rank_of, start=start, end=end, n_tiles_x=ntx, n_tiles_y=nty, n_entries=M,
+                layout=lay, n_tiles=ntiles)

@@ -4,8 +4,8 @@ math in :func:`_surfel_alpha` and :func:`_surfel_depth`. No public names here.
 Per-surfel data live in one flat Float buffer of 4 packed Array4f per surfel:
   g0 = (x, y, conic_a, conic_b)   g1 = (conic_c, opacity, qmin, 0)
   g2 = (m_x, m_y, m_z, 0)         g3 = (n_x, n_y, n_z, 0)
-features in a second flat buffer [N * C]. Pixels are processed tile-major (64 pixels per 8x8 tile,
-row-major inside the tile), so a SIMD packet of lanes shares one tile list.
+features in a second flat buffer [N * C]. Pixels are processed tile-major (the backend's
+``TileLayout``: tile * tile pixels per tile, row-major inside the tile, tile * tile / K lanes per tile).
 """
 
 from __future__ import annotations
@@ -14,18 +14,11 @@ import drjit as dr
 
 from .. import backend as _b
 from ._binning import Bins
-from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, TILE, CameraParams
+from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, CameraParams
 
-# Pixels per lane (forward, backward). Each lane walks K pixels of its tile in lockstep, so one
-# surfel fetch (and, backward, one packed scatter) serves K pixels. LLVM: K=16, 4 lanes per tile,
-# an AVX512 packet spans 4 neighbouring tiles; measured on 2 cores (20k/256^2 and 100k/256^2,
-# one thread): K=16 beats K=4 by ~10% (fwd) / ~12% (bwd), K=32 loses backward (register spills).
-# CUDA: K=1, 64 threads per tile (GPUs want many threads; a warp = half a tile, in lockstep).
-PIX_PER_LANE = {"llvm": (16, 16), "cuda": (1, 1)}
-
-
-def _k(which: int) -> int:
-    return PIX_PER_LANE[_b.backend()][which]
+# Pixels per lane (forward, backward) come from the camera's TileLayout (_project.LAYOUTS): each lane
+# walks K pixels of its tile in lockstep, so one surfel fetch (and, backward, one packed scatter)
+# serves K pixels. Measurements behind the choice: docs/raster.md "Tile layout".
 
 
 def _reduce_mode():
@@ -55,10 +48,10 @@ def _surfel_depth(g1, g2, rx, ry):
 
 def _pixels_of_tile(tile, local, cam):
     m = _b.ad()
-    tx = tile % cam.ntx
-    ty = tile // cam.ntx
-    px = tx * TILE + (local & (TILE - 1))
-    py = ty * TILE + (local >> 3)
+    T = cam.layout.tile
+    tx, ty = cam.layout.tile_xy(tile, cam.ngx)
+    px = tx * T + (local & (T - 1))
+    py = ty * T + (local >> (T.bit_length() - 1))
     inside = (px < cam.W) & (py < cam.H)
     fpx, fpy = m.Float(px), m.Float(py)
     rx = (fpx - cam.cx) / cam.fx
@@ -127,10 +120,11 @@ def _features(F, C, sid, g1, g2, g3):
 
 
 def _lane_pixels(K, cam, n_tiles):
-    """Lanes of K pixels each: lane l of a tile walks its pixels l, l + 64/K, l + 2*64/K, ..."""
+    """Lanes of K pixels each (L = tile² / K lanes per tile): lane l of a tile walks its pixels l, l + L, l + 2L, ..."""
     m = _b.ad()
     U = m.UInt32
-    L = TILE * TILE // K  # lanes per tile
+    TT = cam.layout.tile ** 2
+    L = TT // K  # lanes per tile
     lane = dr.arange(U, n_tiles * L)
     tile = lane // L
     l = lane % L
@@ -138,7 +132,7 @@ def _lane_pixels(K, cam, n_tiles):
     for k in range(K):
         local = l + L * k
         px, py, inside, fpx, fpy, rx, ry = _pixels_of_tile(tile, local, cam)
-        pixs.append(dict(inside=inside, fpx=fpx, fpy=fpy, rx=rx, ry=ry, tm=tile * (TILE * TILE) + local,
+        pixs.append(dict(inside=inside, fpx=fpx, fpy=fpy, rx=rx, ry=ry, tm=tile * TT + local,
                          pix=py * cam.W + px))
     return tile, pixs
 
@@ -162,7 +156,7 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
     W, H = cam.width, cam.height
-    K = _k(0)
+    K = cam.layout.k_fwd
     tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
     start = dr.gather(U, bins.start, tile)
     end = dr.gather(U, bins.end, tile)
@@ -217,8 +211,8 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
     out_a = dr.zeros(Fl, H * W)
     out_d = dr.zeros(Fl, H * W)
     out_n = dr.zeros(Fl, H * W * 3)
-    T_fin = dr.zeros(Fl, bins.n_tiles * TILE * TILE)
-    last_all = dr.zeros(U, bins.n_tiles * TILE * TILE)
+    T_fin = dr.zeros(Fl, bins.n_tiles * cam.layout.tile ** 2)
+    last_all = dr.zeros(U, bins.n_tiles * cam.layout.tile ** 2)
     # per tile, the furthest list position any pixel used: the backward pass starts there
     tile_last = dr.zeros(U, bins.n_tiles)
 
@@ -249,7 +243,7 @@ def median_depth_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
     Same compositing rules as forward_kernel (order, ALPHA_MIN/MAX, the T_MIN stop); G as there."""
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
-    K = _k(0)
+    K = cam.layout.k_fwd
     tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
     start = dr.gather(U, bins.start, tile)
     end = dr.gather(U, bins.end, tile)
@@ -311,7 +305,7 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
     U, Fl = m.UInt32, m.Float
     T_fin, last_all, tile_last = saved
     gF, gA, gD, gN = grads
-    K = _k(1)
+    K = cam.layout.k_bwd
     V = _grad_width(C)
     tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
     start = dr.gather(U, bins.start, tile)

@@ -34,9 +34,62 @@ class CameraParams:
     ntx: object  # opaque UInt32: tiles per row
     lim: tuple  # opaque (lo_x, hi_x, lo_y, hi_y) for the EWA frustum clamp
     near: object
+    layout: "TileLayout"  # the backend's tile layout (Python: it shapes the kernels)
+    ngx: object  # opaque UInt32: tile groups per row
 
 
-TILE = 8
+@dataclass(frozen=True)
+class TileLayout:
+    """How pixels are cut into tiles and tiles into SIMD lanes (docs/raster.md "Tile layout").
+
+    ``tile``: pixels per tile side (a power of 2); every tile has its own depth-sorted surfel list.
+    ``group``: tiles per side of a group; tile ids run row-major inside a group of group x group tiles
+    and groups run row-major over the image, so consecutive ids (one SIMD packet of lanes) cover a
+    square patch of the image. group = 1 is plain row-major numbering.
+    ``k_fwd`` / ``k_bwd``: pixels each lane walks in the forward / backward pass (tile * tile / k lanes
+    per tile)."""
+
+    tile: int
+    group: int
+    k_fwd: int
+    k_bwd: int
+
+    def counts(self, width: int, height: int) -> tuple[int, int, int, int]:
+        """(tiles per row, tiles per column, groups per row, groups per column) of a width x height image."""
+        ntx, nty = -(-width // self.tile), -(-height // self.tile)
+        return ntx, nty, -(-ntx // self.group), -(-nty // self.group)
+
+    def n_slots(self, width: int, height: int) -> int:
+        """Tile ids in use: whole groups, so the last ones may lie (partly) outside the image."""
+        _, _, ngx, ngy = self.counts(width, height)
+        return ngx * ngy * self.group * self.group
+
+    def tile_id(self, tx, ty, ngx):
+        """Id of tile (tx, ty) (ints or Dr.Jit UInt32 arrays; ngx = groups per row)."""
+        g = self.group
+        if g == 1:
+            return ty * ngx + tx
+        return ((ty // g) * ngx + tx // g) * (g * g) + (ty % g) * g + tx % g
+
+    def tile_xy(self, t, ngx):
+        """Inverse of :meth:`tile_id`: (tx, ty) of tile id t."""
+        g = self.group
+        if g == 1:
+            return t % ngx, t // ngx
+        grp, sub = t // (g * g), t % (g * g)
+        return (grp % ngx) * g + sub % g, (grp // ngx) * g + sub // g
+
+
+# LLVM: 4x4 tiles, one lane of 16 pixels per tile, a 16-lane AVX512 packet = 4x4 tiles = a 16x16 patch.
+# Trained surfels are a few pixels wide: with 8x8 tiles only ~30 % of a lane's pixel evaluations had
+# alpha >= 1/255, and 4x4 tiles halve the packet steps (docs/raster.md "Tile layout").
+# CUDA: 8x8 row-major tiles, one thread per pixel, 64 threads per tile (a warp = half a tile, in lockstep).
+LAYOUTS = {"llvm": TileLayout(tile=4, group=4, k_fwd=16, k_bwd=16), "cuda": TileLayout(tile=8, group=1, k_fwd=1, k_bwd=1)}
+
+
+def tile_layout() -> TileLayout:
+    """The tile layout of the active backend."""
+    return LAYOUTS[_b.backend()]
 
 
 def camera_params(camera: Camera, near: float = 0.2) -> CameraParams:
@@ -45,6 +98,8 @@ def camera_params(camera: Camera, near: float = 0.2) -> CameraParams:
     K, w2c = camera.K, camera.w2c
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
     W, H = int(camera.width), int(camera.height)
+    layout = tile_layout()
+    ntx, _, ngx, _ = layout.counts(W, H)
     o = lambda v: dr.opaque(Fl, float(v))  # noqa: E731
     lim = ((-0.15 * W - cx) / fx, (1.15 * W - cx) / fx, (-0.15 * H - cy) / fy, (1.15 * H - cy) / fy)
     return CameraParams(
@@ -52,7 +107,7 @@ def camera_params(camera: Camera, near: float = 0.2) -> CameraParams:
         R=[[o(w2c[i, j]) for j in range(3)] for i in range(3)],
         t=[o(w2c[i, 3]) for i in range(3)],
         width=W, height=H, W=dr.opaque(U, W), H=dr.opaque(U, H),
-        ntx=dr.opaque(U, (W + TILE - 1) // TILE), lim=tuple(o(v) for v in lim), near=o(near),
+        ntx=dr.opaque(U, ntx), lim=tuple(o(v) for v in lim), near=o(near), layout=layout, ngx=dr.opaque(U, ngx),
     )
 
 
