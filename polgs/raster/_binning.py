@@ -50,22 +50,37 @@ def _next_pow2(n: int) -> int:
     return 1 << max(0, (n - 1).bit_length())
 
 
-def _ellipse_meets_tile(x, y, a, b, c, t2, tx, ty, cam):
-    """Does the ellipse (d^T [[a, b], [b, c]] d <= t2 around (x, y)) meet the rectangle spanned by the
-    pixel centres of tile (tx, ty) (clipped to the image)? Exact for a convex quadratic: zero inside,
-    else the minimum over the four edges, each a clamped 1D minimization."""
-    Fl = type(x)
+def fused(cond, fn, *args):
+    """Run ``fn(*args)`` (scatters only) under a symbolic ``if``: several scatters into one target
+    outside a symbolic region each cost their own kernel launch; inside one they share a kernel."""
+    dr.if_stmt(args=args, cond=cond, true_fn=lambda *a: (fn(*a), ())[1], false_fn=lambda *a: ())
+
+
+def _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, ty, cam):
+    """Tile columns [c0, c1) of tile row ty whose pixel-centre rectangle (clipped to the image) the
+    ellipse d^T [[a, b], [b, c]] d <= t2 around (x, y) meets; c1 = c0 when none does. Exact for a
+    convex set: the ellipse meets the rectangle [X0, X1] x [Y0, Y1] iff its cut with the band
+    Y0 <= dy <= Y1 spans an x-interval that meets [X0, X1]. The boundary x(dy) = (-b dy +- sqrt(a t2 -
+    det dy^2)) / a is concave (right) / convex (left), so the interval's ends sit at the extreme points
+    dy = -+ b rx / c clamped into the band (docs/raster.md "Tile culling")."""
+    Fl, U = type(x), type(ty)
     T = cam.layout.tile
-    X0 = Fl(tx * T) - x
-    X1 = Fl(dr.minimum(tx * T + (T - 1), cam.W - 1)) - x
     Y0 = Fl(ty * T) - y
     Y1 = Fl(dr.minimum(ty * T + (T - 1), cam.H - 1)) - y
-    inside = (X0 <= 0) & (X1 >= 0) & (Y0 <= 0) & (Y1 >= 0)
-    q = lambda dx, dy: a * dx * dx + 2.0 * b * dx * dy + c * dy * dy  # noqa: E731
-    ia, ic = 1.0 / a, 1.0 / c
-    best = dr.minimum(q(dr.clip(-b * Y0 * ia, X0, X1), Y0), q(dr.clip(-b * Y1 * ia, X0, X1), Y1))
-    best = dr.minimum(best, dr.minimum(q(X0, dr.clip(-b * X0 * ic, Y0, Y1)), q(X1, dr.clip(-b * X1 * ic, Y0, Y1))))
-    return inside | (best <= t2)
+    lo, hi = dr.maximum(Y0, -ry), dr.minimum(Y1, ry)
+    ia = 1.0 / a
+
+    def edge(dy, sign):
+        return (-b * dy + sign * dr.sqrt(dr.maximum(a * t2 - det * dy * dy, 0.0))) * ia
+
+    dyr = -b * rx / c  # the rightmost point's offset; the leftmost one's is -dyr
+    x0 = x + edge(dr.clip(-dyr, lo, hi), -1.0)
+    x1 = x + edge(dr.clip(dyr, lo, hi), 1.0)
+    ntx_f = Fl(cam.ntx)
+    c0 = U(dr.clip(dr.ceil((x0 - (T - 1)) * (1.0 / T)), 0.0, ntx_f))
+    c1 = U(dr.clip(dr.floor(x1 * (1.0 / T)) + 1.0, 0.0, ntx_f))
+    meets = (lo <= hi) & (x0 <= Fl(cam.W - 1)) & (c1 > c0)
+    return c0, dr.select(meets, c1, c0)
 
 
 def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins:
@@ -117,27 +132,23 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     rank_of = dr.zeros(U, N)
     dr.scatter(rank_of, rank, order)
 
-    # Walk each surfel's candidate rectangle row by row; `emit(cx, cy)` says whether the tile gets it.
+    # Row by row through the candidate rows, the tile columns [c0, c1) each row gets.
     if ellipse:
-        def emit(cx, cy):
-            return _ellipse_meets_tile(x, y, a, b, c, t2, cx, cy, cam)
+        det = a * c - b * b
+
+        def span(cy):
+            return _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, cy, cam)
     else:
-        def emit(cx, cy):
-            return m.Bool(True)
+        def span(cy):
+            return U(tx0), U(tx1)
 
-    def advance(cx, cy):
-        cx = cx + 1
-        wrap = cx >= tx1
-        return dr.select(wrap, tx0, cx), dr.select(wrap, cy + 1, cy)
-
+    nrows = dr.select(vis, ty1 - ty0, 0)
     if ellipse:
-        def count_body(j, cx, cy, k):
-            k = dr.select(emit(cx, cy), k + 1, k)
-            cx, cy = advance(cx, cy)
-            return j + 1, cx, cy, k
+        def count_body(cy, k):
+            c0, c1 = span(cy)
+            return cy + 1, k + (c1 - c0)
 
-        _, _, _, cnt = dr.while_loop(state=(dr.zeros(U, N), U(tx0), U(ty0), dr.zeros(U, N)),
-                                     cond=lambda j, cx, cy, k: j < n_rect, body=count_body)
+        _, cnt = dr.while_loop(state=(U(ty0), dr.zeros(U, N)), cond=lambda cy, k: cy < ty0 + nrows, body=count_body)
     else:
         cnt = n_rect
     cnt_s = dr.gather(U, cnt, order)
@@ -152,17 +163,19 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     tile_of = dr.zeros(U, M)
     sid_of = dr.zeros(U, M)
 
-    # Emission: one lane per surfel writes (tile, rank) at offs + k for each tile that gets it.
-    def body(j, cx, cy, k):
-        hit = emit(cx, cy)
-        pos = offs + k
-        dr.scatter(tile_of, lay.tile_id(cx, cy, cam.ngx), pos, active=hit)
-        dr.scatter(sid_of, rank_of, pos, active=hit)
-        cx, cy = advance(cx, cy)
-        return j + 1, cx, cy, dr.select(hit, k + 1, k)
+    # Emission: one lane per surfel writes (tile, rank) at offs, offs + 1, ... row by row.
+    def row_body(cy, pos):
+        c0, c1 = span(cy)
 
-    dr.while_loop(state=(dr.zeros(U, N), U(tx0), U(ty0), dr.zeros(U, N)), cond=lambda j, cx, cy, k: j < n_rect,
-                  body=body)
+        def col_body(cx, pos):
+            dr.scatter(tile_of, lay.tile_id(cx, cy, cam.ngx), pos)
+            dr.scatter(sid_of, rank_of, pos)
+            return cx + 1, pos + 1
+
+        _, pos = dr.while_loop(state=(c0, pos), cond=lambda cx, pos: cx < c1, body=col_body)
+        return cy + 1, pos
+
+    dr.while_loop(state=(U(ty0), U(offs)), cond=lambda cy, pos: cy < ty0 + nrows, body=row_body)
     dr.eval(tile_of, sid_of)
     # Stable counting sort by tile keeps the depth order inside each tile (positions grow with rank).
     perm = dr.detail.block_mkperm(tile_of, M, _next_pow2(ntiles))

@@ -13,7 +13,7 @@ from __future__ import annotations
 import drjit as dr
 
 from .. import backend as _b
-from ._binning import Bins
+from ._binning import Bins, fused
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, CameraParams
 
 # Pixels per lane (forward, backward) come from the camera's TileLayout (_project.LAYOUTS): each lane
@@ -59,12 +59,6 @@ def _pixels_of_tile(tile, local, cam):
     return px, py, inside, fpx, fpy, rx, ry
 
 
-def _fused(cond, fn, *args):
-    """Run ``fn(*args)`` (scatters only) under a symbolic ``if``: several scatters into one target
-    outside a symbolic region each cost their own kernel launch; inside one they share a kernel."""
-    dr.if_stmt(args=args, cond=cond, true_fn=lambda *a: (fn(*a), ())[1], false_fn=lambda *a: ())
-
-
 def pack(xy, conic, opacity, plane, qmin, normal, feats, C, order):
     """Build the packed per-surfel buffer in depth-rank order (row r holds surfel order[r]), one
     kernel. The first three feature channels ride in the otherwise unused 4th slots of g1..g3."""
@@ -85,7 +79,7 @@ def pack(xy, conic, opacity, plane, qmin, normal, feats, C, order):
         dr.scatter(G, A4(g(plane.x), g(plane.y), g(plane.z), f[1]), r4 + 2)
         dr.scatter(G, A4(g(normal.x), g(normal.y), g(normal.z), f[2]), r4 + 3)
 
-    _fused(r >= 0, write, r)
+    fused(r >= 0, write, r)
     if C > 3:  # channels 3.. in rank order too
         i = dr.arange(m.UInt32, N * C)
         F = dr.gather(m.Float, feats, dr.gather(m.UInt32, order, i // C) * C + i % C)
@@ -99,7 +93,7 @@ def per_entry(G, ids):
     sequentially instead of jumping between surfels (large N no longer misses the caches)."""
     m = _b.ad()
     M = dr.width(ids)
-    GE = dr.zeros(m.Float, 16 * M)
+    GE = dr.empty(m.Float, 16 * M)  # every row is written below: no memset
     e = dr.arange(m.UInt32, M)
 
     def write(e):
@@ -108,7 +102,7 @@ def per_entry(G, ids):
         for g in range(4):
             dr.scatter(GE, dr.gather(m.Array4f, G, s4 + g), e4 + g)
 
-    _fused(e >= 0, write, e)
+    fused(e >= 0, write, e)
     dr.eval(GE)
     return GE
 
@@ -230,7 +224,7 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
             dr.scatter(last_all, last, tm[k], active=a)
             dr.scatter_reduce(dr.ReduceOp.Max, tile_last, last, tile, active=a)
 
-    _fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["tm"] for pk in pixs],
+    fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["tm"] for pk in pixs],
            [pk["inside"] for pk in pixs], S)
     dr.eval(out_f, out_a, out_d, out_n, T_fin, last_all, tile_last)
     return (out_f, out_a, out_d, out_n), (T_fin, last_all, tile_last)
@@ -276,7 +270,7 @@ def median_depth_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
         for k in range(K):
             dr.scatter(out, S[k][2], pix[k], active=inside[k])
 
-    _fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["inside"] for pk in pixs], S)
+    fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["inside"] for pk in pixs], S)
     dr.eval(out)
     return out
 
