@@ -5,6 +5,7 @@ tiled reference, and kernel compiles per step. A script, not a test:
     python bench/raster.py --quick            # 20k at 256^2 only
     python bench/raster.py --torch-steps 1    # fewer torch repetitions
     python bench/raster.py --cull rect,ellipse --torch-steps 0   # tile culling before/after, one run
+    python bench/raster.py --layout 8/1/16/16,default --torch-steps 0   # tile layouts (docs/raster.md), one run
 
 Timing waits for the asynchronous Dr.Jit launches with dr.sync_thread().
 """
@@ -25,7 +26,21 @@ import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs.camera import Camera, intrinsics_from_fov, look_at  # noqa: E402
-from polgs.raster import render  # noqa: E402
+from polgs.raster import _project, render  # noqa: E402
+
+
+def parse_layout(text: str):
+    """'T/G/KF/KB' (tile, group, pixels per lane forward / backward) or 'default' (the backend's)."""
+    if text == "default":
+        return _project.LAYOUTS[B.backend()]
+    try:
+        t, g, kf, kb = (int(v) for v in text.split("/"))
+        lay = _project.TileLayout(t, g, kf, kb)
+    except ValueError:
+        sys.exit(f"bench/raster.py: --layout {text!r}: expected T/G/KF/KB (e.g. 4/4/16/16) or default")
+    if t & (t - 1) or t * t % kf or t * t % kb or g < 1:
+        sys.exit(f"bench/raster.py: --layout {text!r}: the tile size must be a power of 2 and K divide tile²")
+    return lay
 
 
 def sphere_scene(n: int, res: int, seed: int = 0, c: int = 3):
@@ -79,8 +94,10 @@ def compiles(hist) -> int:
     return sum(1 for k in hist if k["type"] == dr.KernelType.JIT and not k.get("cache_hit", 0))
 
 
-def drjit_step(cam, xs, cots, cull: str):
+def drjit_step(cam, xs, cots, cull: str, layout=None):
     """One timed forward + backward: (fwd s, bwd s, cpu s, compiles, entries)."""
+    if layout is not None:
+        _project.LAYOUTS[B.backend()] = layout
     for x in xs:
         dr.clear_grad(x)
     dr.kernel_history()  # clears the history
@@ -103,12 +120,14 @@ def drjit_step(cam, xs, cots, cull: str):
 
 
 def bench_drjit(cam, xs, cots, steps: int, culls=("ellipse",)):
-    """Per cull mode: medians of `steps` steps after 2 warm-up steps; the modes alternate step by step
-    (round robin), so a change of the machine's load hits all of them alike."""
-    rec = {c: [] for c in culls}
+    """Per variant (a cull mode, or (label, cull, layout)): medians of `steps` steps after 2 warm-up
+    steps; the variants alternate step by step (round robin), so a change of the machine's load hits
+    all of them alike."""
+    variants = [v if isinstance(v, tuple) else (v, v, None) for v in culls]
+    rec = {v[0]: [] for v in variants}
     for it in range(steps + 2):
-        for c in culls:
-            r = drjit_step(cam, xs, cots, c)
+        for c, cull, lay in variants:
+            r = drjit_step(cam, xs, cots, cull, lay)
             if it >= 2:  # warm-up: first step compiles, second may hit the disk cache
                 rec[c].append(r)
     res = {}
@@ -148,6 +167,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=0, help="Dr.Jit worker threads (0 = one per core)")
     ap.add_argument("--cull", default="ellipse", help="comma-separated tile culling modes of bin_tiles, timed "
                     "round robin in one run (e.g. rect,ellipse for a before/after ratio)")
+    ap.add_argument("--layout", default="default", help="comma-separated tile layouts T/G/KF/KB or 'default', "
+                    "timed round robin with the cull modes (e.g. 8/1/16/16,default: the former 8x8 tiles vs now)")
     ap.add_argument("--sizes", default=None, help="comma-separated N:res configurations (e.g. 20000:256,100000:512)")
     args = ap.parse_args()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -158,9 +179,15 @@ def main() -> None:
     if args.sizes:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.sizes.split(",")]
     culls = tuple(args.cull.split(","))
+    layouts = [(t, parse_layout(t)) for t in args.layout.split(",")]
+    if len(layouts) > 1:
+        culls = tuple((f"{c}@{t}", c, lay) for c in culls for t, lay in layouts)
+    else:
+        culls = tuple((c, c, layouts[0][1]) for c in culls)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
           f" load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
-    print(f"{'N':>7} {'res':>5} {'cull':>7} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
+    w = max(7, *(len(c[0]) for c in culls))
+    print(f"{'N':>7} {'res':>5} {'variant':>{w}} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")
     for n, res in configs:
         cam, *arrs = sphere_scene(n, res)
@@ -175,16 +202,16 @@ def main() -> None:
         if args.torch_steps > 0 and n <= args.torch_max_n:
             torch_t = bench_torch(cam, arrs, cots_np, args.torch_steps)
         for c, (f, b, s, smin, cpu, comp, ent) in results.items():
-            line = f"{n:>7} {res:>5} {c:>7} {ent:>8} | {f:8.1f} {b:8.1f} {s:8.1f} {smin:8.1f} {cpu:8.1f} {comp:>13}"
+            line = f"{n:>7} {res:>5} {c:>{w}} {ent:>8} | {f:8.1f} {b:8.1f} {s:8.1f} {smin:8.1f} {cpu:8.1f} {comp:>13}"
             if torch_t is not None:
                 tf, tb, ts = torch_t
                 line += f" | {tf:9.0f} {tb:9.0f} {ts:10.0f} {ts / s:7.1f}x"
             print(line, flush=True)
         if len(culls) > 1:
-            base = results[culls[0]]
-            print("        ratios to " + culls[0] + ": " + ", ".join(
+            base = results[culls[0][0]]
+            print("        ratios to " + culls[0][0] + ": " + ", ".join(
                 f"{c}: entries {r[6] / base[6]:.2f} fwd {r[0] / base[0]:.2f} bwd {r[1] / base[1]:.2f} "
-                f"step {r[2] / base[2]:.2f} cpu {r[4] / base[4]:.2f}" for c, r in results.items() if c != culls[0]),
+                f"step {r[2] / base[2]:.2f} cpu {r[4] / base[4]:.2f}" for c, r in results.items() if c != culls[0][0]),
                 flush=True)
     print(f"load_avg at end={os.getloadavg()[0]:.2f}. step = forward + backward wall time (median), min step =\n"
           "fastest step, cpu ms = process CPU time per step summed over threads (robust to other load),\n"

@@ -143,7 +143,7 @@ class RenderOutput:
         if P is None or bins is None or meta.cam is None or bins.n_entries == 0:
             return dr.zeros(m.TensorXf, (H, W))
         with dr.suspend_grad():
-            G, _ = pack(P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, m.Float(0.0), 0, bins.order)
+            G, _ = pack(P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, m.Float(0.0), 0, bins.rank_of)
             d = median_depth_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
         return m.TensorXf(d, (H, W))
 

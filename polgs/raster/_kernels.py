@@ -59,32 +59,32 @@ def _pixels_of_tile(tile, local, cam):
     return px, py, inside, fpx, fpy, rx, ry
 
 
-def pack(xy, conic, opacity, plane, qmin, normal, feats, C, order):
-    """Build the packed per-surfel buffer in depth-rank order (row r holds surfel order[r]), one
-    kernel. The first three feature channels ride in the otherwise unused 4th slots of g1..g3."""
+def pack(xy, conic, opacity, plane, qmin, normal, feats, C, rank_of):
+    """Build the packed per-surfel buffer in depth-rank order (row rank_of[s] holds surfel s), one
+    kernel: a lane per surfel reads its inputs in place and scatters its row (on the CPU a packed
+    scatter of a row is far cheaper than a gather per value: docs/raster.md "Memory traffic"). The
+    first three feature channels ride in the otherwise unused 4th slots of g1..g3; channels 3.. go to
+    F [N * (C - 3)], also in rank order."""
     m = _b.ad()
     N = dr.width(opacity)
-    G = dr.zeros(m.Float, 16 * N)
-    r = dr.arange(m.UInt32, N)
+    G = dr.empty(m.Float, 16 * N)  # every row is written: no memset
+    F = dr.empty(m.Float, N * (C - 3)) if C > 3 else dr.zeros(m.Float, 1)
 
-    def write(r):
+    def write(s):
         Fl, A4 = m.Float, m.Array4f
-        s = dr.gather(m.UInt32, order, r)
-        g = lambda a: dr.gather(Fl, a, s)  # noqa: E731
+        r = dr.gather(m.UInt32, rank_of, s)
         z = Fl(0)
         f = [dr.gather(Fl, feats, s * C + c) if c < C else z for c in range(3)]
         r4 = r * 4
-        dr.scatter(G, A4(g(xy.x), g(xy.y), g(conic.x), g(conic.y)), r4)
-        dr.scatter(G, A4(g(conic.z), g(opacity), g(qmin), f[0]), r4 + 1)
-        dr.scatter(G, A4(g(plane.x), g(plane.y), g(plane.z), f[1]), r4 + 2)
-        dr.scatter(G, A4(g(normal.x), g(normal.y), g(normal.z), f[2]), r4 + 3)
+        dr.scatter(G, A4(xy.x, xy.y, conic.x, conic.y), r4)
+        dr.scatter(G, A4(conic.z, opacity, qmin, f[0]), r4 + 1)
+        dr.scatter(G, A4(plane.x, plane.y, plane.z, f[1]), r4 + 2)
+        dr.scatter(G, A4(normal.x, normal.y, normal.z, f[2]), r4 + 3)
+        for c in range(3, C):
+            dr.scatter(F, dr.gather(Fl, feats, s * C + c), r * (C - 3) + (c - 3))
 
-    fused(r >= 0, write, r)
-    if C > 3:  # channels 3.. in rank order too
-        i = dr.arange(m.UInt32, N * C)
-        F = dr.gather(m.Float, feats, dr.gather(m.UInt32, order, i // C) * C + i % C)
-    else:
-        F = dr.zeros(m.Float, 1)
+    s = dr.arange(m.UInt32, N)
+    fused(s >= 0, write, s)
     return G, F
 
 
@@ -110,7 +110,7 @@ def per_entry(G, ids):
 def _features(F, C, sid, g1, g2, g3):
     """Feature channels of surfel ``sid``: 0..2 from the packed slots, the rest gathered from F."""
     packed = (g1.w, g2.w, g3.w)
-    return [packed[c] if c < 3 else dr.gather(type(g1.w), F, sid * C + c) for c in range(C)]
+    return [packed[c] if c < 3 else dr.gather(type(g1.w), F, sid * (C - 3) + (c - 3)) for c in range(C)]
 
 
 def _lane_pixels(K, cam, n_tiles):
@@ -405,7 +405,7 @@ class RasterOp(dr.CustomOp):
         m = _b.ad()
         self.C, self.bins, self.cam, self.bg, self.meta = C, bins, cam, bg, meta
         self.N = dr.width(opacity)
-        self.G, self.F = pack(xy, conic, opacity, plane, qmin, normal, feats, C, bins.order)
+        self.G, self.F = pack(xy, conic, opacity, plane, qmin, normal, feats, C, bins.rank_of)
         dr.eval(self.G, self.F)
         self.GE = per_entry(self.G, bins.ids)
         outs, self.saved = forward_kernel(self.GE, self.F, C, bins, cam, bg)

@@ -1,0 +1,29 @@
+"""bench/raster.py runs its variants (cull modes x tile layouts) round robin and reports each."""
+
+import os
+import subprocess
+import sys
+
+ROOT = os.path.join(os.path.dirname(__file__), "..")
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, os.path.join(ROOT, "bench", "raster.py"), *args], capture_output=True,
+                          text=True, timeout=600)
+
+
+def test_layout_variants_are_timed_side_by_side():
+    r = _run("--sizes", "300:32", "--steps", "1", "--torch-steps", "0", "--threads", "1",
+             "--layout", "8/1/16/16,default")
+    assert r.returncode == 0, r.stderr
+    rows = [ln.split() for ln in r.stdout.splitlines() if ln.split()[:2] == ["300", "32"]]
+    assert [row[2] for row in rows] == ["ellipse@8/1/16/16", "ellipse@default"], r.stdout
+    # the same surfels binned into 8x8 tiles and into the backend's tiles: at most as many entries with 8x8
+    e8, ed = int(rows[0][3]), int(rows[1][3])
+    assert 0 < e8 <= ed
+    assert "ratios to ellipse@8/1/16/16" in r.stdout
+
+
+def test_bad_layout_is_one_clear_line():
+    r = _run("--sizes", "300:32", "--layout", "4/4/3/16")
+    assert r.returncode != 0 and "--layout" in r.stderr and "Traceback" not in r.stderr
