@@ -94,10 +94,10 @@ def compiles(hist) -> int:
     return sum(1 for k in hist if k["type"] == dr.KernelType.JIT and not k.get("cache_hit", 0))
 
 
-def drjit_step(cam, xs, cots, cull: str, layout=None):
-    """One timed forward + backward: (fwd s, bwd s, cpu s, compiles, entries)."""
-    if layout is not None:
-        _project.LAYOUTS[B.backend()] = layout
+def drjit_step(cam, xs, cots, cull: str, layout):
+    """One timed forward + backward with `layout` as the backend's tile layout: (fwd s, bwd s, cpu s,
+    compiles, entries)."""
+    _project.LAYOUTS[B.backend()] = layout
     for x in xs:
         dr.clear_grad(x)
     dr.kernel_history()  # clears the history
@@ -119,11 +119,10 @@ def drjit_step(cam, xs, cots, cull: str, layout=None):
     return t1 - t0, t2 - t1, c2 - c0, compiles(dr.kernel_history()), out.meta.n_entries
 
 
-def bench_drjit(cam, xs, cots, steps: int, culls=("ellipse",)):
-    """Per variant (a cull mode, or (label, cull, layout)): medians of `steps` steps after 2 warm-up
-    steps; the variants alternate step by step (round robin), so a change of the machine's load hits
-    all of them alike."""
-    variants = [v if isinstance(v, tuple) else (v, v, None) for v in culls]
+def bench_drjit(cam, xs, cots, steps: int, variants):
+    """Per variant (label, cull mode, tile layout): medians of `steps` steps after 2 warm-up steps; the
+    variants alternate step by step (round robin), so a change of the machine's load hits all of them
+    alike."""
     rec = {v[0]: [] for v in variants}
     for it in range(steps + 2):
         for c, cull, lay in variants:

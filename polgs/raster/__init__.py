@@ -253,8 +253,7 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
         empty = Projected(*(None,) * 9)
         empty.opacity = m.Float()
         ntx, nty, _, _ = cam.layout.counts(cam.width, cam.height)
-        none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout,
-                    cam.layout.n_slots(cam.width, cam.height))
+        none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout)
         f, a, d, n = rasterize(empty, none, cam, features, background, meta)
         return RenderOutput(f, a, d, n, meta)
     proj = project(cam, means, quats, scales, opacities)

@@ -37,12 +37,16 @@ class Bins:
     n_tiles_y: int
     n_entries: int  # M, total (surfel, tile) pairs
     layout: TileLayout
-    n_tiles: int  # tile ids (layout.n_slots)
+
+    @property
+    def n_tiles(self) -> int:
+        """Tile ids in use (whole groups of tiles)."""
+        return self.layout.n_slots_of(self.n_tiles_x, self.n_tiles_y)
 
     def tile_rect(self, t: int) -> tuple[int, int, int, int]:
         """Host side: pixel columns x0..x1 and rows y0..y1 of tile t (not clipped to the image)."""
-        T, g = self.layout.tile, self.layout.group
-        tx, ty = self.layout.tile_xy(t, -(-self.n_tiles_x // g))
+        T = self.layout.tile
+        tx, ty = self.layout.tile_xy(t, self.layout.groups(self.n_tiles_x, self.n_tiles_y)[0])
         return T * tx, T * tx + T - 1, T * ty, T * ty + T - 1
 
 
@@ -56,6 +60,14 @@ def fused(cond, fn, *args):
     dr.if_stmt(args=args, cond=cond, true_fn=lambda *a: (fn(*a), ())[1], false_fn=lambda *a: ())
 
 
+def _tile_span(lo, hi, T, n):
+    """Tiles [t0, t1) whose pixel centres [T t, T t + T - 1] meet the interval [lo, hi] (pixel index
+    coordinates): t from ceil((lo - T + 1) / T) to floor(hi / T), clipped to the n tiles (n: a Float)."""
+    U = _b.ad().UInt32
+    inv = 1.0 / T
+    return U(dr.clip(dr.ceil((lo - (T - 1)) * inv), 0.0, n)), U(dr.clip(dr.floor(hi * inv) + 1.0, 0.0, n))
+
+
 def _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, ty, cam):
     """Tile columns [c0, c1) of tile row ty whose pixel-centre rectangle (clipped to the image) the
     ellipse d^T [[a, b], [b, c]] d <= t2 around (x, y) meets; c1 = c0 when none does. Exact for a
@@ -63,7 +75,7 @@ def _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, ty, cam):
     Y0 <= dy <= Y1 spans an x-interval that meets [X0, X1]. The boundary x(dy) = (-b dy +- sqrt(a t2 -
     det dy^2)) / a is concave (right) / convex (left), so the interval's ends sit at the extreme points
     dy = -+ b rx / c clamped into the band (docs/raster.md "Tile culling")."""
-    Fl, U = type(x), type(ty)
+    Fl = type(x)
     T = cam.layout.tile
     Y0 = Fl(ty * T) - y
     Y1 = Fl(dr.minimum(ty * T + (T - 1), cam.H - 1)) - y
@@ -76,9 +88,7 @@ def _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, ty, cam):
     dyr = -b * rx / c  # the rightmost point's offset; the leftmost one's is -dyr
     x0 = x + edge(dr.clip(-dyr, lo, hi), -1.0)
     x1 = x + edge(dr.clip(dyr, lo, hi), 1.0)
-    ntx_f = Fl(cam.ntx)
-    c0 = U(dr.clip(dr.ceil((x0 - (T - 1)) * (1.0 / T)), 0.0, ntx_f))
-    c1 = U(dr.clip(dr.floor(x1 * (1.0 / T)) + 1.0, 0.0, ntx_f))
+    c0, c1 = _tile_span(x0, x1, T, Fl(cam.ntx))
     meets = (lo <= hi) & (x0 <= Fl(cam.W - 1)) & (c1 > c0)
     return c0, dr.select(meets, c1, c0)
 
@@ -98,10 +108,10 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     lay = cam.layout
     TILE = lay.tile
     ntx, nty, _, _ = lay.counts(cam.width, cam.height)
-    ntiles = lay.n_slots(cam.width, cam.height)
+    ntiles = lay.n_slots_of(ntx, nty)
     N = dr.width(proj.depth) if proj.depth is not None else 0
     empty = Bins(ids=dr.zeros(U, 0), order=dr.zeros(U, 0), rank_of=dr.zeros(U, 0), start=dr.zeros(U, ntiles), end=dr.zeros(U, ntiles),
-                 n_tiles_x=ntx, n_tiles_y=nty, n_entries=0, layout=lay, n_tiles=ntiles)
+                 n_tiles_x=ntx, n_tiles_y=nty, n_entries=0, layout=lay)
     if N == 0:
         return empty
     x, y = dr.detach(proj.xy.x), dr.detach(proj.xy.y)
@@ -116,13 +126,9 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
         rx, ry = dr.sqrt(t2 * c * idet), dr.sqrt(t2 * a * idet)  # bounding box of the ellipse
     else:
         rx = ry = r
-    # Tiles whose pixel centres [T t, T t + T - 1] meet [x - rx, x + rx]: t from ceil((x-rx-T+1)/T) to floor((x+rx)/T).
-    ntx_f, nty_f = Fl(cam.ntx), Fl(U(cam.H + (TILE - 1)) // TILE)
-    inv_t = 1.0 / TILE
-    tx0 = U(dr.clip(dr.ceil((x - rx - (TILE - 1)) * inv_t), 0.0, ntx_f))
-    tx1 = U(dr.clip(dr.floor((x + rx) * inv_t) + 1.0, 0.0, ntx_f))
-    ty0 = U(dr.clip(dr.ceil((y - ry - (TILE - 1)) * inv_t), 0.0, nty_f))
-    ty1 = U(dr.clip(dr.floor((y + ry) * inv_t) + 1.0, 0.0, nty_f))
+    # the candidate tiles: those of the bounding box
+    tx0, tx1 = _tile_span(x - rx, x + rx, TILE, Fl(cam.ntx))
+    ty0, ty1 = _tile_span(y - ry, y + ry, TILE, Fl(U(cam.H + (TILE - 1)) // TILE))
     vis = vis & (tx1 > tx0) & (ty1 > ty0)
     wdt = dr.select(vis, tx1 - tx0, 0)
     n_rect = dr.select(vis, wdt * (ty1 - ty0), 0)
@@ -186,4 +192,4 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     end = start + tcount
     dr.eval(ids, start, end)
     return Bins(ids=ids, order=order, rank_of=rank_of, start=start, end=end, n_tiles_x=ntx, n_tiles_y=nty, n_entries=M,
-                layout=lay, n_tiles=ntiles)
+                layout=lay)

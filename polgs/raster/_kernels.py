@@ -1,10 +1,10 @@
 """The tile rasterizer as one dr.CustomOp: forward and backward side by side, sharing the per-surfel
 math in :func:`_surfel_alpha` and :func:`_surfel_depth`. No public names here.
 
-Per-surfel data live in one flat Float buffer of 4 packed Array4f per surfel:
-  g0 = (x, y, conic_a, conic_b)   g1 = (conic_c, opacity, qmin, 0)
-  g2 = (m_x, m_y, m_z, 0)         g3 = (n_x, n_y, n_z, 0)
-features in a second flat buffer [N * C]. Pixels are processed tile-major (the backend's
+Per-surfel data live in one flat Float buffer of 4 packed Array4f per surfel (depth-rank order):
+  g0 = (x, y, conic_a, conic_b)   g1 = (conic_c, opacity, qmin, f0)
+  g2 = (m_x, m_y, m_z, f1)        g3 = (n_x, n_y, n_z, f2)
+feature channels 3.. in a second flat buffer [N * (C - 3)]. Pixels are processed tile-major (the backend's
 ``TileLayout``: tile * tile pixels per tile, row-major inside the tile, tile * tile / K lanes per tile).
 """
 

@@ -54,14 +54,19 @@ class TileLayout:
     k_fwd: int
     k_bwd: int
 
+    def groups(self, ntx: int, nty: int) -> tuple[int, int]:
+        """(groups per row, groups per column) of ntx x nty tiles."""
+        return -(-ntx // self.group), -(-nty // self.group)
+
     def counts(self, width: int, height: int) -> tuple[int, int, int, int]:
         """(tiles per row, tiles per column, groups per row, groups per column) of a width x height image."""
         ntx, nty = -(-width // self.tile), -(-height // self.tile)
-        return ntx, nty, -(-ntx // self.group), -(-nty // self.group)
+        return (ntx, nty, *self.groups(ntx, nty))
 
-    def n_slots(self, width: int, height: int) -> int:
-        """Tile ids in use: whole groups, so the last ones may lie (partly) outside the image."""
-        _, _, ngx, ngy = self.counts(width, height)
+    def n_slots_of(self, ntx: int, nty: int) -> int:
+        """Tile ids in use for ntx x nty tiles: whole groups, so the last ones may lie (partly) outside
+        the image."""
+        ngx, ngy = self.groups(ntx, nty)
         return ngx * ngy * self.group * self.group
 
     def tile_id(self, tx, ty, ngx):
