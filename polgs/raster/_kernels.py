@@ -13,12 +13,15 @@ from __future__ import annotations
 import drjit as dr
 
 from .. import backend as _b
+from ..llvm_target import vector_gathers
 from ._binning import Bins, fused
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, CameraParams
 
 # Pixels per lane (forward, backward) come from the camera's TileLayout (_project.LAYOUTS): each lane
 # walks K pixels of its tile in lockstep, so one surfel fetch (and, backward, one packed scatter)
-# serves K pixels. Measurements behind the choice: docs/raster.md "Tile layout".
+# serves K pixels. Measurements behind the choice: docs/raster.md "Tile layout". The per-entry copy and
+# the compositing loops compile with the gather instructions even where the LLVM backend otherwise uses
+# scalar loads (polgs.llvm_target; docs/raster.md "Gathers on the CPU").
 
 
 def _reduce_mode():
@@ -103,7 +106,8 @@ def per_entry(G, ids):
             dr.scatter(GE, dr.gather(m.Array4f, G, s4 + g), e4 + g)
 
     fused(e >= 0, write, e)
-    dr.eval(GE)
+    with vector_gathers():
+        dr.eval(GE)
     return GE
 
 
@@ -226,7 +230,8 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
 
     fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["tm"] for pk in pixs],
            [pk["inside"] for pk in pixs], S)
-    dr.eval(out_f, out_a, out_d, out_n, T_fin, last_all, tile_last)
+    with vector_gathers():
+        dr.eval(out_f, out_a, out_d, out_n, T_fin, last_all, tile_last)
     return (out_f, out_a, out_d, out_n), (T_fin, last_all, tile_last)
 
 
@@ -271,7 +276,8 @@ def median_depth_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
             dr.scatter(out, S[k][2], pix[k], active=inside[k])
 
     fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["inside"] for pk in pixs], S)
-    dr.eval(out)
+    with vector_gathers():
+        dr.eval(out)
     return out
 
 
@@ -394,7 +400,8 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
 
     state = (U(jstart), [pk["T0"] for pk in pixs], [pk["gR0"] for pk in pixs])
     dr.while_loop(state=state, cond=cond, body=body)
-    dr.eval(dB)
+    with vector_gathers():
+        dr.eval(dB)
     return dB
 
 

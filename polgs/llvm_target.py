@@ -1,0 +1,173 @@
+"""How Dr.Jit's LLVM backend compiles gathers: AVX-512 gather instructions or scalar loads.
+
+Why: Dr.Jit's gathers, as LLVM compiles them with the CPU's vector gather instructions, can be several
+times slower than the same kernel with scalar loads: on the 2-core Ice Lake VM we develop on, a kernel
+that only gathers 1M random 32-bit values runs 4x faster with scalar loads (docs/raster.md, "Gathers on
+the CPU"). LLVM's x86 tuning flag ``prefer-no-gather`` makes it lower ``llvm.masked.gather`` to scalar
+loads. Whether it pays depends on the machine, hence the probe. Dr.Jit writes the target's
+feature string into every kernel it compiles (so the two forms are different kernels in its caches), and
+drjit-core's public C API ``jit_llvm_set_target`` sets that string; Dr.Jit 1.5 has no Python binding for
+it, so this module calls it through ctypes and does nothing where the symbols are missing.
+
+Modes (environment variable ``POLGS_LLVM_GATHERS``, read when the LLVM backend is set up):
+
+* ``auto`` (default): time one gather kernel both ways on this machine (:func:`probe`) and take scalar
+  loads only when they clearly win (:func:`choose`);
+* ``vector``: Dr.Jit's default, the gather instructions;
+* ``scalar``: scalar loads everywhere except inside :func:`vector_gathers` scopes.
+
+The rasterizer's compositing kernels run under :func:`vector_gathers`: their gathers sit among enough
+arithmetic to hide the instruction's latency, and scalar loads made them slower there (docs/raster.md).
+The two forms compute the same values (tests/test_llvm_target.py renders and differentiates in both).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import os
+import time
+
+MODES = ("auto", "vector", "scalar")
+ENV = "POLGS_LLVM_GATHERS"
+SCALAR_FEATURE = "+prefer-no-gather"
+# auto takes scalar loads when a pure gather kernel runs in at most this fraction of the vector time
+AUTO_RATIO = 0.6
+
+
+class _Core:
+    """drjit-core's LLVM target functions (C++ linkage in Dr.Jit 1.5: mangled names), or unavailable."""
+
+    NAMES = {"set": "_Z19jit_llvm_set_targetPKcS0_j", "cpu": "_Z19jit_llvm_target_cpuv",
+             "features": "_Z24jit_llvm_target_featuresv", "width": "_Z21jit_llvm_vector_widthv"}
+
+    def __init__(self):
+        self.ok = False
+        try:
+            import drjit as dr
+
+            lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
+            f = {k: getattr(lib, v) for k, v in self.NAMES.items()}
+        except (OSError, AttributeError):
+            return
+        f["set"].argtypes = [ctypes.c_char_p, ctypes.c_char_p, ctypes.c_uint32]
+        f["set"].restype = None
+        f["cpu"].restype = f["features"].restype = ctypes.c_char_p
+        f["width"].restype = ctypes.c_uint32
+        self.f = f
+        self.ok = True
+
+    def get(self) -> tuple[bytes, bytes, int]:
+        f = self.f
+        return f["cpu"]() or b"", f["features"]() or b"", int(f["width"]())
+
+    def set(self, cpu: bytes, features: bytes, width: int) -> None:
+        self.f["set"](cpu, features, width)
+
+
+_core: _Core | None = None
+_base: tuple[bytes, bytes, int] | None = None  # Dr.Jit's own target (vector gathers)
+_mode: str | None = None  # "vector" or "scalar" once configured
+_probe_times: tuple[float, float] | None = None
+
+
+def _features(scalar: bool) -> bytes:
+    cpu, feats, width = _base
+    parts = [p for p in feats.decode().split(",") if p and p.lstrip("+-") != SCALAR_FEATURE[1:]]
+    if scalar:
+        parts.append(SCALAR_FEATURE)
+    return ",".join(parts).encode()
+
+
+def _apply(scalar: bool) -> None:
+    cpu, _, width = _base
+    _core.set(cpu, _features(scalar), width)
+
+
+def available() -> bool:
+    """True when this Dr.Jit exposes the target functions and the LLVM backend targets x86."""
+    global _core, _base
+    if _core is None:
+        _core = _Core()
+        if _core.ok:
+            import drjit as dr
+            from drjit.llvm import UInt32
+
+            dr.eval(UInt32(0) + 1)  # initializes the LLVM backend (its target strings)
+            _base = _core.get()
+    return bool(_core.ok and _base is not None and _base[0] and b"avx" in _base[1])
+
+
+def choose(t_vector: float, t_scalar: float) -> str:
+    """The auto mode's rule: "scalar" when the scalar-load kernel takes <= AUTO_RATIO of the vector one."""
+    return "scalar" if t_scalar <= AUTO_RATIO * t_vector else "vector"
+
+
+def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
+    """(vector, scalar) seconds of one kernel gathering n random 32-bit values, best of reps each."""
+    import drjit as dr
+    import numpy as np
+    from drjit.llvm import UInt32
+
+    src = UInt32(np.arange(n, dtype=np.uint32))
+    idx = UInt32(np.random.default_rng(0).permutation(n).astype(np.uint32))
+    dr.eval(src, idx)
+    times = []
+    for scalar in (False, True):
+        _apply(scalar)
+        best = float("inf")
+        for k in range(reps + 1):  # the first run compiles
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            dr.eval(dr.gather(UInt32, src, idx))
+            dr.sync_thread()
+            if k:
+                best = min(best, time.perf_counter() - t0)
+        times.append(best)
+    return times[0], times[1]
+
+
+def configure(mode: str | None = None) -> str:
+    """Set how LLVM kernels compile gathers from now on; returns "vector" or "scalar" (what took effect).
+
+    mode None: the environment's POLGS_LLVM_GATHERS (default auto); auto probes once per process.
+    ValueError naming the variable for an unknown mode."""
+    global _mode, _probe_times
+    where = "mode"
+    if mode is None:
+        mode, where = os.environ.get(ENV, "auto").strip().lower() or "auto", ENV
+    if mode not in MODES:
+        raise ValueError(f"{where}={mode!r} is not one of {', '.join(MODES)}")
+    if not available():
+        _mode = "vector"
+        return _mode
+    if mode == "auto":
+        if _probe_times is None:
+            _probe_times = probe()
+        mode = choose(*_probe_times)
+    _apply(mode == "scalar")
+    _mode = mode
+    return mode
+
+
+def current() -> str:
+    """"vector" or "scalar" (vector until configure() ran)."""
+    return _mode or "vector"
+
+
+def probe_times() -> tuple[float, float] | None:
+    """The auto mode's (vector, scalar) probe in seconds, or None when it did not run."""
+    return _probe_times
+
+
+@contextlib.contextmanager
+def vector_gathers():
+    """Kernels compiled (evaluated) inside use the gather instructions, whatever the mode."""
+    if _mode != "scalar":
+        yield
+        return
+    _apply(False)
+    try:
+        yield
+    finally:
+        _apply(_mode == "scalar")
