@@ -6,6 +6,7 @@ tiled reference, and kernel compiles per step. A script, not a test:
     python bench/raster.py --torch-steps 1    # fewer torch repetitions
     python bench/raster.py --cull rect,ellipse --torch-steps 0   # tile culling before/after, one run
     python bench/raster.py --layout 8/1/16/16,default --torch-steps 0   # tile layouts (docs/raster.md), one run
+    python bench/raster.py --gathers vector,scalar --torch-steps 0      # LLVM gather lowering (polgs.llvm_target)
 
 Timing waits for the asynchronous Dr.Jit launches with dr.sync_thread().
 """
@@ -25,6 +26,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))  # th
 import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
+from polgs import llvm_target as LT  # noqa: E402
 from polgs.camera import Camera, intrinsics_from_fov, look_at  # noqa: E402
 from polgs.raster import _project, render  # noqa: E402
 
@@ -94,10 +96,12 @@ def compiles(hist) -> int:
     return sum(1 for k in hist if k["type"] == dr.KernelType.JIT and not k.get("cache_hit", 0))
 
 
-def drjit_step(cam, xs, cots, cull: str, layout):
-    """One timed forward + backward with `layout` as the backend's tile layout: (fwd s, bwd s, cpu s,
-    compiles, entries)."""
+def drjit_step(cam, xs, cots, cull: str, layout, gathers: str | None = None):
+    """One timed forward + backward with `layout` as the backend's tile layout and (LLVM, not None) the
+    gather lowering `gathers`: (fwd s, bwd s, cpu s, compiles, entries)."""
     _project.LAYOUTS[B.backend()] = layout
+    if gathers is not None:
+        LT.configure(gathers)
     for x in xs:
         dr.clear_grad(x)
     dr.kernel_history()  # clears the history
@@ -120,13 +124,13 @@ def drjit_step(cam, xs, cots, cull: str, layout):
 
 
 def bench_drjit(cam, xs, cots, steps: int, variants):
-    """Per variant (label, cull mode, tile layout): medians of `steps` steps after 2 warm-up steps; the
+    """Per variant (label, cull mode, tile layout, gather lowering): medians of `steps` steps after 2 warm-up steps; the
     variants alternate step by step (round robin), so a change of the machine's load hits all of them
     alike."""
     rec = {v[0]: [] for v in variants}
     for it in range(steps + 2):
-        for c, cull, lay in variants:
-            r = drjit_step(cam, xs, cots, cull, lay)
+        for c, cull, lay, gat in variants:
+            r = drjit_step(cam, xs, cots, cull, lay, gat)
             if it >= 2:  # warm-up: first step compiles, second may hit the disk cache
                 rec[c].append(r)
     res = {}
@@ -168,6 +172,8 @@ def main() -> None:
                     "round robin in one run (e.g. rect,ellipse for a before/after ratio)")
     ap.add_argument("--layout", default="default", help="comma-separated tile layouts T/G/KF/KB or 'default', "
                     "timed round robin with the cull modes (e.g. 8/1/16/16,default: the former 8x8 tiles vs now)")
+    ap.add_argument("--gathers", default=None, help="comma-separated LLVM gather lowerings (vector, scalar, auto), "
+                    "timed round robin with the other variants (default: the process's, POLGS_LLVM_GATHERS)")
     ap.add_argument("--sizes", default=None, help="comma-separated N:res configurations (e.g. 20000:256,100000:512)")
     args = ap.parse_args()
     dr.set_flag(dr.JitFlag.KernelHistory, True)
@@ -179,10 +185,17 @@ def main() -> None:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.sizes.split(",")]
     culls = tuple(args.cull.split(","))
     layouts = [(t, parse_layout(t)) for t in args.layout.split(",")]
-    if len(layouts) > 1:
-        culls = tuple((f"{c}@{t}", c, lay) for c in culls for t, lay in layouts)
-    else:
-        culls = tuple((c, c, layouts[0][1]) for c in culls)
+    gathers = [None] if args.gathers is None else args.gathers.split(",")
+    bad = [g for g in gathers if g not in (None, *LT.MODES)]
+    if bad or (args.gathers is not None and B.backend() != "llvm"):
+        sys.exit(f"bench/raster.py: --gathers {args.gathers!r}: expected a comma-separated list of "
+                 f"{', '.join(LT.MODES)}, on the LLVM backend")
+
+    def label(c, t, g):  # the parts that vary between variants
+        parts = [c] + ([t] if len(layouts) > 1 else []) + ([g] if len(gathers) > 1 else [])
+        return "@".join(parts)
+
+    culls = tuple((label(c, t, g), c, lay, g) for c in culls for t, lay in layouts for g in gathers)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
           f" load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
     w = max(7, *(len(c[0]) for c in culls))

@@ -1,4 +1,4 @@
-"""bench/raster.py runs its variants (cull modes x tile layouts) round robin and reports each."""
+"""bench/raster.py runs its variants (cull modes x tile layouts x gather lowerings) round robin and reports each."""
 
 import os
 import subprocess
@@ -27,3 +27,18 @@ def test_layout_variants_are_timed_side_by_side():
 def test_bad_layout_is_one_clear_line():
     r = _run("--sizes", "300:32", "--layout", "4/4/3/16")
     assert r.returncode != 0 and "--layout" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_gather_variants_are_timed_side_by_side():
+    """--gathers vector,scalar: both lowerings round robin on the same surfels (the same entries)."""
+    r = _run("--sizes", "300:32", "--steps", "1", "--torch-steps", "0", "--threads", "1", "--gathers", "vector,scalar")
+    assert r.returncode == 0, r.stderr
+    rows = [ln.split() for ln in r.stdout.splitlines() if ln.split()[:2] == ["300", "32"]]
+    assert [row[2] for row in rows] == ["ellipse@vector", "ellipse@scalar"], r.stdout
+    assert rows[0][3] == rows[1][3] != "0"
+    assert "ratios to ellipse@vector" in r.stdout
+
+
+def test_bad_gathers_is_one_clear_line():
+    r = _run("--sizes", "300:32", "--gathers", "vector,fast")
+    assert r.returncode != 0 and "--gathers" in r.stderr and "Traceback" not in r.stderr
