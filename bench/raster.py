@@ -106,20 +106,21 @@ def drjit_step(cam, xs, cots, cull: str, layout, gathers: str | None = None):
         dr.clear_grad(x)
     dr.kernel_history()  # clears the history
     dr.sync_thread()
-    c0 = time.process_time()
-    t0 = time.perf_counter()
-    out = render(cam, *xs, cull=cull)
-    dr.eval(out.features, out.alpha, out.depth, out.normal)
-    dr.sync_thread()
-    t1 = time.perf_counter()
-    loss = (dr.sum(out.features * cots[0], axis=None) + dr.sum(out.alpha * cots[1], axis=None) +
-            dr.sum(out.depth * cots[2], axis=None) + dr.sum(out.normal * cots[3], axis=None))
-    dr.backward(loss)
-    g = [dr.grad(x) for x in xs]
-    dr.eval(*g)
-    dr.sync_thread()
-    t2 = time.perf_counter()
-    c2 = time.process_time()
+    with LT.gathers():  # as Trainer.step runs it
+        c0 = time.process_time()
+        t0 = time.perf_counter()
+        out = render(cam, *xs, cull=cull)
+        dr.eval(out.features, out.alpha, out.depth, out.normal)
+        dr.sync_thread()
+        t1 = time.perf_counter()
+        loss = (dr.sum(out.features * cots[0], axis=None) + dr.sum(out.alpha * cots[1], axis=None) +
+                dr.sum(out.depth * cots[2], axis=None) + dr.sum(out.normal * cots[3], axis=None))
+        dr.backward(loss)
+        g = [dr.grad(x) for x in xs]
+        dr.eval(*g)
+        dr.sync_thread()
+        t2 = time.perf_counter()
+        c2 = time.process_time()
     return t1 - t0, t2 - t1, c2 - c0, compiles(dr.kernel_history()), out.meta.n_entries
 
 
@@ -197,7 +198,7 @@ def main() -> None:
 
     culls = tuple((label(c, t, g), c, lay, g) for c in culls for t, lay in layouts for g in gathers)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
-          f" load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
+          f" gathers={LT.current()} load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
     w = max(7, *(len(c[0]) for c in culls))
     print(f"{'N':>7} {'res':>5} {'variant':>{w}} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")

@@ -40,6 +40,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
+from polgs import llvm_target as LT  # noqa: E402
 
 
 def _kernels(hist):
@@ -233,10 +234,12 @@ def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpo
     # warm-up: every view once in each mode (crops differ per view, so shapes do)
     for k in range(max(warmup_steps, 2 * len(tr.dev))):
         real_step(tr, it0 + k)
-        staged_step(tr, it0 + k, StageTimer())
+        with LT.gathers():  # the LLVM gather lowering Trainer.step compiles with
+            staged_step(tr, it0 + k, StageTimer())
     for k in range(steps):
         real.append(real_step(tr, it0 + k))
-        staged_step(tr, it0 + k, S)
+        with LT.gathers():
+            staged_step(tr, it0 + k, S)
     return tr, S, np.array(real)
 
 
@@ -265,7 +268,7 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+          f"gathers={LT.current()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
         tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint)
         v = tr.views[0].camera

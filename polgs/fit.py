@@ -24,7 +24,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from . import backend, runinfo
+from . import backend, llvm_target, runinfo
 from .config import FitConfig
 from .dataset import DatasetError
 from .densify import Densifier
@@ -224,6 +224,12 @@ class Trainer:
                           sh.polarized, roughness)
 
     def step(self, it: int) -> StepStats:
+        """One training iteration; its kernels compile with the LLVM gather lowering that
+        polgs.llvm_target chose for this machine (docs/raster.md "Gathers on the CPU")."""
+        with llvm_target.gathers():
+            return self._step(it)
+
+    def _step(self, it: int) -> StepStats:
         from . import losses as Lo
 
         cfg = self.cfg

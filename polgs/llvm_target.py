@@ -14,9 +14,11 @@ Modes (environment variable ``POLGS_LLVM_GATHERS``, read when the LLVM backend i
 * ``auto`` (default): time one gather kernel both ways on this machine (:func:`probe`) and take scalar
   loads only when they clearly win (:func:`choose`);
 * ``vector``: Dr.Jit's default, the gather instructions;
-* ``scalar``: scalar loads everywhere except inside :func:`vector_gathers` scopes.
+* ``scalar``: scalar loads.
 
-The rasterizer's compositing kernels run under :func:`vector_gathers`: their gathers sit among enough
+The mode applies inside :func:`gathers` scopes only (the training step runs in one: polgs.fit.Trainer.step),
+so nothing else in the process (Mitsuba in the same process, say) changes how it compiles. The rasterizer's
+per-entry copy and compositing kernels run under :func:`vector_gathers`: their gathers sit among enough
 arithmetic to hide the instruction's latency, and scalar loads made them slower there (docs/raster.md).
 The two forms compute the same values (tests/test_llvm_target.py renders and differentiates in both).
 """
@@ -68,6 +70,7 @@ class _Core:
 _core: _Core | None = None
 _base: tuple[bytes, bytes, int] | None = None  # Dr.Jit's own target (vector gathers)
 _mode: str | None = None  # "vector" or "scalar" once configured
+_active_scalar = False  # whether the target now holds the scalar-load feature
 _probe_times: tuple[float, float] | None = None
 
 
@@ -80,8 +83,10 @@ def _features(scalar: bool) -> bytes:
 
 
 def _apply(scalar: bool) -> None:
+    global _active_scalar
     cpu, _, width = _base
     _core.set(cpu, _features(scalar), width)
+    _active_scalar = scalar
 
 
 def available() -> bool:
@@ -114,21 +119,21 @@ def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
     dr.eval(src, idx)
     times = []
     for scalar in (False, True):
-        _apply(scalar)
-        best = float("inf")
-        for k in range(reps + 1):  # the first run compiles
-            dr.sync_thread()
-            t0 = time.perf_counter()
-            dr.eval(dr.gather(UInt32, src, idx))
-            dr.sync_thread()
-            if k:
-                best = min(best, time.perf_counter() - t0)
+        with _scope(scalar):
+            best = float("inf")
+            for k in range(reps + 1):  # the first run compiles
+                dr.sync_thread()
+                t0 = time.perf_counter()
+                dr.eval(dr.gather(UInt32, src, idx))
+                dr.sync_thread()
+                if k:
+                    best = min(best, time.perf_counter() - t0)
         times.append(best)
     return times[0], times[1]
 
 
 def configure(mode: str | None = None) -> str:
-    """Set how LLVM kernels compile gathers from now on; returns "vector" or "scalar" (what took effect).
+    """Set how kernels compiled inside :func:`gathers` lower gathers; returns "vector" or "scalar".
 
     mode None: the environment's POLGS_LLVM_GATHERS (default auto); auto probes once per process.
     ValueError naming the variable for an unknown mode."""
@@ -145,7 +150,6 @@ def configure(mode: str | None = None) -> str:
         if _probe_times is None:
             _probe_times = probe()
         mode = choose(*_probe_times)
-    _apply(mode == "scalar")
     _mode = mode
     return mode
 
@@ -161,13 +165,23 @@ def probe_times() -> tuple[float, float] | None:
 
 
 @contextlib.contextmanager
-def vector_gathers():
-    """Kernels compiled (evaluated) inside use the gather instructions, whatever the mode."""
-    if _mode != "scalar":
-        yield
-        return
-    _apply(False)
+def _scope(scalar: bool):
+    before = _active_scalar
+    if scalar != before:
+        _apply(scalar)
     try:
         yield
     finally:
-        _apply(_mode == "scalar")
+        if _active_scalar != before:
+            _apply(before)
+
+
+def gathers():
+    """Kernels compiled (evaluated) inside use the configured lowering: scalar loads where configure()
+    chose them, else Dr.Jit's default."""
+    return _scope(_mode == "scalar")
+
+
+def vector_gathers():
+    """Kernels compiled (evaluated) inside use the gather instructions, whatever the mode."""
+    return _scope(False)

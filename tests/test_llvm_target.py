@@ -91,15 +91,42 @@ def test_probe_times_both_ways():
     assert np.isfinite([tv, ts]).all() and tv > 0 and ts > 0
 
 
+def _scalar(salt):
+    return [LT.SCALAR_FEATURE in ir for ir in _last_ir(_gather_kernel(salt))]
+
+
 @needs_switch
-def test_mode_reaches_the_compiled_kernels(restore_mode):
+def test_mode_reaches_the_compiled_kernels_inside_its_scope_only(restore_mode):
     LT.configure("scalar")
-    assert all(LT.SCALAR_FEATURE in ir for ir in _last_ir(_gather_kernel(1)))
-    with LT.vector_gathers():
-        assert not any(LT.SCALAR_FEATURE in ir for ir in _last_ir(_gather_kernel(2)))
-    assert all(LT.SCALAR_FEATURE in ir for ir in _last_ir(_gather_kernel(3)))  # restored after the scope
+    assert not any(_scalar(1))  # outside gathers(): Dr.Jit's default for everything else in the process
+    with LT.gathers():
+        assert all(_scalar(2))
+        with LT.vector_gathers():
+            assert not any(_scalar(3))
+        assert all(_scalar(4))  # restored after the inner scope
+    assert not any(_scalar(5))
     LT.configure("vector")
-    assert not any(LT.SCALAR_FEATURE in ir for ir in _last_ir(_gather_kernel(4)))
+    with LT.gathers():
+        assert not any(_scalar(6))
+
+
+@needs_switch
+def test_trainer_step_compiles_in_the_configured_mode(restore_mode, monkeypatch):
+    """Trainer.step runs its kernels inside gathers(): a kernel it evaluates carries the mode's feature."""
+    from polgs import fit
+
+    seen = []
+
+    def spy(self, it):
+        seen.extend(_scalar(7 + it))
+        return None
+
+    monkeypatch.setattr(fit.Trainer, "_step", spy)
+    for mode, want in (("scalar", True), ("vector", False)):
+        seen.clear()
+        LT.configure(mode)
+        fit.Trainer.step(object.__new__(fit.Trainer), {"scalar": 0, "vector": 1}[mode])
+        assert seen and all(v == want for v in seen), mode
 
 
 def _render_and_grads():
@@ -127,9 +154,11 @@ def test_scalar_and_vector_gathers_agree(restore_mode):
     """Rasterizer (binning, forward, backward) and the fused SSIM: the same images and gradients, bit for bit
     (the loads change, not the arithmetic)."""
     LT.configure("vector")
-    v_out, v_grad = _render_and_grads()
+    with LT.gathers():
+        v_out, v_grad = _render_and_grads()
     LT.configure("scalar")
-    s_out, s_grad = _render_and_grads()
+    with LT.gathers():
+        s_out, s_grad = _render_and_grads()
     assert any(np.abs(g).max() > 0 for g in v_grad)
     for a, b in zip(v_out + v_grad, s_out + s_grad):
         np.testing.assert_array_equal(b, a)
