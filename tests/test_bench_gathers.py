@@ -1,33 +1,20 @@
 """bench/gathers.py times the real step in both gather modes alternately (and leaves nothing but the
 mode it set), and its command line rejects bad input with one line."""
 
-import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from analytic_scene import make_sphere_dataset
+from bench_scripts import ROOT, load, sphere_dataset
 from polgs import backend as B
 from polgs import llvm_target as LT
-
-ROOT = Path(__file__).resolve().parents[1]
-
-
-def _bench(name):
-    spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 @pytest.fixture(scope="module")
 def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere-gathers")
-    make_sphere_dataset(root / "ds", n_views=3, size=32)
-    return root / "ds"
+    return sphere_dataset(tmp_path_factory, "sphere-gathers")
 
 
 @pytest.mark.skipif(not (B.set_backend("llvm") == "llvm" and LT.available()),
@@ -35,9 +22,9 @@ def sphere(tmp_path_factory):
 def test_alternate_times_both_modes(sphere, tmp_path):
     before = LT.current()
     try:
-        tr = _bench("step").make_trainer(sphere, 300, tmp_path / "run", hull_grid=32, env_resolution=8, warmup=1)
+        tr = load("step").make_trainer(sphere, 300, tmp_path / "run", hull_grid=32, env_resolution=8, warmup=1)
         n0 = tr.model.n
-        r = _bench("gathers").alternate(tr, it0=2, steps=2, warmup=1)
+        r = load("gathers").alternate(tr, it0=2, steps=2, warmup=1)
         assert set(r) == {"vector", "scalar"}
         assert all(len(v) == 2 and np.isfinite(v).all() and (v > 0).all() for v in r.values())
         assert tr.model.n == n0  # density control off: the same surfels in every timed step

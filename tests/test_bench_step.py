@@ -1,32 +1,23 @@
 """bench/step.py's staged step performs the same update as Trainer.step (so its stage table profiles
 the real computation), and its command line rejects bad input with one line."""
 
-import importlib.util
 import subprocess
 import sys
-from pathlib import Path
 
 import drjit as dr
 import numpy as np
 import pytest
 
-from analytic_scene import make_sphere_dataset
-
-ROOT = Path(__file__).resolve().parents[1]
+from bench_scripts import ROOT, load, sphere_dataset
 
 
 def _bench_step():
-    spec = importlib.util.spec_from_file_location("bench_step", ROOT / "bench" / "step.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load("step")
 
 
 @pytest.fixture(scope="module")
 def sphere(tmp_path_factory):
-    root = tmp_path_factory.mktemp("sphere-step")
-    make_sphere_dataset(root / "ds", n_views=3, size=32)
-    return root / "ds"
+    return sphere_dataset(tmp_path_factory, "sphere-step")
 
 
 def _capture_grads(tr):
