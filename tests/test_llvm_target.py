@@ -162,3 +162,20 @@ def test_scalar_and_vector_gathers_agree(restore_mode):
     assert any(np.abs(g).max() > 0 for g in v_grad)
     for a, b in zip(v_out + v_grad, s_out + s_grad):
         np.testing.assert_array_equal(b, a)
+
+
+def test_without_the_target_functions_everything_stays_vector(monkeypatch, restore_mode):
+    """A Dr.Jit without the symbols (or a non-x86 CPU): configure() keeps Dr.Jit's default, whatever the
+    request, and gathers() changes nothing."""
+
+    def no_library(*a, **k):
+        raise OSError("no libdrjit-core here")
+
+    monkeypatch.setattr(LT.ctypes, "CDLL", no_library)
+    for name in ("_core", "_base", "_mode", "_probe_times"):
+        monkeypatch.setattr(LT, name, None)
+    assert not LT.available()
+    assert LT.configure("scalar") == "vector" and LT.current() == "vector"
+    assert LT.probe_times() is None  # no probe ran
+    with LT.gathers():
+        assert not any(_scalar(11))
