@@ -268,7 +268,7 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"gathers={LT.current()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+          f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
         tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint)
         v = tr.views[0].camera

@@ -81,11 +81,10 @@ def set_backend(name: Backend | Literal["auto"] = "auto") -> Backend:
             raise BackendError("Dr.Jit reports no LLVM backend; check libLLVM >= 16 (DRJIT_LIBLLVM_PATH).")
         from . import llvm_target
 
-        if llvm_target._mode is None:  # once per process: POLGS_LLVM_GATHERS (docs/raster.md "Gathers on the CPU")
-            try:
-                llvm_target.configure()
-            except ValueError as e:
-                raise BackendError(str(e)) from None
+        try:  # a bad POLGS_LLVM_GATHERS fails here, not mid-training (docs/raster.md "Gathers on the CPU")
+            llvm_target.env_mode()
+        except ValueError as e:
+            raise BackendError(str(e)) from None
     elif name == "cuda":
         if not dr.has_backend(dr.JitBackend.CUDA):
             raise BackendError("Dr.Jit reports no CUDA backend (no GPU or driver on this machine).")

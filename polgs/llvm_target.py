@@ -9,7 +9,8 @@ feature string into every kernel it compiles (so the two forms are different ker
 drjit-core's public C API ``jit_llvm_set_target`` sets that string; Dr.Jit 1.5 has no Python binding for
 it, so this module calls it through ctypes and does nothing where the symbols are missing.
 
-Modes (environment variable ``POLGS_LLVM_GATHERS``, read when the LLVM backend is set up):
+Modes (environment variable ``POLGS_LLVM_GATHERS``, checked when the LLVM backend is set up, applied
+when the first :func:`gathers` scope opens, so commands that never train pay no probe):
 
 * ``auto`` (default): time one gather kernel both ways on this machine (:func:`probe`) and take scalar
   loads only when they clearly win (:func:`choose`);
@@ -75,8 +76,7 @@ _probe_times: tuple[float, float] | None = None
 
 
 def _features(scalar: bool) -> bytes:
-    cpu, feats, width = _base
-    parts = [p for p in feats.decode().split(",") if p and p.lstrip("+-") != SCALAR_FEATURE[1:]]
+    parts = [p for p in _base[1].decode().split(",") if p and p.lstrip("+-") != SCALAR_FEATURE[1:]]
     if scalar:
         parts.append(SCALAR_FEATURE)
     return ",".join(parts).encode()
@@ -93,9 +93,10 @@ def available() -> bool:
     """True when this Dr.Jit exposes the target functions and the LLVM backend targets x86."""
     global _core, _base
     if _core is None:
+        import drjit as dr
+
         _core = _Core()
-        if _core.ok:
-            import drjit as dr
+        if _core.ok and dr.has_backend(dr.JitBackend.LLVM):
             from drjit.llvm import UInt32
 
             dr.eval(UInt32(0) + 1)  # initializes the LLVM backend (its target strings)
@@ -132,18 +133,23 @@ def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
     return times[0], times[1]
 
 
+def env_mode() -> str:
+    """The environment's POLGS_LLVM_GATHERS (default auto); ValueError naming the variable when unknown."""
+    mode = os.environ.get(ENV, "auto").strip().lower() or "auto"
+    if mode not in MODES:
+        raise ValueError(f"{ENV}={mode!r} is not one of {', '.join(MODES)}")
+    return mode
+
+
 def configure(mode: str | None = None) -> str:
     """Set how kernels compiled inside :func:`gathers` lower gathers; returns "vector" or "scalar".
 
-    mode None: the environment's POLGS_LLVM_GATHERS (default auto); auto probes once per process.
-    ValueError naming the variable for an unknown mode."""
+    mode None: :func:`env_mode`; auto probes once per process. ValueError for an unknown mode."""
     global _mode, _probe_times
-    where = "mode"
-    if mode is None:
-        mode, where = os.environ.get(ENV, "auto").strip().lower() or "auto", ENV
+    mode = env_mode() if mode is None else mode
     if mode not in MODES:
-        raise ValueError(f"{where}={mode!r} is not one of {', '.join(MODES)}")
-    if not available():
+        raise ValueError(f"mode={mode!r} is not one of {', '.join(MODES)}")
+    if mode == "vector" or not available():
         _mode = "vector"
         return _mode
     if mode == "auto":
@@ -155,7 +161,7 @@ def configure(mode: str | None = None) -> str:
 
 
 def current() -> str:
-    """"vector" or "scalar" (vector until configure() ran)."""
+    """"vector" or "scalar" (vector until configure() ran; the first gathers() scope runs it)."""
     return _mode or "vector"
 
 
@@ -178,7 +184,12 @@ def _scope(scalar: bool):
 
 def gathers():
     """Kernels compiled (evaluated) inside use the configured lowering: scalar loads where configure()
-    chose them, else Dr.Jit's default."""
+    chose them, else Dr.Jit's default. The first scope configures from the environment (off the LLVM
+    backend: vector, no probe)."""
+    if _mode is None:
+        from . import backend
+
+        configure(None if backend.backend() == "llvm" else "vector")
     return _scope(_mode == "scalar")
 
 

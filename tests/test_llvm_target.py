@@ -71,8 +71,7 @@ def test_bad_environment_value_is_one_clear_error(monkeypatch, restore_mode):
     monkeypatch.setenv(LT.ENV, "fast")
     with pytest.raises(ValueError, match="POLGS_LLVM_GATHERS='fast' is not one of auto, vector, scalar"):
         LT.configure()
-    monkeypatch.setattr(LT, "_mode", None)  # as in a fresh process: set_backend configures
-    with pytest.raises(B.BackendError, match="POLGS_LLVM_GATHERS"):
+    with pytest.raises(B.BackendError, match="POLGS_LLVM_GATHERS"):  # set_backend checks it up front
         B.set_backend("llvm")
 
 
@@ -83,6 +82,23 @@ def test_auto_follows_the_probe(monkeypatch, restore_mode):
         monkeypatch.setattr(LT, "probe", lambda t=times: t)
         assert LT.configure("auto") == want
         assert LT.current() == want
+
+
+@needs_switch
+def test_backend_set_up_runs_no_probe_the_first_scope_configures(monkeypatch, restore_mode):
+    """set_backend only checks the variable; the first gathers() scope configures from it (and probes)."""
+
+    def no_probe(*a, **k):
+        raise AssertionError("probed at set-up")
+
+    monkeypatch.setattr(LT, "_mode", None)
+    monkeypatch.setattr(LT, "_probe_times", None)
+    monkeypatch.setattr(LT, "probe", no_probe)
+    B.set_backend("llvm")
+    assert LT._mode is None and LT.probe_times() is None
+    monkeypatch.setenv(LT.ENV, "scalar")
+    with LT.gathers():
+        assert LT.current() == "scalar" and all(_scalar(12))
 
 
 @needs_switch
