@@ -15,7 +15,6 @@ docs/raster.md "Gathers on the CPU" holds the figures.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import os
 import sys
 import time
@@ -23,18 +22,14 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+sys.path.insert(0, os.path.dirname(__file__))  # bench/step.py builds the trainer
 
 import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs import llvm_target as LT  # noqa: E402
 
-
-def _bench_step():
-    spec = importlib.util.spec_from_file_location("bench_step", os.path.join(os.path.dirname(__file__), "step.py"))
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+import step as bench_step  # noqa: E402
 
 
 def alternate(tr, it0: int, steps: int, warmup: int) -> dict[str, np.ndarray]:
@@ -80,12 +75,9 @@ def main() -> None:
           f"ratio {ts / tv:.2f} -> auto picks {LT.choose(tv, ts)}")
     if args.probe_only:
         return
-    bs = _bench_step()
-    tr = bs.make_trainer(args.dataset, args.surfels, args.out)
-    it0 = tr.cfg.warmup + 1
+    tr = bench_step.make_trainer(args.dataset, args.surfels, args.out)
     warmup = 2 * len(tr.dev)
-    if args.checkpoint is not None:
-        it0 = max(tr.load_checkpoint(args.checkpoint) - args.steps - warmup, it0)
+    it0 = bench_step.start_iteration(tr, args.steps, warmup, args.checkpoint)
     r = alternate(tr, it0, args.steps, warmup)
     a, b = r["vector"], r["scalar"]
     v = tr.views[0].camera

@@ -224,11 +224,18 @@ def make_trainer(dataset_dir, n: int, out_dir, seed: int = 0, **cfg_kw):
     return Trainer(load_dataset(dataset_dir), out_dir, cfg, progress=False)
 
 
+def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
+    """The first iteration to run: past the warm-up (every loss term on); with a checkpoint, its trained
+    state (surfels, environment, optimizer) is loaded and the warm-up and timed steps end at its iteration."""
+    it0 = tr.cfg.warmup + 1
+    if checkpoint is not None:
+        it0 = max(tr.load_checkpoint(checkpoint) - steps - warmup_steps, it0)
+    return it0
+
+
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None):
     tr = make_trainer(dataset_dir, n, out_dir)
-    it0 = tr.cfg.warmup + 1  # past the warm-up: every term on
-    if checkpoint is not None:  # a trained state: its surfels, environment and optimizer, at its iteration
-        it0 = max(tr.load_checkpoint(checkpoint) - steps - max(warmup_steps, 2 * len(tr.dev)), it0)
+    it0 = start_iteration(tr, steps, max(warmup_steps, 2 * len(tr.dev)), checkpoint)
     S = StageTimer()
     real = []
     # warm-up: every view once in each mode (crops differ per view, so shapes do)
