@@ -199,6 +199,99 @@ def mixed_ring_mesh(n_along: int = 192, n_around: int = 32) -> tuple[np.ndarray,
     return verts, faces, nrm
 
 
+def _oriented(verts: np.ndarray, faces: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A part of a mesh with its faces wound to agree with its normals."""
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
+        faces = faces[:, ::-1]
+    return verts, faces, nrm
+
+
+def _strip(a: np.ndarray, b: np.ndarray, na: np.ndarray, nb: np.ndarray, closed: bool) -> tuple[np.ndarray, ...]:
+    """Quads between two rows of points a[k], b[k] (normals na, nb), open or closed around."""
+    m = len(a)
+    k = np.arange(m if closed else m - 1)
+    k1 = (k + 1) % m
+    faces = np.concatenate([np.stack([k, k1, m + k1], 1), np.stack([k, m + k1, m + k], 1)])
+    return _oriented(np.concatenate([a, b]), faces, np.concatenate([na, nb]))
+
+
+def _fan(centre: np.ndarray, ring: np.ndarray, normal: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A flat disc: triangles from `centre` to each edge of the closed `ring`, one normal throughout."""
+    m = len(ring)
+    k = np.arange(m)
+    faces = np.stack([np.zeros(m, int), 1 + k, 1 + (k + 1) % m], 1)
+    verts = np.concatenate([[centre], ring])
+    return _oriented(verts, faces, np.broadcast_to(normal, verts.shape).copy())
+
+
+def _join(parts) -> tuple[np.ndarray, ...]:
+    verts, faces, nrm, n = [], [], [], 0
+    for v, f, nn in parts:
+        verts.append(v)
+        faces.append(f + n)
+        nrm.append(nn)
+        n += len(v)
+    return np.concatenate(verts), np.concatenate(faces), _normalize(np.concatenate(nrm))
+
+
+GEAR = {"teeth": 12, "tip": 0.5, "root": 0.42, "thickness": 0.26, "spike_radius": 0.035, "spike_length": 0.32,
+        "hole_radius": 0.2, "hole_depth": 0.16}
+
+
+def gear_mesh(n_arc: int = 6) -> tuple[np.ndarray, ...]:
+    """A spur gear standing on edge (~1 unit across, axis along world y): a disc of GEAR["thickness"]
+    with GEAR["teeth"] trapezoidal teeth (root arc 40 % of the pitch, flanks 10 % each, tip arc 40 %),
+    a thin axle of GEAR["spike_radius"] sticking out of its -y face and a blind cylindrical hole in its
+    +y face. Every crease (tooth corners, rims, the axle's and the hole's edges) is kept sharp: each
+    flat or smoothly curved patch has its own vertices and normals (flat: the face's, arcs and
+    cylinders: radial), so Mitsuba's interpolated shading normals do not round the edges; merged, the
+    patches are one watertight surface. Centred on its bounding box's middle. Returns vertices, faces,
+    normals."""
+    g = GEAR
+    half = g["thickness"] / 2
+    pitch = 2 * np.pi / g["teeth"]
+    frac = np.linspace(0, 1, n_arc + 1)
+    # the outline, the angle running from +x towards +z: per tooth a root arc then a tip arc; flanks join them
+    ang = np.concatenate([np.concatenate([i * pitch + 0.4 * pitch * frac, i * pitch + (0.5 + 0.4 * frac) * pitch])
+                          for i in range(g["teeth"])])
+    rad = np.tile(np.r_[np.full(n_arc + 1, g["root"]), np.full(n_arc + 1, g["tip"])], g["teeth"])
+    c, s = np.cos(ang), np.sin(ang)
+    radial = np.stack([c, np.zeros_like(c), s], 1)
+    axis = np.array([0.0, 1.0, 0.0])
+
+    def ring(r, y):
+        return np.stack([r * c, np.full_like(c, y), r * s], 1)
+
+    outline_lo, outline_hi = ring(rad, -half), ring(rad, half)
+    parts = []
+    per_tooth = 2 * (n_arc + 1)
+    for i in range(g["teeth"]):
+        for j0 in (0, n_arc + 1):  # the root arc, the tip arc: smooth, radial normals
+            k = i * per_tooth + j0 + np.arange(n_arc + 1)
+            parts.append(_strip(outline_lo[k], outline_hi[k], radial[k], radial[k], closed=False))
+        for a in (i * per_tooth + n_arc, i * per_tooth + per_tooth - 1):  # the flanks: flat
+            k = np.array([a, (a + 1) % len(ang)])
+            fn = np.cross(axis, outline_lo[k[1]] - outline_lo[k[0]])  # outward
+            fn = np.broadcast_to(fn, (2, 3))
+            parts.append(_strip(outline_lo[k], outline_hi[k], fn, fn, closed=False))
+    # -y face: an annulus round the axle, the axle's side, its flat end
+    sr, top = g["spike_radius"], -half - g["spike_length"]
+    down = np.broadcast_to(-axis, outline_lo.shape)
+    parts.append(_strip(outline_lo, ring(sr, -half), down, down, closed=True))
+    parts.append(_strip(ring(sr, -half), ring(sr, top), radial, radial, closed=True))
+    parts.append(_fan(np.array([0.0, top, 0.0]), ring(sr, top), -axis))
+    # +y face: an annulus round the hole, the hole's wall (normals towards the axis), its floor
+    hr, floor = g["hole_radius"], half - g["hole_depth"]
+    up = np.broadcast_to(axis, outline_hi.shape)
+    parts.append(_strip(outline_hi, ring(hr, half), up, up, closed=True))
+    parts.append(_strip(ring(hr, half), ring(hr, floor), -radial, -radial, closed=True))
+    parts.append(_fan(np.array([0.0, floor, 0.0]), ring(hr, floor), axis))
+    verts, faces, nrm = _join(parts)
+    verts[:, 1] -= 0.5 * (verts[:, 1].min() + verts[:, 1].max())
+    return verts, faces, nrm
+
+
 def albedo_texture(width: int = 1024, height: int = 512) -> np.ndarray:
     """sRGB uint8 albedo [H, W, 3]: a coloured checkerboard with soft stripes (spatially varying)."""
     palette = np.array([[200, 60, 50], [230, 190, 70], [60, 140, 200], [70, 170, 90], [210, 210, 210],
@@ -290,6 +383,7 @@ RECIPES: dict[str, Callable[[Path], None]] = {
     "bowl.ply": _mesh_writer(bowl_mesh),
     "mixed_body.ply": _mesh_writer(mixed_body_mesh),
     "mixed_ring.ply": _mesh_writer(mixed_ring_mesh),
+    "gear.ply": _mesh_writer(gear_mesh),
     "albedo_checker.png": lambda p: _write_png(p, albedo_texture()),
     "sky.exr": lambda p: _write_rgb_exr(p, procedural_sky()),
 }
