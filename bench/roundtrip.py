@@ -7,7 +7,7 @@
 A variant is NAME or NAME=FLAGS: `pol` (the default `polgs fit`), `nopol` (`--no-pol`) and `hull` (the
 opaque visual hull, diffuse only, no training: the honest baseline) are built in;
 any other NAME=FLAGS passes FLAGS to `polgs fit`. Scenes are built-in names (scenes/*.xml: blob,
-knot, vase, bowl, mixed) or paths to scene XMLs.
+knot, vase, bowl, mixed, gear) or paths to scene XMLs.
 With --jobs N > 1, N fits run side by side, each with `--threads 1` (bit-reproducible on LLVM; see
 docs/method.md, "Determinism"); with --jobs 1 each fit uses every core (not reproducible bit for bit).
 Each fit runs in its own process, so its time and peak memory (max RSS) are its own. Rows with several

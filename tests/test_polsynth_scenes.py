@@ -32,6 +32,18 @@ def test_every_builtin_scene_is_listed_and_its_meshes_have_recipes():
     assert set(MESHES) <= set(assets.RECIPES)
 
 
+def test_every_builtin_scene_is_in_the_readme_table_and_the_roundtrip_bench():
+    from bench_scripts import load
+
+    readme = (ROOT / "README.md").read_text()
+    roundtrip = load("roundtrip")
+    listed = " ".join(roundtrip.__doc__.split()).split("scenes/*.xml: ")[1].split(")")[0].split(", ")
+    assert sorted(listed) == sorted(SCENE_MESHES)
+    for scene in SCENE_MESHES:
+        assert f"| `{scene}.xml` |" in readme, scene
+        assert roundtrip.scene_xml(scene) == (scene, ROOT / "scenes" / f"{scene}.xml")
+
+
 @pytest.mark.parametrize("name", sorted(MESHES))
 def test_builtin_mesh_is_closed_with_outward_normals(name):
     out = MESHES[name]()
