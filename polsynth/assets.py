@@ -30,6 +30,14 @@ def _normalize(v: np.ndarray) -> np.ndarray:
     return v / np.linalg.norm(v, axis=-1, keepdims=True)
 
 
+def _oriented(verts: np.ndarray, faces: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, ...]:
+    """A mesh (or a part of one) with its faces wound to agree with its normals."""
+    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
+    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
+        faces = faces[:, ::-1]
+    return verts, faces, nrm
+
+
 def blob_mesh(subdivisions: int = 5) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A smooth, texture-less, statue-like blob (~1 unit tall): an icosphere displaced by low-order
     harmonics, elongated along z. Returns vertices, faces, vertex normals."""
@@ -74,11 +82,7 @@ def knot_mesh(n_along: int = 480, n_around: int = 40, tube: float = 0.13) -> tup
     p11 = ((i + 1) % n_along) * n_around + (j + 1) % n_around
     faces = np.concatenate([np.stack([p00, p10, p11], -1).reshape(-1, 3),
                             np.stack([p00, p11, p01], -1).reshape(-1, 3)])
-    # orient outward: normals must agree with the face winding
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    if np.mean(np.sum(fn * normals[faces[:, 0]], 1)) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces, normals
+    return _oriented(verts, faces, normals)  # outward: normals must agree with the face winding
 
 
 def vase_mesh(n_profile: int = 160, n_around: int = 192) -> tuple[np.ndarray, ...]:
@@ -103,10 +107,7 @@ def vase_mesh(n_profile: int = 160, n_around: int = 192) -> tuple[np.ndarray, ..
                             np.stack([p00, p11, p10], -1).reshape(-1, 3)])
     fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
     good = np.linalg.norm(fn, axis=1) > 1e-12  # drop the degenerate pole triangles
-    faces, fn = faces[good], fn[good]
-    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces, nrm, uv
+    return (*_oriented(verts, faces[good], nrm), uv)
 
 
 def revolve(r: np.ndarray, z: np.ndarray, n_around: int = 192) -> tuple[np.ndarray, ...]:
@@ -136,10 +137,7 @@ def revolve(r: np.ndarray, z: np.ndarray, n_around: int = 192) -> tuple[np.ndarr
     faces = np.concatenate([np.stack([np.zeros_like(j), ring(0, j + 1), ring(0, j)], -1),
                             np.stack([a, b, d], -1).reshape(-1, 3), np.stack([a, d, cc], -1).reshape(-1, 3),
                             np.stack([np.full_like(j, top), ring(n_ring - 1, j), ring(n_ring - 1, j + 1)], -1)])
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces, nrm
+    return _oriented(verts, faces, nrm)
 
 
 def _resample(pts: np.ndarray, n: int) -> np.ndarray:
@@ -193,18 +191,7 @@ def mixed_ring_mesh(n_along: int = 192, n_around: int = 32) -> tuple[np.ndarray,
     idx = lambda a, b: (a % n_along) * n_around + b % n_around  # noqa: E731
     faces = np.concatenate([np.stack([idx(i, j), idx(i + 1, j), idx(i + 1, j + 1)], -1).reshape(-1, 3),
                             np.stack([idx(i, j), idx(i + 1, j + 1), idx(i, j + 1)], -1).reshape(-1, 3)])
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces, nrm
-
-
-def _oriented(verts: np.ndarray, faces: np.ndarray, nrm: np.ndarray) -> tuple[np.ndarray, ...]:
-    """A part of a mesh with its faces wound to agree with its normals."""
-    fn = np.cross(verts[faces[:, 1]] - verts[faces[:, 0]], verts[faces[:, 2]] - verts[faces[:, 0]])
-    if np.mean(np.sum(fn * nrm[faces[:, 0]], 1)) < 0:
-        faces = faces[:, ::-1]
-    return verts, faces, nrm
+    return _oriented(verts, faces, nrm)
 
 
 def _strip(a: np.ndarray, b: np.ndarray, na: np.ndarray, nb: np.ndarray, closed: bool) -> tuple[np.ndarray, ...]:
