@@ -263,11 +263,11 @@ def gear_mesh(n_arc: int = 6) -> tuple[np.ndarray, ...]:
             fn = np.broadcast_to(fn, (2, 3))
             parts.append(_strip(outline_lo[k], outline_hi[k], fn, fn, closed=False))
     # -y face: an annulus round the axle, the axle's side, its flat end
-    sr, top = g["spike_radius"], -half - g["spike_length"]
+    sr, end = g["spike_radius"], -half - g["spike_length"]
     down = np.broadcast_to(-axis, outline_lo.shape)
     parts.append(_strip(outline_lo, ring(sr, -half), down, down, closed=True))
-    parts.append(_strip(ring(sr, -half), ring(sr, top), radial, radial, closed=True))
-    parts.append(_fan(np.array([0.0, top, 0.0]), ring(sr, top), -axis))
+    parts.append(_strip(ring(sr, -half), ring(sr, end), radial, radial, closed=True))
+    parts.append(_fan(np.array([0.0, end, 0.0]), ring(sr, end), -axis))
     # +y face: an annulus round the hole, the hole's wall (normals towards the axis), its floor
     hr, floor = g["hole_radius"], half - g["hole_depth"]
     up = np.broadcast_to(axis, outline_hi.shape)
