@@ -1,4 +1,4 @@
-"""Atomic file writes: write a temporary sibling, then rename it over the target.
+"""Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways.
 
 A crash or a kill never leaves a half-written file that a resumed run would take for finished.
 """
@@ -28,11 +28,16 @@ def atomic_target(path: str | os.PathLike) -> tuple[Path, Path]:
 
 
 def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> None:
-    """Call write(tmp) on a temporary sibling of `path`, then rename it to `path`; no debris on failure."""
+    """Call write(tmp) on a temporary sibling of `path`, then rename it to `path`; no debris on failure.
+    An OSError of the write (a full disk: writers such as PIL's raise it without a file name) names `path`."""
     final, tmp = atomic_target(path)
     try:
         write(tmp)
         os.replace(tmp, final)
+    except OSError as e:
+        if e.filename is None or str(e.filename) == str(tmp):
+            e.filename = str(final)
+        raise
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -54,6 +59,27 @@ def save_npz_atomic(path: str | os.PathLike, arrays: dict) -> None:
             np.savez(f, **arrays)
 
     write_atomic(path, write)
+
+
+def save_png_atomic(path: str | os.PathLike, image) -> None:
+    """An 8-bit image [H, W] / [H, W, 3|4] or a 16-bit [H, W] one as PNG at `path`, atomically."""
+    import numpy as np
+    from PIL import Image
+
+    image = np.asarray(image)
+    if image.dtype == np.uint16:
+        if image.ndim != 2:
+            raise ValueError("16-bit PNGs must be single-channel [H, W]")
+        pil = Image.fromarray(image)  # mode I;16
+    elif image.dtype == np.uint8:
+        pil = Image.fromarray(image)
+    else:
+        raise ValueError(f"PNG images must be uint8 or uint16, got {image.dtype}")
+
+    def _write(tmp):
+        pil.save(tmp, format="PNG")
+
+    write_atomic(path, _write)
 
 
 def strict_json(data):
@@ -82,6 +108,23 @@ def write_json_atomic(path: str | os.PathLike, data, indent: int | None = 1) -> 
         tmp.write_text(text)
 
     write_atomic(path, write)
+
+
+def read_json_object(path: str | os.PathLike, error: type[Exception] = ValueError) -> dict:
+    """The JSON object in the file `path`; `error` with one line naming the file when it is missing,
+    unreadable, not JSON or not an object (a list, a number)."""
+    import json
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise error(f"missing file {path}") from None
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{path} is not valid JSON ({' '.join(str(getattr(e, 'strerror', None) or e).split())})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path} must hold a JSON object, got a {type(data).__name__}")
+    return data
 
 
 def clean_stale_parts(folder: str | os.PathLike, min_age_s: float = 0.0) -> int:

@@ -20,7 +20,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from .atomic import write_atomic
+from .atomic import read_json_object, write_atomic
+from .manifest import MANIFEST, read_manifest
 
 RECORD = "bench_record.json"
 BENCH_JSON = "bench.json"
@@ -38,12 +39,8 @@ def find_datasets(root: Path) -> list[tuple[str, Path | None]]:
     root = Path(root)
     if not root.is_dir():
         raise BenchError(f"no folder at {root}")
-    man = root / "manifest.json"
-    if man.is_file():
-        try:
-            entries = json.loads(man.read_text())["entries"]
-        except (json.JSONDecodeError, KeyError, TypeError):
-            raise BenchError(f"{man} is not a polsynth suite manifest") from None
+    if (root / MANIFEST).is_file():
+        entries = read_manifest(root, BenchError)["entries"]
         return [(e["name"], root / e["dataset"] if (root / e["dataset"] / "dataset.json").is_file() else None)
                 for e in entries]
     if (root / "dataset.json").is_file():
@@ -52,6 +49,15 @@ def find_datasets(root: Path) -> list[tuple[str, Path | None]]:
     if not found:
         raise BenchError(f"{root} holds no datasets (no manifest.json, no */dataset.json)")
     return found
+
+
+def _read_record(path: Path) -> dict:
+    """A finished unit's bench_record.json; BenchError naming the file and the key when it is damaged."""
+    rec = read_json_object(path, BenchError)
+    if not isinstance(rec.get("status"), str):
+        raise BenchError(f"{path}: key 'status' must be a string, got {rec.get('status')!r:.40}; remove the file "
+                         "to fit that dataset again")
+    return rec
 
 
 def _peak_rss_mb() -> float:
@@ -182,7 +188,10 @@ def run_bench(args) -> int:
         raise BenchError(f"cannot write to the bench folder {out}: {e.strerror or e}") from None
     pin = out / BENCH_JSON
     if pin.is_file():
-        old = json.loads(pin.read_text()).get("fit_options")
+        old = read_json_object(pin, BenchError).get("fit_options")
+        if not isinstance(old, dict):
+            raise BenchError(f"{pin}: key 'fit_options' must be an object, got {old!r:.40}; remove the file "
+                             "to start the bench over")
         if old != json.loads(json.dumps(fit_options)):
             diff = sorted(k for k in set(old or {}) | set(fit_options) if (old or {}).get(k) != fit_options.get(k))
             raise BenchError(f"{out} holds results made with other fit options ({', '.join(diff)}); use the same "
@@ -197,7 +206,7 @@ def run_bench(args) -> int:
         if ds is None:
             rows[name] = {"name": name, "status": "missing", "error": "dataset not rendered (see the suite's manifest)"}
         elif (run / RECORD).is_file():
-            rows[name] = {"name": name, **json.loads((run / RECORD).read_text())}
+            rows[name] = {"name": name, **_read_record(run / RECORD)}
         else:
             rows[name] = {"name": name, "status": "pending"}
             todo.append((name, ds, run))

@@ -74,6 +74,7 @@ class Fit:
     preset: Preset = "default"  # the config the other flags change: default (256² on 2 cores), fast (the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS code's model and 15k schedule); --resume: the checkpoint's config instead
     force: Switch = False  # empty a non-empty run folder first (else refuse it)
     quiet: Switch = False  # no progress bar
+    no_verify: Switch = False  # skip checking a polgs dataset's files against the SHA-256s its views/*.json recorded (huge sets)
     config: Annotated[FitFlags, arg(name="")] = field(default_factory=FitFlags)
 
 
@@ -89,6 +90,7 @@ class Convert:
     flavor: Literal["both", "nersp", "polgs", "pandora"] = "both"  # folder names: NeRSP's, the official PolGS loader's, or both; pandora (with --to pandora): what PANDORA's own loader reads
     exposure: float = 1.0  # multiply the written Stokes (keep s0 <~ 1 for PolGS)
     force: Switch = False  # empty a non-empty output folder first (else refuse it)
+    no_verify: Switch = False  # skip checking a polgs input's files against the SHA-256s its views/*.json recorded
 
 
 @dataclass
@@ -98,6 +100,7 @@ class Eval:
     run: Annotated[Positional[str], arg(metavar="RUN")]  # output folder of `polgs fit`
     gt: str  # the ground-truth dataset folder
     points: int = 100_000  # surface samples per mesh for Chamfer
+    no_verify: Switch = False  # skip checking the GT files against the SHA-256s its views/*.json recorded
 
 
 @dataclass
@@ -200,7 +203,7 @@ def cmd_fit(args: Fit) -> int:
     if not cfg.resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
         runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
-    ds = _open(args.dataset, args.format, args.stokes_frame)
+    ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)
     if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
@@ -225,13 +228,20 @@ def cmd_fit(args: Fit) -> int:
     return 0
 
 
-def _open(path: str, fmt: str | None, stokes_frame: str | None):
-    """Any known layout; the frame option applies to the foreign layouts that store a frame."""
+FRAMED_LAYOUTS = ("nersp", "pandora")  # the layouts whose Stokes frame --stokes-frame names
+
+
+def _open(path: str, fmt: str | None, stokes_frame: str | None, verify: bool = True):
+    """Any known layout; --stokes-frame only for the foreign layouts that store a frame (a UsageError
+    for the others, whose Stokes are in a known frame: it would be ignored)."""
     from .interop.detect import detect_layout, open_any
 
     layout = fmt or detect_layout(path)
-    kw = {"frame": stokes_frame} if stokes_frame and layout in ("nersp", "pandora") else {}
-    return open_any(path, format=layout, **kw)
+    if stokes_frame and layout not in FRAMED_LAYOUTS:
+        raise UsageError(f"--stokes-frame {stokes_frame}: {path} is a {layout} dataset, whose Stokes are in a "
+                         f"known frame; the option applies to {' and '.join(FRAMED_LAYOUTS)} datasets only")
+    kw = {"frame": stokes_frame} if stokes_frame else {}
+    return open_any(path, format=layout, verify=verify, **kw)
 
 
 def cmd_convert(args) -> int:
@@ -245,7 +255,7 @@ def cmd_convert(args) -> int:
         raise UsageError(f"the output folder {args.output} is the input folder; convert into a new folder")
     if args.flavor == "pandora" and args.to != "pandora":
         raise UsageError("--flavor pandora needs --to pandora")
-    ds = _open(args.input, args.format, args.stokes_frame)
+    ds = _open(args.input, args.format, args.stokes_frame, verify=not args.no_verify)
     prepare_output(args.output, args.force, inputs=(args.input,))
     if args.to == "polgs":
         save_as_polgs(ds, args.output)
@@ -264,7 +274,7 @@ def cmd_eval(args) -> int:
 
     if args.points < 1:
         raise UsageError(f"--points must be at least 1, got {args.points}")
-    gt = load_dataset(args.gt)
+    gt = load_dataset(args.gt, verify=not args.no_verify)
     check_run_against(args.run, gt)
     m = evaluate(args.run, gt, n_points=args.points)
     keys = ("normal_mae_deg", "chamfer", "chamfer_rel", "psnr_s0", "aop_err_deg", "dop_err")

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .atomic import clean_stale_parts, save_json_atomic, write_atomic
+from .atomic import clean_stale_parts, save_json_atomic, save_png_atomic
 from .exr import read_exr, stack_channels, write_exr
+from .names import safe_name, safe_relpath
 
 FORMAT_NAME = "polgs-dataset"
 FORMAT_VERSION = 1
@@ -42,31 +43,14 @@ def stokes_channel_names(colors: tuple[str, ...]) -> list[str]:
     return [f"S{k}.{c}" for k in range(4) for c in colors]
 
 
-def _save_png_atomic(path: Path, image: np.ndarray) -> None:
+def _decode_png(path: Path, data: bytes) -> np.ndarray:
+    """The PNG image in `data` (the bytes of `path`, named in messages)."""
+    import io
+
     from PIL import Image
 
-    image = np.asarray(image)
-    if image.dtype == np.uint16:
-        if image.ndim != 2:
-            raise ValueError("16-bit PNGs must be single-channel [H, W]")
-        pil = Image.fromarray(image)  # mode I;16
-    elif image.dtype == np.uint8:
-        pil = Image.fromarray(image)
-    else:
-        raise ValueError(f"PNG images must be uint8 or uint16, got {image.dtype}")
-    def _write(tmp):
-        pil.save(tmp, format="PNG")
-
-    write_atomic(path, _write)
-
-
-def _load_png(path: Path) -> np.ndarray:
-    from PIL import Image
-
-    if not path.is_file():
-        raise DatasetError(f"missing image {path}")
     try:
-        with Image.open(path) as im:
+        with Image.open(io.BytesIO(data)) as im:
             return np.asarray(im)
     except Exception as e:  # truncated or garbage file: PIL raises OSError / SyntaxError / ValueError
         raise DatasetError(f"{path} is not a readable PNG image ({' '.join(str(e).split()) or type(e).__name__})") \
@@ -115,7 +99,7 @@ class View:
         """A view from its JSON record; DatasetError naming the view and the field that is wrong."""
         if not isinstance(d, dict):
             raise DatasetError(f"a view record must be a JSON object, got {type(d).__name__}")
-        name = d.get("name", "?")
+        name = safe_name(d.get("name", "?"), "view record", "view name", DatasetError)
         missing = [k for k in ("name", "K", "w2c", "width", "height", "files") if k not in d]
         if missing:
             raise DatasetError(f"view {name}: record lacks field{'s' if len(missing) > 1 else ''} "
@@ -147,6 +131,8 @@ class View:
         files = field_("files", obj, "an object")
         if not all(isinstance(k, str) and isinstance(v, str) for k, v in files.items()):
             raise DatasetError(f"view {name}: field 'files' must map kinds to relative paths (strings)")
+        for k, rel in files.items():
+            safe_relpath(rel, f"view {name}", f"files[{k!r}]", DatasetError)
         try:
             cam = Camera(K, w2c, W, H)
         except ValueError as e:
@@ -182,26 +168,61 @@ class MetaProperties:
 
 @dataclass
 class Dataset(MetaProperties):
-    """A dataset on disk: metadata plus lazy per-view image loaders."""
+    """A dataset on disk: metadata plus lazy per-view image loaders.
+
+    `sums` holds each view's recorded `files_sha256` (views/<name>.json); while `verify`, every file is
+    hashed as it is read and refused when its size or SHA-256 differs (docs/dataset-format.md)."""
 
     root: Path
     meta: dict
     views: list[View]
-
+    sums: dict[str, dict] = field(default_factory=dict)  # view name -> kind -> [size, sha256]
+    verify: bool = False
 
     def _path(self, view: View, kind: str) -> Path:
         if kind not in view.files:
             raise DatasetError(f"view {view.name} has no {kind!r} image")
         return self.root / view.files[kind]
 
+    def _read(self, view: View, kind: str, what: str = "image") -> tuple[Path, bytes]:
+        """(path, bytes) of a view's file of `kind`, read once: the caller decodes the bytes, then `_check`s
+        them (so a file that is no image at all gets the decoder's message, a valid but other one the hash's)."""
+        path = self._path(view, kind)
+        try:
+            data = path.read_bytes()
+        except (FileNotFoundError, IsADirectoryError):
+            raise DatasetError(f"missing {what} {path}") from None
+        return path, data
+
+    def _check(self, view: View, kind: str, path: Path, data: bytes) -> None:
+        """Refuse `data` (the bytes of `path`) when it is not the file recorded in the view's marker."""
+        want = self.sums.get(view.name, {}).get(kind) if self.verify else None
+        if want is None:
+            return
+        import hashlib
+
+        if len(data) != want[0] or hashlib.sha256(data).hexdigest() != want[1]:
+            raise DatasetError(
+                f"{path} is not the file recorded in views/{view.name}.json ({len(data)} bytes, SHA-256 "
+                f"{hashlib.sha256(data).hexdigest()[:12]}..., recorded {want[0]} bytes, {str(want[1])[:12]}...): "
+                "it was replaced or changed after the dataset was written (--no-verify reads it unchecked)")
+
+    def _exr(self, view: View, kind: str, what: str) -> tuple[Path, dict]:
+        path, data = self._read(view, kind, what)
+        ch = read_exr(path, data)
+        self._check(view, kind, path, data)
+        return path, ch
+
+    def _png(self, view: View, kind: str) -> np.ndarray:
+        path, data = self._read(view, kind)
+        img = _decode_png(path, data)
+        self._check(view, kind, path, data)
+        return img
+
     def stokes(self, i: int) -> np.ndarray:
         """Stokes image [4, H, W, C] (s0..s3, C colours) in the per-pixel camera frame."""
         v = self.views[i]
-        path = self._path(v, "stokes")
-        try:
-            ch = read_exr(path)
-        except FileNotFoundError:
-            raise DatasetError(f"missing Stokes image {path}") from None
+        path, ch = self._exr(v, "stokes", "Stokes image")
         try:
             s = stack_channels(ch, stokes_channel_names(self.colors), str(path))
         except KeyError as e:
@@ -214,7 +235,7 @@ class Dataset(MetaProperties):
     def mask(self, i: int) -> np.ndarray:
         """Object mask, bool [H, W]."""
         v = self.views[i]
-        m = _load_png(self._path(v, "mask"))
+        m = self._png(v, "mask")
         if m.ndim == 3:
             m = m[..., -1] if m.shape[-1] in (2, 4) else m[..., 0]
         if m.shape != (v.camera.height, v.camera.width):
@@ -226,17 +247,16 @@ class Dataset(MetaProperties):
 
     def normal(self, i: int) -> np.ndarray:
         """Ground-truth world-space unit normals [H, W, 3] (zero outside the mask)."""
-        path = self._path(self.views[i], "normal")
+        path, ch = self._exr(self.views[i], "normal", "normal image")
         try:
-            n = stack_channels(read_exr(path), ["N.X", "N.Y", "N.Z"], str(path))
+            n = stack_channels(ch, ["N.X", "N.Y", "N.Z"], str(path))
         except KeyError as e:
             raise DatasetError(str(e).strip('"')) from None
         return _finite(n, path, "normals")
 
     def depth(self, i: int) -> np.ndarray:
         """Ground-truth camera z-depth [H, W] (0 outside the mask)."""
-        path = self._path(self.views[i], "depth")
-        ch = read_exr(path)
+        path, ch = self._exr(self.views[i], "depth", "depth image")
         if "Z" not in ch:
             raise DatasetError(f"{path} lacks channel 'Z' (has {sorted(ch)})")
         return _finite(ch["Z"], path, "depth")
@@ -246,23 +266,22 @@ class Dataset(MetaProperties):
         v = self.views[i]
         if part not in v.files:
             return None
-        path = self._path(v, part)
+        path, ch = self._exr(v, part, f"{part} Stokes image")
         try:
-            s = stack_channels(read_exr(path), stokes_channel_names(self.colors), str(path))
+            s = stack_channels(ch, stokes_channel_names(self.colors), str(path))
         except KeyError as e:
             raise DatasetError(str(e).strip('"')) from None
         return s.reshape(s.shape[0], s.shape[1], 4, len(self.colors)).transpose(2, 0, 1, 3)
 
     def image(self, i: int, kind: str) -> np.ndarray:
         """An extra image of a view by kind (e.g. 'diffuse', 'specular' Stokes; 'polarizer' I_a)."""
-        path = self._path(self.views[i], kind)
-        ch = read_exr(path)
+        _, ch = self._exr(self.views[i], kind, f"{kind} image")
         names = sorted(ch)
         return np.stack([ch[n] for n in names], -1)
 
     def png(self, i: int, kind: str) -> np.ndarray:
         """An extra PNG of a view by kind (e.g. 'mosaic': the raw polarizer mosaic, uint8 or uint16)."""
-        img = _load_png(self._path(self.views[i], kind))
+        img = self._png(self.views[i], kind)
         return img.astype(np.uint16) if img.dtype.kind in "iu" and img.max(initial=0) > 255 else img
 
     @property
@@ -276,8 +295,63 @@ class Dataset(MetaProperties):
         return self.root / e if e else None
 
 
-def load_dataset(root: str | os.PathLike) -> Dataset:
-    """Open a dataset folder; raises DatasetError with a clear message when it is not usable."""
+def _check_meta(meta: dict, meta_path: Path, views: list[View]) -> None:
+    """The metadata keys polgs uses (colors, material.ior, width/height, mesh, envmap): DatasetError naming
+    the file and the key when one is malformed, instead of a silent default."""
+    colors = meta.get("colors", list(RGB))
+    if (not isinstance(colors, list) or not colors or not all(isinstance(c, str) and c for c in colors)
+            or len(set(colors)) != len(colors)):
+        raise DatasetError(f"{meta_path}: key 'colors' must be a list of distinct channel names such as "
+                           f"{list(RGB)} or {list(MONO)}, got {colors!r:.60}")
+    material = meta.get("material", {})
+    if not isinstance(material, dict):
+        raise DatasetError(f"{meta_path}: key 'material' must be an object (with 'ior'), got {material!r:.60}")
+    if "ior" in material:
+        from .config import RULES
+
+        lo, hi = RULES["eta"][1:3]  # the range of `polgs fit --eta`, which overrides it
+        ior = material["ior"]
+        if isinstance(ior, bool) or not isinstance(ior, (int, float)) or not (lo < ior <= hi):
+            raise DatasetError(f"{meta_path}: key 'material.ior' must be a number in ({lo}, {hi}], got {ior!r:.60}")
+    first = views[0].camera
+    for key, got in (("width", first.width), ("height", first.height)):
+        if key in meta and meta[key] != got:
+            raise DatasetError(f"{meta_path}: key {key!r} is {meta[key]}, but the first view "
+                               f"({views[0].name}) is {first.width}x{first.height}")
+    for key in ("mesh", "envmap"):
+        if meta.get(key) is not None:
+            safe_relpath(meta[key], str(meta_path), f"key {key!r}", DatasetError)
+
+
+def _recorded_sums(root: Path, views: list[View]) -> dict[str, dict]:
+    """Each view's files_sha256 from its marker views/<name>.json (DatasetError naming the marker when it
+    is missing, unreadable or lists other files than dataset.json; a marker of an older polgs without
+    hashes leaves its view unchecked)."""
+    sums = {}
+    for v in views:
+        path = root / "views" / f"{v.name}.json"
+        try:
+            rec = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise DatasetError(f"{path} is missing: the recorded hashes of view {v.name} are gone "
+                               "(--no-verify reads the dataset unchecked)") from None
+        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise DatasetError(f"{path} is not valid JSON ({' '.join(str(e).split())})") from None
+        got = rec.get("files_sha256") if isinstance(rec, dict) else None
+        if got is None:
+            continue
+        if (not isinstance(got, dict) or rec.get("files") != v.files
+                or not all(isinstance(w, list) and len(w) == 2 for w in got.values())):
+            raise DatasetError(f"{path}: key 'files_sha256' does not describe the files dataset.json lists "
+                               f"for view {v.name}")
+        sums[v.name] = got
+    return sums
+
+
+def load_dataset(root: str | os.PathLike, verify: bool = True) -> Dataset:
+    """Open a dataset folder; raises DatasetError with a clear message when it is not usable. With
+    `verify` (default), every file is checked against the size and SHA-256 its view's marker recorded as
+    it is read (`polgs fit/eval/convert --no-verify` turn it off)."""
     root = Path(root)
     if not root.is_dir():
         raise DatasetError(f"no dataset folder at {root}")
@@ -317,7 +391,9 @@ def load_dataset(root: str | os.PathLike) -> Dataset:
     names = [v.name for v in views]
     if len(set(names)) != len(names):
         raise DatasetError(f"{meta_path}: view names repeat")
-    return Dataset(root=root, meta=meta, views=views)
+    _check_meta(meta, meta_path, views)
+    sums = _recorded_sums(root, views) if verify else {}
+    return Dataset(root=root, meta=meta, views=views, sums=sums, verify=verify)
 
 
 @dataclass
@@ -341,7 +417,7 @@ class DatasetWriter:
         clean_stale_parts(self.root, min_age_s=3600)
 
     def marker(self, name: str) -> Path:
-        return self.root / "views" / f"{name}.json"
+        return self.root / "views" / f"{safe_name(name, str(self.root), 'view name', DatasetError)}.json"
 
     def is_done(self, name: str) -> bool:
         """True when view `name` was completely written: its marker parses and every file it lists has the
@@ -379,6 +455,10 @@ class DatasetWriter:
         pngs: dict[str, np.ndarray] | None = None,  # kind -> uint8 or uint16 [H, W] image (e.g. raw mosaic)
     ) -> View:
         """Write one view's images, then its marker (last, so an interrupted view is never 'done')."""
+        where = str(self.root)
+        safe_name(name, where, "view name", DatasetError)  # before any file is written
+        for kind in [*(extras or {}), *(pngs or {}), *(previews or {})]:
+            safe_name(kind, where, f"image kind of view {name}", DatasetError)
         C = len(self.colors)
         H, W = camera.height, camera.width
         stokes = np.asarray(stokes, dtype=np.float32)
@@ -389,7 +469,7 @@ class DatasetWriter:
         files = {"stokes": f"stokes/{name}.exr", "mask": f"masks/{name}.png"}
         chans = {f"S{k}.{c}": stokes[k, ..., j] for k in range(4) for j, c in enumerate(self.colors)}
         write_exr(self.root / files["stokes"], chans)
-        _save_png_atomic(self.root / files["mask"], np.where(mask, 255, 0).astype(np.uint8))
+        save_png_atomic(self.root / files["mask"], np.where(mask, 255, 0).astype(np.uint8))
         if normal is not None:
             files["normal"] = f"normals/{name}.exr"
             write_exr(self.root / files["normal"], {f"N.{a}": normal[..., i] for i, a in enumerate("XYZ")})
@@ -401,10 +481,10 @@ class DatasetWriter:
             write_exr(self.root / files[kind], ch)
         for kind, img in (pngs or {}).items():
             files[kind] = f"{kind}/{name}.png"
-            _save_png_atomic(self.root / files[kind], img)
+            save_png_atomic(self.root / files[kind], img)
         for kind, img in (previews or {}).items():
             files[f"preview_{kind}"] = f"preview/{name}_{kind}.png"
-            _save_png_atomic(self.root / files[f"preview_{kind}"], img)
+            save_png_atomic(self.root / files[f"preview_{kind}"], img)
         view = View(name=name, camera=camera, files=files)
         sums = {k: [(self.root / f).stat().st_size, file_sha256(self.root / f)] for k, f in files.items()}
         save_json_atomic(self.marker(name), {**view.to_json(), "files_sha256": sums})

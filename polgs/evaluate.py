@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from . import metrics as M
-from .atomic import write_json_atomic
+from .atomic import save_png_atomic, write_json_atomic
 from .dataset import Dataset, DatasetError
 from .outputs import read_render
 from .summary import write_summary
@@ -27,9 +27,14 @@ def _heat(err_deg: np.ndarray, mask: np.ndarray, vmax: float = 45.0) -> np.ndarr
     return (rgb * 255).astype(np.uint8)
 
 
-def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
-    from PIL import Image
+def _stack_rows(rows: list[np.ndarray]) -> np.ndarray:
+    """Image rows [h_i, w_i, 3] one below the other, each padded with black to the widest (views of a
+    dataset may differ in size)."""
+    W = max(r.shape[1] for r in rows)
+    return np.concatenate([np.pad(r, ((0, 0), (0, W - r.shape[1]), (0, 0))) for r in rows], 0)
 
+
+def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     if not (run_dir / "renders").is_dir():
@@ -65,7 +70,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
                          "dop_err": pv["dop_err"], **M.pooled_silhouette(sil_stats[-1:]),
                          "specular_share": M.specular_share(r["diffuse"], r["specular"], m)})
         heat = _heat(err, m)
-        Image.fromarray(heat).save(eval_dir / f"{v.name}_normal_err.png")
+        save_png_atomic(eval_dir / f"{v.name}_normal_err.png", heat)
         if len(tiles) < 6:
             nrm = (np.clip(r["normal"] * 0.5 + 0.5, 0, 1) * 255).astype(np.uint8)
             gnr = (np.clip(gn * 0.5 + 0.5, 0, 1) * 255).astype(np.uint8)
@@ -102,6 +107,6 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     out["per_view"] = per_view
     write_json_atomic(run_dir / "metrics.json", out)  # strict JSON: NaN/inf (e.g. PSNR of a perfect s0) -> null
     if tiles:
-        Image.fromarray(np.concatenate(tiles, 0)).save(eval_dir / "summary.png")
+        save_png_atomic(eval_dir / "summary.png", _stack_rows(tiles))
     write_summary(eval_dir / "summary.html", out, run_dir, eval_seconds=time.perf_counter() - t0)
     return out

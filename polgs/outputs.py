@@ -29,13 +29,12 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
+from .atomic import save_png_atomic
 from .exr import read_exr, stack_channels, write_exr
 
 
 def _png(path: Path, img: np.ndarray) -> None:
-    from PIL import Image
-
-    Image.fromarray(np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8)).save(path)
+    save_png_atomic(path, np.clip(img * 255 + 0.5, 0, 255).astype(np.uint8))
 
 
 def tonemap(x: np.ndarray) -> np.ndarray:

@@ -1,8 +1,9 @@
 """What a run was fitted on, and the checks that keep two datasets or two runs from being mixed.
 
-- `dataset_fingerprint`: the views a fit trains on — count, size, names, cameras and a hash of every
-  view's mask and Stokes image (the arrays the trainer reads, so it covers every layout). The trainer
-  stores it in checkpoint.npz; `polgs fit --resume` refuses a checkpoint made on other data.
+- `fingerprint_views`: the views a fit trains on — count, size, names, cameras and a hash of every
+  view's mask and Stokes image (the arrays the trainer reads, so it covers every layout) — and the ground
+  truth eval measures against: each view's normals and depth and the GT mesh.ply. The trainer stores it
+  in checkpoint.npz; `polgs fit --resume` refuses a checkpoint made on other data.
 - run/run.json (`RUN_FILE`): the fingerprint of the dataset a run was fitted on, and once the fit has
   finished the SHA-256 of every render it wrote. `polgs eval` refuses a GT dataset with another
   fingerprint and renders that are not the ones its fit wrote (docs/dataset-format.md, "Run folder").
@@ -62,17 +63,34 @@ def _layout_and_source(dataset) -> tuple[str | None, str | None]:
     return layout, (str(Path(root).resolve()) if root is not None else None)
 
 
+def gt_digests(ds) -> dict:
+    """Digests of the ground truth a fit does not train on but eval measures against: per view its normals
+    (`normals`) and depth (`depths`), None where the layout has none, and the SHA-256 of the GT mesh.ply
+    (`mesh`, None without one)."""
+    from .interop.memory import has_kind
+
+    out = {}
+    for key, kind, read in (("normals", "normal", ds.normal), ("depths", "depth", ds.depth)):
+        out[key] = [_digest(np.asarray(read(i), np.float32)) if has_kind(ds, i, kind) else None
+                    for i in range(len(ds.views))]
+    mesh = getattr(ds, "mesh_path", None)
+    out["mesh"] = file_sha256(mesh)[:20] if mesh is not None and Path(mesh).is_file() else None
+    return out
+
+
 def fingerprint_views(views, dataset=None) -> dict:
-    """Fingerprint of the trainer's views (polgs.views.TrainView list) of `dataset`."""
+    """Fingerprint of the trainer's views (polgs.views.TrainView list) of `dataset`, with its GT digests."""
     layout, source = _layout_and_source(dataset) if dataset is not None else (None, None)
-    return fingerprint_arrays(((v.name, v.camera, v.s, v.mask) for v in views), layout, source)
+    fp = fingerprint_arrays(((v.name, v.camera, v.s, v.mask) for v in views), layout, source)
+    return {**fp, **gt_digests(dataset)} if dataset is not None else fp
 
 
 def fingerprint_dataset(ds) -> dict:
-    """Fingerprint of a dataset on disk (reads every view's Stokes image and mask)."""
+    """Fingerprint of a dataset on disk (reads every view's Stokes image, mask, normals and depth)."""
     layout, source = _layout_and_source(ds)
-    return fingerprint_arrays(((v.name, v.camera, ds.stokes(i), ds.mask(i)) for i, v in enumerate(ds.views)),
-                              layout, source)
+    fp = fingerprint_arrays(((v.name, v.camera, ds.stokes(i), ds.mask(i)) for i, v in enumerate(ds.views)),
+                            layout, source)
+    return {**fp, **gt_digests(ds)}
 
 
 def differences(recorded: dict, actual: dict, stokes: bool = True) -> list[str]:
@@ -91,13 +109,19 @@ def differences(recorded: dict, actual: dict, stokes: bool = True) -> list[str]:
     if rc.shape != ac.shape or not np.allclose(rc, ac, rtol=1e-6, atol=1e-6):
         out.append("other cameras")
     names = actual.get("names", [])
-    for key, what in (("masks", "masks"), ("stokes", "Stokes images")):
-        if key == "stokes" and not stokes:
+    # the GT digests of a fingerprint made by an older polgs are absent: not compared; a run fitted on a
+    # foreign layout compares geometry only (its GT was converted)
+    for key, what in (("masks", "masks"), ("stokes", "Stokes images"), ("normals", "GT normals"),
+                      ("depths", "GT depth")):
+        if key != "masks" and not stokes or key not in recorded:
             continue
         bad = [n for n, a, b in zip(names, recorded.get(key, []), actual.get(key, [])) if a != b]
         if bad:
             out.append(f"other {what} (view{'s' if len(bad) > 1 else ''} {', '.join(bad[:4])}"
                        f"{', ...' if len(bad) > 4 else ''})")
+    if stokes and "mesh" in recorded and recorded["mesh"] != actual.get("mesh"):
+        out.append("another GT mesh.ply" if recorded["mesh"] and actual.get("mesh") else
+                   "a GT mesh.ply where the fit's dataset had none" if actual.get("mesh") else "no GT mesh.ply")
     return out
 
 

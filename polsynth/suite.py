@@ -25,15 +25,14 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from polgs.manifest import MANIFEST, MANIFEST_FORMAT, MANIFEST_VERSION, read_manifest
+from polgs.names import NAME_MAX, safe_name
 
 from .cli import CONFIG_FILE, DEFAULT_VARIANT
 
-MANIFEST = "manifest.json"
 FAILURES = "failures.json"
 SCENES_DIR = "_scenes"
 LOGS_DIR = "_logs"
-MANIFEST_FORMAT = "polsynth-suite"
-MANIFEST_VERSION = 1
 FAMILIES = ("blob", "knot", "vase")
 MATERIAL_TYPES = ("pplastic", "roughplastic", "conductor", "roughconductor")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9.-]*$")
@@ -94,10 +93,16 @@ def _table(path, d, key, kind=dict, default=None):
 
 
 def _name(path, item: dict, where: str, default: str | None = None) -> str:
+    """A scene, material or environment name: letters, digits, '.' and '-' ('__' joins them into entry names)."""
     n = item.get("name", default)
     if not isinstance(n, str) or not _NAME.match(n):
         raise _err(path, f"{where}: name {n!r} must be letters, digits, '.' or '-' (and start with a letter or digit)")
-    return n
+    return safe_name(n, str(path), f"{where}: name", SuiteError)
+
+
+def _derived_name(stem: str) -> str:
+    """A name for an item named by a file's stem: its other characters as '-', leading '.'/'-' dropped."""
+    return re.sub(r"[^A-Za-z0-9.-]", "-", stem).lstrip(".-")[:NAME_MAX] or "file"
 
 
 def _settings(path, d: dict, key: str, defaults: dict) -> dict:
@@ -191,14 +196,14 @@ def _environments(path: Path, items: list) -> list[dict]:
             if not files:
                 raise _err(path, f"{where}: no *.exr files in {folder}")
             for f in files:
-                n = re.sub(r"[^A-Za-z0-9.-]", "-", f.stem)
+                n = _derived_name(f.stem)
                 out.append({"name": n, "file": str(f), "scale": scale})
             continue
         if kind == "file":
             f = (path.parent / e["file"]).resolve()
             if not f.is_file():
                 raise _err(path, f"{where}: environment map not found: {f}")
-            out.append({"name": _name(path, e, where, re.sub(r"[^A-Za-z0-9.-]", "-", f.stem)), "file": str(f),
+            out.append({"name": _name(path, e, where, _derived_name(f.stem)), "file": str(f),
                         "scale": scale})
         elif kind == "shipped":
             from .envmap import open3d_skybox_path
@@ -278,7 +283,7 @@ def load_suite(path: str | Path) -> tuple[dict, list[dict]]:
         sc = scenes[s]
         if "family" in sc and (m is None or e is None):
             raise _err(path, f"scene {s!r} is procedural: every entry with it needs a material and an environment")
-        name = "__".join(x for x in (s, m, e) if x)
+        name = safe_name("__".join(x for x in (s, m, e) if x), str(path), "entry name", SuiteError)
         specs.append({"name": name, "seed": _entry_seed(seed, name), "scene": sc,
                       "material": materials[m] if m else None, "environment": envs[e] if e else None,
                       "render": render, "rig": {**rig, "elevation": [float(x) for x in rig["elevation"]],
@@ -360,6 +365,15 @@ def _emitter(env: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
     return el, [rel]
 
 
+def _copy_path(ref: Path) -> str:
+    """Where under _scenes/files/<scene>/ the copy of a file an XML references goes: an absolute reference by
+    its name, a relative one by its path with '..' as '_up' (so the copy stays inside: polgs/names.py) and
+    other characters as '-'."""
+    parts = [ref.name] if ref.is_absolute() else [p for p in ref.parts if p != "."]
+    return "/".join("_up" if p == ".." else re.sub(r"[^A-Za-z0-9_.+-]", "-", p).lstrip(".")[:NAME_MAX] or "_"
+                    for p in parts)
+
+
 def _xml_scene(sc: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
     """A user's scene XML with every file it references copied (or generated) under
     _scenes/files/<scene>/ and the references rewritten to those copies."""
@@ -377,7 +391,7 @@ def _xml_scene(sc: dict, scenes_dir: Path) -> tuple[ET.Element, list[str]]:
         if el.get("name") != "filename" or not v or "$" in v:
             continue
         p = Path(v) if Path(v).is_absolute() else src.parent / v
-        rel = f"files/{sc['name']}/" + (Path(v).name if Path(v).is_absolute() else Path(v).as_posix())
+        rel = f"files/{sc['name']}/" + _copy_path(Path(v))
         dst = scenes_dir / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         if p.is_file():
@@ -439,7 +453,7 @@ def expand(suite_path: str | Path, out: str | Path) -> tuple[dict, list[Entry]]:
         scenes_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise SuiteError(f"cannot write to output folder {out}: {e.strerror or e}") from None
-    old = read_manifest(out) if (out / MANIFEST).is_file() else None
+    old = read_manifest(out, SuiteError) if (out / MANIFEST).is_file() else None
     entries = []
     for spec in specs:
         root, files = _scene_root(spec, scenes_dir)
@@ -454,7 +468,7 @@ def expand(suite_path: str | Path, out: str | Path) -> tuple[dict, list[Entry]]:
         entries.append(Entry(spec["name"], spec["seed"], spec["scene"], spec["material"], spec["environment"],
                              spec["render"], spec["rig"], xml, sorted(set(files)), sha))
     if old is not None:
-        prev = {e["name"]: e for e in old.get("entries", [])}
+        prev = {e["name"]: e for e in old["entries"]}
         for e in entries:
             p = prev.get(e.name)
             if p is None:
@@ -468,17 +482,6 @@ def expand(suite_path: str | Path, out: str | Path) -> tuple[dict, list[Entry]]:
 
 
 # --- the manifest ------------------------------------------------------------------------------------
-
-def read_manifest(out: Path) -> dict:
-    p = Path(out) / MANIFEST
-    try:
-        m = json.loads(p.read_text())
-    except (OSError, json.JSONDecodeError) as e:
-        raise SuiteError(f"{p} is not readable JSON ({e}); remove it or use a new output folder") from None
-    if m.get("format") != MANIFEST_FORMAT:
-        raise SuiteError(f"{p} is not a polsynth suite manifest")
-    return m
-
 
 def entry_status(out: Path, e: Entry) -> dict:
     """views_done (markers present) and status: done (dataset.json), partial, pending."""

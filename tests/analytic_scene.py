@@ -37,10 +37,12 @@ def ray_sphere(cam: Camera, radius: float):
     return hit, p, n, np.where(hit, z, 0.0), d
 
 
-def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0):
+def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0, sizes=None):
+    """sizes: per-view image sizes (views of several sizes), else every view size x size."""
     w = DatasetWriter(root)
     names = []
     for i in range(n_views):
+        size = sizes[i] if sizes else size
         a = 2 * np.pi * i / n_views
         el = 0.35 * np.sin(2.0 * a + seed)
         eye = 2.6 * np.array([np.cos(a) * np.cos(el), np.sin(a) * np.cos(el), np.sin(el)])

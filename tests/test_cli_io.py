@@ -175,7 +175,9 @@ def test_eval_with_nan_gt_normals_is_refused(data, run_a, tmp_path):
     write_exr(gt / "normals" / "002.exr", ch)
     metrics = run_a / "metrics.json"
     before = metrics.read_bytes() if metrics.exists() else None
-    one_line_error(polgs("eval", run_a, "--gt", gt), 1, "normals/002.exr", "NaN or inf")
+    # the changed file fails its recorded SHA-256; unchecked, its NaN is found
+    one_line_error(polgs("eval", run_a, "--gt", gt), 1, "normals/002.exr", "is not the file recorded")
+    one_line_error(polgs("eval", run_a, "--gt", gt, "--no-verify"), 1, "normals/002.exr", "NaN or inf")
     assert (metrics.read_bytes() if metrics.exists() else None) == before
 
 
@@ -189,7 +191,7 @@ def test_nan_gt_depth_is_refused_naming_the_file(data, tmp_path):
     ch["Z"][3, 3] = np.inf
     write_exr(gt / "depth" / "001.exr", ch)
     with pytest.raises(DatasetError, match=r"depth/001.exr: 1 ground-truth depth values are NaN or inf"):
-        load_dataset(gt).depth(1)
+        load_dataset(gt, verify=False).depth(1)
 
 
 def test_perfect_s0_gives_null_psnr_in_strict_json(data, run_a, tmp_path):

@@ -90,7 +90,7 @@ def test_missing_dataset_json_names_the_problem(tmp_path):
 def test_size_mismatch_is_an_error(tmp_path):
     _write(tmp_path, n=1)
     meta = json.loads((tmp_path / "ds" / "dataset.json").read_text())
-    meta["views"][0]["width"] = 13
+    meta["views"][0]["width"] = meta["width"] = 13  # dataset.json agrees with itself, not with the images
     (tmp_path / "ds" / "dataset.json").write_text(json.dumps(meta))
     ds = load_dataset(tmp_path / "ds")
     with pytest.raises(DatasetError, match="camera says"):

@@ -100,9 +100,33 @@ def aop_direction(camera: Camera, aop: np.ndarray) -> np.ndarray:
     return np.cos(aop)[..., None] * x + np.sin(aop)[..., None] * y
 
 
+def load_npy(path: Path, what: str = "array") -> np.ndarray:
+    """A layout's .npy file (never pickles); DatasetError naming the file when it is missing, empty,
+    truncated or no .npy at all."""
+    from ..dataset import DatasetError
+
+    if not path.is_file():
+        raise DatasetError(f"missing {what} file {path}")
+    try:
+        return np.load(path, allow_pickle=False)
+    except Exception as e:  # EOFError (empty), ValueError (truncated, not .npy, pickled), OSError
+        detail = "empty file" if path.stat().st_size == 0 else " ".join(str(e).split()) or type(e).__name__
+        raise DatasetError(f"{path} is not a readable .npy array ({detail})") from None
+
+
+def view_stem(path: Path, suffix: str) -> str:
+    """The view name a layout's file `path` (ending in `suffix`) stands for; DatasetError naming the file
+    when it is no safe name (polgs/names.py: it becomes renders/<name>.exr and the like)."""
+    from ..dataset import DatasetError
+    from ..names import safe_name
+
+    return safe_name(path.name[: -len(suffix)], str(path), "view name", DatasetError)
+
+
 def int_stems(folder: Path, suffix: str) -> list[str]:
-    """File stems in `folder` with `suffix`, ordered by integer value when all are integers."""
-    stems = [p.name[: -len(suffix)] for p in folder.iterdir() if p.name.endswith(suffix) and not p.name.startswith(".")]
+    """File stems in `folder` with `suffix` (hidden files left out), ordered by integer value when all are
+    integers; each a safe view name (`view_stem`)."""
+    stems = [view_stem(p, suffix) for p in folder.iterdir() if p.name.endswith(suffix) and not p.name.startswith(".")]
     if stems and all(s.isdigit() for s in stems):
         return sorted(stems, key=int)
     return sorted(stems)

@@ -47,16 +47,18 @@ def detect_layout(folder: str | os.PathLike) -> Layout:
     raise DatasetError(f"{root} holds no known dataset layout (found {listing}). Known layouts — {needs}")
 
 
-def open_any(folder: str | os.PathLike, format: Layout | None = None, **kwargs):
+def open_any(folder: str | os.PathLike, format: Layout | None = None, verify: bool = True, **kwargs):
     """Open a dataset of any known layout (detected unless `format` is given).
 
     kwargs go to the layout's reader (e.g. frame='camera', scale=0.5 for nersp/pandora; pattern=...,
-    demosaic_method='bin' for raw). Returns a polgs Dataset or a MemoryDataset (same interface)."""
+    demosaic_method='bin' for raw). `verify`: a polgs dataset's files are checked against their recorded
+    SHA-256s as they are read (the foreign layouts record none). Returns a polgs Dataset or a MemoryDataset
+    (same interface)."""
     layout = format or detect_layout(folder)
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; expected one of {LAYOUTS}")
     if layout == "polgs":
         if kwargs:
             raise TypeError(f"the polgs layout takes no reader options, got {sorted(kwargs)}")
-        return load_dataset(folder)
+        return load_dataset(folder, verify=verify)
     return {"nersp": read_nersp, "pandora": read_pandora, "raw": read_raw}[layout](folder, **kwargs)

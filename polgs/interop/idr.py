@@ -35,13 +35,21 @@ def read_cameras_npz(
     path = Path(path)
     if not path.is_file():
         raise DatasetError(f"missing camera file {path}")
-    data = np.load(path)
-    names = _suffix_order(list(data.files), "world_mat_")
+    try:  # every member read here, so a truncated one is found now
+        with np.load(path, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+    except Exception as e:  # zipfile.BadZipFile, EOFError, ValueError (pickled member), OSError ...
+        detail = "empty file" if path.stat().st_size == 0 else " ".join(str(e).split()) or type(e).__name__
+        raise DatasetError(f"{path} is not a readable .npz camera file ({detail})") from None
+    names = _suffix_order(list(data), "world_mat_")
     if not names:
-        raise DatasetError(f"{path} holds no world_mat_* arrays (has {sorted(data.files)[:6]})")
+        raise DatasetError(f"{path} holds no world_mat_* arrays (has {sorted(data)[:6]})")
     cams, scales = [], []
     for n in names:
-        P = np.asarray(data[f"world_mat_{n}"], np.float64)
+        P = np.asarray(data[f"world_mat_{n}"])
+        if P.dtype.kind not in "iuf":
+            raise DatasetError(f"{path}: world_mat_{n} holds {P.dtype} values, expected numbers")
+        P = P.astype(np.float64)
         if P.shape not in ((4, 4), (3, 4)):
             raise DatasetError(f"{path}: world_mat_{n} has shape {P.shape}, expected 4x4 or 3x4")
         K, R, t = decompose_projection(P[:3, :4])
@@ -51,8 +59,10 @@ def read_cameras_npz(
             cams.append(Camera(K, w2c, width, height))
         except ValueError as e:
             raise DatasetError(f"{path}: world_mat_{n}: {e}") from None
-        S = data[f"scale_mat_{n}"] if f"scale_mat_{n}" in data.files else np.eye(4)
-        scales.append(np.asarray(S, np.float64))
+        S = np.asarray(data.get(f"scale_mat_{n}", np.eye(4)))
+        if S.shape != (4, 4) or S.dtype.kind not in "iuf":
+            raise DatasetError(f"{path}: scale_mat_{n} must be a 4x4 array of numbers, got {S.dtype} {S.shape}")
+        scales.append(S.astype(np.float64))
     return names, cams, scales
 
 

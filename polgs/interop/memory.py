@@ -17,6 +17,7 @@ import numpy as np
 
 from ..camera import Camera
 from ..dataset import RGB, Dataset, DatasetError, DatasetWriter, MetaProperties
+from ..names import safe_name
 
 
 @runtime_checkable
@@ -67,6 +68,8 @@ class MemoryDataset(MetaProperties):
     def __post_init__(self) -> None:
         if not self.views:
             raise DatasetError(f"{self.root or 'dataset'} has no views")
+        for v in self.views:  # the readers name the file a bad name came from; this is the backstop
+            safe_name(v.name, str(self.root or "dataset"), "view name", DatasetError)
         self.meta.setdefault("width", self.views[0].camera.width)
         self.meta.setdefault("height", self.views[0].camera.height)
         self.meta.setdefault("colors", list(RGB))

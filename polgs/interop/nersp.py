@@ -39,6 +39,7 @@ from ._common import (
     export_view_camera,
     image_azimuth,
     int_stems,
+    load_npy,
     preview_u8,
     preview_white,
     save_json,
@@ -93,9 +94,9 @@ def _load_npz_stokes(root: Path, stem: str) -> list[np.ndarray]:
 
 
 def _load_npy(path: Path) -> np.ndarray:
-    if not path.is_file():
-        raise DatasetError(f"missing Stokes file {path}")
-    a = np.load(path).astype(np.float32)
+    a = load_npy(path, "Stokes").astype(np.float32)
+    if a.ndim not in (2, 3):
+        raise DatasetError(f"{path} holds a {a.ndim}-d array, expected [H, W] or [H, W, C] Stokes")
     return a[..., None] if a.ndim == 2 else a
 
 
@@ -122,7 +123,7 @@ def _load_alpha_mask(path: Path, H: int, W: int) -> np.ndarray:
 
 
 def _load_normal(path: Path) -> np.ndarray:
-    return np.load(path).astype(np.float32)
+    return load_npy(path, "normal").astype(np.float32)
 
 
 def read_nersp(root: str | os.PathLike, frame: Frame = "world_z", scale: float = 1.0) -> MemoryDataset:

@@ -52,6 +52,7 @@ from scipy.ndimage import convolve
 from ..camera import Camera
 from ..dataset import RGB, DatasetError
 from ..stokes import stokes_from_polarizer_lsq
+from ._common import load_npy, view_stem
 from .codecs import read_png
 from .frames import check_frame, Frame, from_frame
 from .idr import read_cameras_npz
@@ -185,7 +186,9 @@ def output_camera(camera: Camera, method: Demosaic = "bilinear", color: Color = 
 
 def _load_raw(path: Path) -> np.ndarray:
     if path.suffix == ".npy":
-        a = np.load(path)
+        a = load_npy(path, "raw mosaic")
+        if a.ndim != 2:
+            raise DatasetError(f"{path}: a raw mosaic must be a 2-d array, got shape {a.shape}")
     else:
         a = read_png(path)
         if a.shape[-1] != 1:
@@ -243,9 +246,12 @@ def read_raw(
            "white_level": None, "handedness": "ccw"}
     if (root / "raw.json").is_file():
         try:
-            cfg.update(json.loads((root / "raw.json").read_text()))
-        except json.JSONDecodeError as e:
+            given = json.loads((root / "raw.json").read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise DatasetError(f"{root}/raw.json is not valid JSON: {e}") from None
+        if not isinstance(given, dict):
+            raise DatasetError(f"{root}/raw.json must hold a JSON object, got a {type(given).__name__}")
+        cfg.update(given)
     for k, v in (("pattern", pattern), ("demosaic", demosaic_method), ("color", color)):
         if v is not None:
             cfg[k] = v
@@ -253,7 +259,7 @@ def read_raw(
     files = {}
     for p in sorted((root / "raw").iterdir()):
         if p.suffix in RAW_EXTS:
-            files.setdefault(p.stem, p)
+            files.setdefault(view_stem(p, p.suffix), p)
     stems = sorted(files, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s))
     h0, w0 = _load_raw(files[stems[0]]).shape
     _, cams, scales = read_cameras_npz(root / "cameras.npz", w0, h0)
