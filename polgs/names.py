@@ -1,5 +1,5 @@
 """Names and relative paths read from input files that become file names: one rule, checked where they are
-parsed (docs/guarantees.md, "Names").
+parsed (docs/guarantees.md, "Names read from files").
 
 A view name, a suite entry name, a manifest's dataset folder or a dataset's file path comes from a file that
 someone else may have written; joined to an output folder it must stay inside it. `safe_name` accepts one
