@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .atomic import clean_stale_parts, save_json_atomic, save_png_atomic
+from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic
 from .exr import read_exr, stack_channels, write_exr
 from .names import safe_name, safe_relpath
 
@@ -201,10 +201,11 @@ class Dataset(MetaProperties):
             return
         import hashlib
 
-        if len(data) != want[0] or hashlib.sha256(data).hexdigest() != want[1]:
+        got = hashlib.sha256(data).hexdigest()
+        if len(data) != want[0] or got != want[1]:
             raise DatasetError(
                 f"{path} is not the file recorded in views/{view.name}.json ({len(data)} bytes, SHA-256 "
-                f"{hashlib.sha256(data).hexdigest()[:12]}..., recorded {want[0]} bytes, {str(want[1])[:12]}...): "
+                f"{got[:12]}..., recorded {want[0]} bytes, {str(want[1])[:12]}...): "
                 "it was replaced or changed after the dataset was written (--no-verify reads it unchecked)")
 
     def _exr(self, view: View, kind: str, what: str) -> tuple[Path, dict]:
@@ -330,14 +331,11 @@ def _recorded_sums(root: Path, views: list[View]) -> dict[str, dict]:
     sums = {}
     for v in views:
         path = root / "views" / f"{v.name}.json"
-        try:
-            rec = json.loads(path.read_text())
-        except FileNotFoundError:
+        if not path.is_file():
             raise DatasetError(f"{path} is missing: the recorded hashes of view {v.name} are gone "
-                               "(--no-verify reads the dataset unchecked)") from None
-        except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise DatasetError(f"{path} is not valid JSON ({' '.join(str(e).split())})") from None
-        got = rec.get("files_sha256") if isinstance(rec, dict) else None
+                               "(--no-verify reads the dataset unchecked)")
+        rec = read_json_object(path, DatasetError)
+        got = rec.get("files_sha256")
         if got is None:
             continue
         if (not isinstance(got, dict) or rec.get("files") != v.files
@@ -364,12 +362,7 @@ def load_dataset(root: str | os.PathLike, verify: bool = True) -> Dataset:
                 "interrupted or sharded; rerun `polsynth render` (it resumes) to finish it"
             )
         raise DatasetError(f"{root} is not a polgs dataset (no dataset.json)")
-    try:
-        meta = json.loads(meta_path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise DatasetError(f"{meta_path} is not valid JSON: {e}") from None
-    if not isinstance(meta, dict):
-        raise DatasetError(f"{meta_path} must hold a JSON object, got a {type(meta).__name__}")
+    meta = read_json_object(meta_path, DatasetError)
     if meta.get("format") != FORMAT_NAME:
         raise DatasetError(f"{meta_path}: format is {meta.get('format')!r}, expected {FORMAT_NAME!r}")
     version = meta.get("version", -1)

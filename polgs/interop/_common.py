@@ -8,6 +8,8 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera, stokes_frame
+from ..dataset import DatasetError
+from ..names import safe_name
 from ..atomic import save_json_atomic as save_json  # noqa: F401  (re-exported for the layouts)
 from ..atomic import save_npz_atomic, write_atomic
 
@@ -103,8 +105,6 @@ def aop_direction(camera: Camera, aop: np.ndarray) -> np.ndarray:
 def load_npy(path: Path, what: str = "array") -> np.ndarray:
     """A layout's .npy file (never pickles); DatasetError naming the file when it is missing, empty,
     truncated or no .npy at all."""
-    from ..dataset import DatasetError
-
     if not path.is_file():
         raise DatasetError(f"missing {what} file {path}")
     try:
@@ -117,9 +117,6 @@ def load_npy(path: Path, what: str = "array") -> np.ndarray:
 def view_stem(path: Path, suffix: str) -> str:
     """The view name a layout's file `path` (ending in `suffix`) stands for; DatasetError naming the file
     when it is no safe name (polgs/names.py: it becomes renders/<name>.exr and the like)."""
-    from ..dataset import DatasetError
-    from ..names import safe_name
-
     return safe_name(path.name[: -len(suffix)], str(path), "view name", DatasetError)
 
 
