@@ -44,6 +44,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     preds, gts, masks, per_view = [], [], [], []
     pol_stats, sil_stats, psnrs, diff_s0, spec_s0, gt_diff, gt_spec = [], [], [], [], [], [], []
     tiles = []
+    dd = {k: [] for k in ("depths", "median_depths", "first_opacities", "alphas", "gt_depths", "cameras")}
     for i, v in enumerate(gt.views):
         r = read_render(run_dir, v.name)
         m = gt.mask(i)
@@ -59,6 +60,10 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         pol_stats.append(st)
         pv = M.pooled_polarization([st])
         sil_stats.append(M.silhouette_stats(r["alpha"], m))
+        for k, val in (("depths", r["depth"]), ("median_depths", r.get("median_depth")),
+                       ("first_opacities", r.get("first_opacity")), ("alphas", r["alpha"]),
+                       ("gt_depths", gt.depth(i)), ("cameras", v.camera)):
+            dd[k].append(val)
         diff_s0.append(r["diffuse"])
         spec_s0.append(r["specular"])
         gd, gs = gt.split_stokes(i, "diffuse"), gt.split_stokes(i, "specular")
@@ -80,6 +85,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         "psnr_s0": float(np.mean(psnrs)),
         **M.pooled_polarization(pol_stats),
         **M.pooled_silhouette(sil_stats),
+        **M.depth_diagnostics(masks=masks, **dd),
         "specular_share": M.specular_share(diff_s0, spec_s0, masks),
         "gt_specular_share": (M.specular_share(gt_diff, gt_spec, masks) if len(gt_spec) == len(masks) else None),
         "views": len(gt.views),

@@ -18,6 +18,15 @@ The protocols are written here once, so every number in docs/ means the same thi
   silhouette_iou = |covered ∩ mask| / |covered ∪ mask|; hole_fill_frac = covered pixels farther than
   `edge_px` (1.5 px) from the mask (filled holes between thin parts, floaters) per mask pixel; halo_frac =
   covered pixels off the mask but within `edge_px` of it (a silhouette grown by its edge) per mask pixel.
+- depth bias: per pixel of the GT mask that the reconstruction covers (alpha > 0.5, GT depth > 0), the
+  signed camera-z error (rendered - GT; positive = the surface sits behind the true one) divided by the
+  pixel footprint at the GT depth, z_gt / sqrt(fx fy) (the world width of one pixel there), so the number
+  reads in pixels at every image size. Pooled over the pixels of all views: mean, median, 10th and 90th
+  percentile; for the alpha-weighted mean depth (`depth_bias_px_*`) and the median depth where T first
+  drops below 0.5 (`median_depth_bias_px_*`).
+- first-hit opacity: per GT-mask pixel, the opacity of the first surfel the ray meets (the first with
+  alpha >= 1/255); pooled 10th/50th/90th percentile and `first_hit_translucent_frac`, the share of those
+  pixels whose first surfel has opacity < 0.5 (a stack of translucent layers, not an opaque surface).
 """
 
 from __future__ import annotations
@@ -172,3 +181,42 @@ def pooled_silhouette(stats: list[dict]) -> dict:
     return {"silhouette_iou": sum(s["inter"] for s in stats) / u if u else None,
             "hole_fill_frac": sum(s["fill_n"] for s in stats) / mn if mn else None,
             "halo_frac": sum(s["halo_n"] for s in stats) / mn if mn else None}
+
+
+def depth_bias_px(depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray, camera: Camera) -> np.ndarray:
+    """Signed depth error (rendered - GT camera z) in pixel footprints at the GT depth, one value per
+    pixel of `valid` that has GT depth (the protocol in the module docstring)."""
+    fp = 1.0 / np.sqrt(camera.K[0, 0] * camera.K[1, 1])
+    gz = np.asarray(gt_depth, np.float64)
+    ok = np.asarray(valid, bool) & (gz > 0) & np.isfinite(depth)
+    return (np.asarray(depth, np.float64)[ok] - gz[ok]) / (gz[ok] * fp)
+
+
+def pooled_quantiles(values: list[np.ndarray], prefix: str, quantiles=(10, 50, 90), mean: bool = True) -> dict:
+    """{prefix}_mean, {prefix}_p10/_median/_p90 (the given percentiles; 50 is called median) of the values
+    of every view together; None where there are none (strict JSON has no NaN)."""
+    v = np.concatenate([np.ravel(x) for x in values]) if values else np.zeros(0)
+    out = {f"{prefix}_mean": float(v.mean()) if v.size else None} if mean else {}
+    for q in quantiles:
+        out[f"{prefix}_{'median' if q == 50 else f'p{q}'}"] = float(np.percentile(v, q)) if v.size else None
+    return out
+
+
+def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, alphas: list,
+                      gt_depths: list, masks: list, cameras: list) -> dict:
+    """The depth-bias and first-hit opacity metrics of the module docstring, pooled over views.
+    median_depths / first_opacities entries may be None (a run written before they existed): those
+    metrics are then None."""
+    cov = [np.asarray(a) > 0.5 for a in alphas]
+    bias = [depth_bias_px(d, g, c & m, cam) for d, g, c, m, cam in zip(depths, gt_depths, cov, masks, cameras)]
+    out = pooled_quantiles(bias, "depth_bias_px")
+    have_md = all(md is not None for md in median_depths)
+    mbias = [depth_bias_px(md, g, m & (md > 0), cam) for md, g, m, cam in
+             zip(median_depths, gt_depths, masks, cameras)] if have_md else []
+    out.update(pooled_quantiles(mbias, "median_depth_bias_px"))
+    have_o = all(o is not None for o in first_opacities)
+    o1 = [np.asarray(o)[m & (np.asarray(o) > 0)] for o, m in zip(first_opacities, masks)] if have_o else []
+    out.update(pooled_quantiles(o1, "first_hit_opacity", mean=False))
+    n = sum(x.size for x in o1)
+    out["first_hit_translucent_frac"] = float(sum(int((x < 0.5).sum()) for x in o1) / n) if n else None
+    return out

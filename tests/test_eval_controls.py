@@ -17,7 +17,7 @@ from polgs.evaluate import evaluate
 from polgs.exr import write_exr
 
 
-def _write_run(ds, run, flip_s2=False, spec_share=0.25):
+def _write_run(ds, run, flip_s2=False, spec_share=0.25, depth_shift_px=0.0, first_opacity=None):
     (run / "renders").mkdir(parents=True)
     for i, v in enumerate(ds.views):
         m = ds.mask(i)
@@ -29,7 +29,11 @@ def _write_run(ds, run, flip_s2=False, spec_share=0.25):
         ch.update({f"D.{c}": (1 - spec_share) * s[0][..., j] for j, c in enumerate("RGB")})
         ch.update({f"L.{c}": spec_share * s[0][..., j] for j, c in enumerate("RGB")})
         ch.update({f"N.{c}": n[..., j] for j, c in enumerate("XYZ")})
-        ch.update({"Z": ds.depth(i), "A": m.astype(np.float32)})
+        z = ds.depth(i)
+        z = np.where(z > 0, z * (1 + depth_shift_px / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1])), 0)
+        ch.update({"Z": z, "A": m.astype(np.float32)})
+        if first_opacity is not None:
+            ch.update({"ZM": z, "O1": np.where(m, first_opacity, 0.0).astype(np.float32)})
         write_exr(run / "renders" / f"{v.name}.exr", ch)
     shutil.copy(ds.mesh_path, run / "mesh.ply")
 
@@ -52,6 +56,8 @@ def test_perfect_prediction_scores_zero(sphere_gt, tmp_path):
     assert m["chamfer_completeness"] / m["gt_bbox_diagonal"] < 5e-3 and m["chamfer_rel"] < 0.01
     assert m["specular_share"] == pytest.approx(0.25, abs=1e-6)
     assert m["silhouette_iou"] == 1.0 and m["hole_fill_frac"] == 0.0 and m["halo_frac"] == 0.0
+    assert abs(m["depth_bias_px_median"]) < 1e-3 and abs(m["depth_bias_px_mean"]) < 1e-3
+    assert m["median_depth_bias_px_median"] is None and m["first_hit_opacity_median"] is None  # not written
     json.loads((tmp_path / "run" / "metrics.json").read_text())
 
 
@@ -61,3 +67,15 @@ def test_negated_s2_is_caught(sphere_gt, tmp_path):
     m = evaluate(tmp_path / "run", sphere_gt, n_points=20000)
     assert m["normal_mae_deg"] < 0.05
     assert m["aop_err_deg"] > 20.0 and m["aop_flip_frac"] > 0.1
+
+
+def test_depth_bias_reads_in_pixel_footprints(sphere_gt, tmp_path):
+    """Every covered pixel's depth pushed back by 2 footprints (z_gt / f): the pooled bias says +2 (mean,
+    median, both percentiles) for the mean and the median depth; the first-hit opacity is read back."""
+    _write_run(sphere_gt, tmp_path / "run", depth_shift_px=2.0, first_opacity=0.3)
+    m = evaluate(tmp_path / "run", sphere_gt, n_points=2000)
+    for k in ("mean", "median", "p10", "p90"):
+        assert m[f"depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
+        assert m[f"median_depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
+    assert m["first_hit_opacity_median"] == pytest.approx(0.3, abs=1e-6)
+    assert m["first_hit_translucent_frac"] == 1.0

@@ -58,3 +58,37 @@ def test_median_depth_is_the_front_surface(backend):
     ed = np.asarray(out.normalized_depth().array).reshape(32, 32)[c, c]
     np.testing.assert_allclose(md, 2.0, rtol=1e-4)
     assert np.all(ed > 2.05)  # the expected depth is pulled behind the front sheet
+
+
+def test_surface_probe_first_hit_and_depth_bias(backend):
+    """A translucent front sheet (opacity 0.3) before an opaque back sheet: the first-hit opacity is the
+    front's, the median depth lies on the back sheet, and polgs.metrics reads the back sheet's offset from
+    a GT plane at the front as (z_back - z_front) / (z_front / f) pixel footprints."""
+    from polgs.camera import Camera
+    from polgs.metrics import depth_bias_px
+
+    m = B.ad()
+    f = 40.0
+    K = np.array([[f, 0, 16], [0, f, 16], [0, 0, 1]])
+    cam = Camera(K=K, w2c=np.eye(4), width=32, height=32)
+    pts = np.array([[0.0, 0.0, 2.0], [0.0, 0.0, 2.1]])
+    n = 2
+    means = m.Array3f(*[m.Float(pts[:, i]) for i in range(3)])
+    quats = m.Array4f(m.Float(np.ones(n)), m.Float(np.zeros(n)), m.Float(np.zeros(n)), m.Float(np.zeros(n)))
+    scales = m.Array2f(m.Float(np.full(n, 0.5)), m.Float(np.full(n, 0.5)))
+    feats = m.TensorXf(np.zeros((n, 3), np.float32))
+    out = render(cam, means, quats, scales, m.Float(np.array([0.3, 0.99])), feats)
+    md, o1 = (np.asarray(x.array).reshape(32, 32) for x in out.surface_probe())
+    c = slice(14, 18)
+    np.testing.assert_allclose(o1[c, c], 0.3, rtol=1e-6)
+    np.testing.assert_allclose(md[c, c], 2.1, rtol=1e-4)
+    np.testing.assert_array_equal(md, np.asarray(out.median_depth().array).reshape(32, 32))
+    valid = np.zeros((32, 32), bool)
+    valid[c, c] = True
+    bias = depth_bias_px(md, np.full((32, 32), 2.0), valid, cam)
+    assert bias.size == 16
+    np.testing.assert_allclose(bias, 0.1 / (2.0 / f), rtol=1e-3)  # 2 px footprints behind
+    # where no surfel reaches the ray, the probe reads 0
+    out_far = render(cam, means, quats, m.Array2f(m.Float(np.full(n, 0.01)), m.Float(np.full(n, 0.01))),
+                     m.Float(np.array([0.3, 0.99])), feats)
+    assert np.asarray(out_far.surface_probe()[1].array).reshape(32, 32)[0, 0] == 0

@@ -135,17 +135,23 @@ class RenderOutput:
         """TensorXf [H, W], no gradient: the depth at which the transmittance first drops below `level`
         (2DGS's median depth; 0 where alpha never reaches 1 - level). For meshing: unlike the expected
         depth it is not pulled behind the surface by what a semi-transparent front lets through."""
-        from ._kernels import median_depth_kernel, pack, per_entry
+        return self.surface_probe(level)[0]
+
+    def surface_probe(self, level: float = 0.5):
+        """(median depth, first-hit opacity), TensorXf [H, W] each, no gradient: `median_depth`, and the
+        opacity of the first surfel each ray meets (0 where none contributes; for the depth-bias
+        diagnostics of `polgs eval`)."""
+        from ._kernels import pack, per_entry, surface_probe_kernel
 
         m = _b.ad()
         meta, W, H = self.meta, self.meta.width, self.meta.height
         P, bins = meta.projected, meta.bins
         if P is None or bins is None or meta.cam is None or bins.n_entries == 0:
-            return dr.zeros(m.TensorXf, (H, W))
+            return dr.zeros(m.TensorXf, (H, W)), dr.zeros(m.TensorXf, (H, W))
         with dr.suspend_grad():
             G, _ = pack(P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, m.Float(0.0), 0, bins.rank_of)
-            d = median_depth_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
-        return m.TensorXf(d, (H, W))
+            d, o = surface_probe_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
+        return m.TensorXf(d, (H, W)), m.TensorXf(o, (H, W))
 
 
 def _check_finite(name, arr) -> None:
