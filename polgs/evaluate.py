@@ -14,6 +14,7 @@ import numpy as np
 
 from . import metrics as M
 from .atomic import save_png_atomic, write_json_atomic
+from .exr import read_exr, stack_channels
 from .dataset import Dataset, DatasetError
 from .outputs import read_render
 from .summary import write_summary
@@ -32,6 +33,10 @@ def _stack_rows(rows: list[np.ndarray]) -> np.ndarray:
     dataset may differ in size)."""
     W = max(r.shape[1] for r in rows)
     return np.concatenate([np.pad(r, ((0, 0), (0, W - r.shape[1]), (0, 0))) for r in rows], 0)
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    return stack_channels(read_exr(path), ["R", "G", "B"], str(path))
 
 
 def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
@@ -90,6 +95,12 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         "gt_specular_share": (M.specular_share(gt_diff, gt_spec, masks) if len(gt_spec) == len(masks) else None),
         "views": len(gt.views),
     }
+    env_path, gt_env = run_dir / "envmap.exr", gt.envmap_path
+    if env_path.is_file() and gt_env is not None and gt_env.is_file():
+        dirs = M.reflected_directions(gts, masks, [v.camera for v in gt.views])
+        out.update(M.environment_error(_read_rgb(env_path), _read_rgb(gt_env), dirs))
+    else:
+        out["env_note"] = "no envmap.exr in the run or no GT environment in the dataset"
     mesh_path = run_dir / "mesh.ply"
     if gt.mesh_path is not None and gt.mesh_path.is_file() and mesh_path.is_file():
         import trimesh

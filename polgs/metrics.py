@@ -27,6 +27,15 @@ The protocols are written here once, so every number in docs/ means the same thi
 - first-hit opacity: per GT-mask pixel, the opacity of the first surfel the ray meets (the first with
   alpha >= 1/255); pooled 10th/50th/90th percentile and `first_hit_translucent_frac`, the share of those
   pixels whose first surfel has opacity < 0.5 (a stack of translucent layers, not an opaque surface).
+- environment: the learned lat-long environment against the dataset's GT one, over the directions the
+  object reflects toward the cameras (the view rays of the GT-mask pixels of every view mirrored about the
+  GT normals, up to `max_dirs` of them, evenly strided). The GT map is box-averaged to the learned map's
+  size first when its size is an integer multiple of it (the fit cannot resolve finer detail). Exposure-
+  invariant: the learned radiance is scaled by the least-squares s = Σ L_fit L_gt / Σ L_fit² (all
+  channels together), `env_scale` reports s (1 when the split between material and light is right),
+  `env_rel_err` = ‖s L_fit - L_gt‖ / ‖L_gt‖ over the sampled directions (0 perfect, 1 no better than
+  black), `env_log_err` = mean |log((s L_fit + ε) / (L_gt + ε))| with ε = 1 % of the mean GT radiance
+  (an HDR sun does not dominate it).
 """
 
 from __future__ import annotations
@@ -34,6 +43,8 @@ from __future__ import annotations
 import numpy as np
 
 from .camera import Camera
+from .envmap import reflect
+from .latlong import latlong_lookup
 from .init_hull import grow_mask
 from .stokes import angle_diff, aop, dop
 
@@ -220,3 +231,47 @@ def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, 
     n = sum(x.size for x in o1)
     out["first_hit_translucent_frac"] = float(sum(int((x < 0.5).sum()) for x in o1) / n) if n else None
     return out
+
+
+def reflected_directions(normals: list, masks: list, cameras: list, max_dirs: int = 200_000) -> np.ndarray:
+    """World directions [N, 3] the object mirrors toward the cameras: the pixel rays of the mask pixels
+    reflected about the (GT) normals, pooled over views and strided evenly down to at most max_dirs."""
+    dirs = []
+    for n, m, cam in zip(normals, masks, cameras):
+        _, d = cam.pixel_rays()
+        nn = np.asarray(n, np.float64)[m]
+        nn /= np.maximum(np.linalg.norm(nn, axis=-1, keepdims=True), 1e-12)
+        dirs.append(reflect(d[m], nn))
+    r = np.concatenate(dirs) if dirs else np.zeros((0, 3))
+    step = max(1, -(-len(r) // max_dirs))
+    return r[::step]
+
+
+def _box_down(img: np.ndarray, height: int, width: int) -> np.ndarray:
+    H, W = img.shape[:2]
+    if H % height or W % width or (H, W) == (height, width):
+        return img
+    fy, fx = H // height, W // width
+    return img.reshape(height, fy, width, fx, -1).mean((1, 3))
+
+
+def environment_error(fit_env: np.ndarray, gt_env: np.ndarray, directions: np.ndarray) -> dict:
+    """env_scale, env_rel_err, env_log_err (the module docstring's protocol) of two polgs lat-long maps
+    [H, W, C] (C 3 or 1) along world directions [N, 3]; None where there is no direction or no GT light."""
+    none = {"env_scale": None, "env_rel_err": None, "env_log_err": None, "env_dirs": int(len(directions))}
+    if len(directions) == 0:
+        return none
+    fit = np.asarray(fit_env, np.float64)
+    gt = _box_down(np.asarray(gt_env, np.float64), fit.shape[0], fit.shape[1])
+    lf = latlong_lookup(fit, directions).astype(np.float64)
+    lg = latlong_lookup(gt, directions).astype(np.float64)
+    c = min(lf.shape[-1], lg.shape[-1])
+    lf, lg = lf[..., :c], lg[..., :c]
+    den, gg = float((lf * lf).sum()), float((lg * lg).sum())
+    if gg <= 0:
+        return none
+    scale = float((lf * lg).sum()) / den if den > 0 else 0.0
+    eps = 0.01 * float(lg.mean())
+    log_err = np.abs(np.log((np.maximum(scale * lf, 0.0) + eps) / (lg + eps)))
+    return {"env_scale": scale, "env_rel_err": float(np.sqrt(((scale * lf - lg) ** 2).sum() / gg)),
+            "env_log_err": float(log_err.mean()), "env_dirs": int(len(directions))}

@@ -37,8 +37,17 @@ def ray_sphere(cam: Camera, radius: float):
     return hit, p, n, np.where(hit, z, 0.0), d
 
 
-def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0, sizes=None):
-    """sizes: per-view image sizes (views of several sizes), else every view size x size."""
+def sky_latlong(height=32):
+    """The analytic sky as a polgs lat-long map [H, 2H, 3] (polgs.latlong's layout)."""
+    from polgs.latlong import latlong_directions
+
+    return sky(latlong_directions(height=height, width=2 * height)).astype(np.float32)
+
+
+def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0, sizes=None,
+                        envmap=False):
+    """sizes: per-view image sizes (views of several sizes), else every view size x size; envmap: write the
+    analytic sky as the GT environment."""
     w = DatasetWriter(root)
     names = []
     for i in range(n_views):
@@ -64,5 +73,10 @@ def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albed
     import trimesh
 
     trimesh.creation.icosphere(subdivisions=5, radius=RADIUS).export(w.root / "mesh.ply")
-    return w.finalize(names, {"material": {"ior": 1.5, "bsdf": "analytic"}, "mesh": "mesh.ply",
-                              "bbox": [[-RADIUS] * 3, [RADIUS] * 3]})
+    meta = {"material": {"ior": 1.5, "bsdf": "analytic"}, "mesh": "mesh.ply", "bbox": [[-RADIUS] * 3, [RADIUS] * 3]}
+    if envmap:  # the sky the specular lobe reflects, as a GT environment
+        from polgs.interop.outputs import write_envmap_exr
+
+        write_envmap_exr(w.root / "envmap.exr", sky_latlong(64))
+        meta["envmap"] = "envmap.exr"
+    return w.finalize(names, meta)

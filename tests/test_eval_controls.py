@@ -79,3 +79,45 @@ def test_depth_bias_reads_in_pixel_footprints(sphere_gt, tmp_path):
         assert m[f"median_depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
     assert m["first_hit_opacity_median"] == pytest.approx(0.3, abs=1e-6)
     assert m["first_hit_translucent_frac"] == 1.0
+
+
+@pytest.fixture(scope="module")
+def sky_gt(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evalenv") / "ds"
+    make_sphere_dataset(root, n_views=3, size=32, envmap=True)
+    return load_dataset(root)
+
+
+def test_environment_score_is_exposure_invariant(sky_gt, tmp_path):
+    """The learned map = 3x the GT sky at a quarter of its resolution: scale 1/3, near-zero error; the same
+    map turned by 90° about z is caught (the sky is tinted by azimuth)."""
+    from polgs.interop.outputs import write_envmap_exr
+
+    from analytic_scene import sky_latlong
+
+    _write_run(sky_gt, tmp_path / "run")
+    write_envmap_exr(tmp_path / "run" / "envmap.exr", 3.0 * sky_latlong(16))
+    m = evaluate(tmp_path / "run", sky_gt, n_points=2000)
+    assert m["env_scale"] == pytest.approx(1 / 3, rel=0.01)
+    assert m["env_rel_err"] < 0.02 and m["env_log_err"] < 0.02 and m["env_dirs"] > 500
+    turned = np.roll(3.0 * sky_latlong(16), 8, axis=1)  # 8 of 32 columns: 90° of azimuth
+    write_envmap_exr(tmp_path / "run" / "envmap.exr", turned)
+    m2 = evaluate(tmp_path / "run", sky_gt, n_points=2000)
+    assert m2["env_rel_err"] > 5 * m["env_rel_err"] + 0.02
+
+
+def test_reflected_directions_mirror_the_view_rays():
+    """A camera looking down -z at a plane facing it: the centre pixel's ray comes straight back; an
+    off-centre ray keeps its x/y and flips z (mirror law), and max_dirs strides the set down."""
+    from polgs.camera import Camera, look_at
+    from polgs.metrics import reflected_directions
+
+    cam = Camera(np.array([[20.0, 0, 7.5], [0, 20.0, 7.5], [0, 0, 1]]), look_at([0, 0, 3.0], [0, 0, 0], (0, 1, 0)),
+                 16, 16)
+    n = np.zeros((16, 16, 3))
+    n[..., 2] = 1.0
+    mask = np.ones((16, 16), bool)
+    r = reflected_directions([n], [mask], [cam])
+    _, d = cam.pixel_rays()
+    np.testing.assert_allclose(r, (d * np.array([1, 1, -1])).reshape(-1, 3), atol=1e-12)
+    assert len(reflected_directions([n], [mask], [cam], max_dirs=100)) <= 100
