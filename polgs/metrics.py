@@ -23,7 +23,9 @@ The protocols are written here once, so every number in docs/ means the same thi
   pixel footprint at the GT depth, z_gt / sqrt(fx fy) (the world width of one pixel there), so the number
   reads in pixels at every image size. Pooled over the pixels of all views: mean, median, 10th and 90th
   percentile; for the alpha-weighted mean depth (`depth_bias_px_*`) and the median depth where T first
-  drops below 0.5 (`median_depth_bias_px_*`).
+  drops below 0.5 (`median_depth_bias_px_*`), and the depth of the first surfel each ray meets
+  (`first_hit_depth_bias_px_*`: near 0 with the others behind means a stack of layers that starts at the
+  true surface and reaches inward; all three behind means the front itself is misplaced).
 - first-hit opacity: per GT-mask pixel, the opacity of the first surfel the ray meets (the first with
   alpha >= 1/255); pooled 10th/50th/90th percentile and `first_hit_translucent_frac`, the share of those
   pixels whose first surfel has opacity < 0.5 (a stack of translucent layers, not an opaque surface).
@@ -213,11 +215,11 @@ def pooled_quantiles(values: list[np.ndarray], prefix: str, quantiles=(10, 50, 9
     return out
 
 
-def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, alphas: list,
-                      gt_depths: list, masks: list, cameras: list) -> dict:
-    """The depth-bias and first-hit opacity metrics of the module docstring, pooled over views.
-    median_depths / first_opacities entries may be None (a run written before they existed): those
-    metrics are then None."""
+def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, first_depths: list,
+                      alphas: list, gt_depths: list, masks: list, cameras: list) -> dict:
+    """The depth-bias and first-hit metrics of the module docstring, pooled over views. median_depths /
+    first_opacities / first_depths entries may be None (a run written before they existed): those metrics
+    are then None."""
     cov = [np.asarray(a) > 0.5 for a in alphas]
     bias = [depth_bias_px(d, g, c & m, cam) for d, g, c, m, cam in zip(depths, gt_depths, cov, masks, cameras)]
     out = pooled_quantiles(bias, "depth_bias_px")
@@ -225,6 +227,10 @@ def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, 
     mbias = [depth_bias_px(md, g, m & (md > 0), cam) for md, g, m, cam in
              zip(median_depths, gt_depths, masks, cameras)] if have_md else []
     out.update(pooled_quantiles(mbias, "median_depth_bias_px"))
+    have_d1 = all(d1 is not None for d1 in first_depths)
+    fbias = [depth_bias_px(d1, g, m & (d1 > 0), cam) for d1, g, m, cam in
+             zip(first_depths, gt_depths, masks, cameras)] if have_d1 else []
+    out.update(pooled_quantiles(fbias, "first_hit_depth_bias_px"))
     have_o = all(o is not None for o in first_opacities)
     o1 = [np.asarray(o)[m & (np.asarray(o) > 0)] for o, m in zip(first_opacities, masks)] if have_o else []
     out.update(pooled_quantiles(o1, "first_hit_opacity", mean=False))

@@ -13,7 +13,7 @@ run/
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z (alpha-weighted
                          mean), median depth ZM (where T first drops below 0.5; 0 elsewhere), the opacity
-                         O1 of the first surfel each ray meets (0 where none), alpha A
+                         O1 and depth Z1 of the first surfel each ray meets (0 where none), alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
   fit_summary.json       views, surfels, mesh_faces, train_seconds, iterations, peak_rss_mb (`polgs fit`)
 `polgs eval` adds (polgs.evaluate, polgs.summary):
@@ -55,9 +55,7 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
             a = np.asarray(out.alpha.array).reshape(H, W)
             nrm = np.asarray(out.normal.array).reshape(H, W, 3)
             depth = np.asarray(out.depth.array).reshape(H, W) / np.maximum(a, 1e-6)
-            md, o1 = out.surface_probe()
-            mdepth = np.asarray(md.array).reshape(H, W)
-            first_op = np.asarray(o1.array).reshape(H, W)
+            mdepth, first_op, first_d = (np.asarray(x.array).reshape(H, W) for x in out.surface_probe())
             nl = np.linalg.norm(nrm, axis=-1, keepdims=True)
             nunit = np.where(nl > 1e-8, nrm / np.maximum(nl, 1e-8), 0.0)
             S = [np.asarray(x.array).reshape(H, W, 3) for x in (s0, s1, s2)]
@@ -67,20 +65,21 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
             ch.update({f"D.{c}": Ci[..., j] for j, c in enumerate("RGB")})
             ch.update({f"L.{c}": Li[..., j] for j, c in enumerate("RGB")})
             ch.update({f"N.{c}": nunit[..., j] for j, c in enumerate("XYZ")})
-            ch.update({"Z": np.where(a > 1e-6, depth, 0.0), "ZM": mdepth, "O1": first_op, "A": a})
+            ch.update({"Z": np.where(a > 1e-6, depth, 0.0), "ZM": mdepth, "O1": first_op, "Z1": first_d, "A": a})
             write_exr(out_dir / f"{v.name}.exr", ch)
             _png(out_dir / f"{v.name}_s0.png", tonemap(S[0]))
             _png(out_dir / f"{v.name}_normal.png", nunit * 0.5 + 0.5)
             _png(out_dir / f"{v.name}_diffuse.png", tonemap(Ci))
             _png(out_dir / f"{v.name}_specular.png", tonemap(Li))
             results.append({"name": v.name, "camera": v.camera, "s": np.stack(S), "normal": nunit,
-                            "depth": depth, "median_depth": mdepth, "first_opacity": first_op, "alpha": a, "diffuse": Ci, "specular": Li})
+                            "depth": depth, "median_depth": mdepth, "first_opacity": first_op,
+                            "first_depth": first_d, "alpha": a, "diffuse": Ci, "specular": Li})
     return results
 
 
 def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
     """One view's render from run/renders/<name>.exr as arrays (s [3,H,W,3], normal, depth, alpha; and
-    median_depth and first_opacity where the run wrote them)."""
+    median_depth, first_opacity and first_depth where the run wrote them)."""
     path = run_dir / "renders" / f"{name}.exr"
     ch = read_exr(path)
     s = np.stack([stack_channels(ch, [f"S{k}.{c}" for c in "RGB"], str(path)) for k in range(3)])
@@ -88,7 +87,8 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
             "alpha": ch["A"], "diffuse": stack_channels(ch, ["D.R", "D.G", "D.B"], str(path)),
             "specular": stack_channels(ch, ["L.R", "L.G", "L.B"], str(path)),
             **({"median_depth": ch["ZM"]} if "ZM" in ch else {}),
-            **({"first_opacity": ch["O1"]} if "O1" in ch else {})}
+            **({"first_opacity": ch["O1"]} if "O1" in ch else {}),
+            **({"first_depth": ch["Z1"]} if "Z1" in ch else {})}
 
 
 def write_outputs(trainer, run_dir: Path, log=print) -> dict:

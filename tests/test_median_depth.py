@@ -61,8 +61,8 @@ def test_median_depth_is_the_front_surface(backend):
 
 
 def test_surface_probe_first_hit_and_depth_bias(backend):
-    """A translucent front sheet (opacity 0.3) before an opaque back sheet: the first-hit opacity is the
-    front's, the median depth lies on the back sheet, and polgs.metrics reads the back sheet's offset from
+    """A translucent front sheet (opacity 0.3) before an opaque back sheet: the first-hit opacity and depth
+    are the front's, the median depth lies on the back sheet, and polgs.metrics reads the back sheet's offset from
     a GT plane at the front as (z_back - z_front) / (z_front / f) pixel footprints."""
     from polgs.camera import Camera
     from polgs.metrics import depth_bias_px
@@ -78,9 +78,10 @@ def test_surface_probe_first_hit_and_depth_bias(backend):
     scales = m.Array2f(m.Float(np.full(n, 0.5)), m.Float(np.full(n, 0.5)))
     feats = m.TensorXf(np.zeros((n, 3), np.float32))
     out = render(cam, means, quats, scales, m.Float(np.array([0.3, 0.99])), feats)
-    md, o1 = (np.asarray(x.array).reshape(32, 32) for x in out.surface_probe())
+    md, o1, d1 = (np.asarray(x.array).reshape(32, 32) for x in out.surface_probe())
     c = slice(14, 18)
     np.testing.assert_allclose(o1[c, c], 0.3, rtol=1e-6)
+    np.testing.assert_allclose(d1[c, c], 2.0, rtol=1e-4)  # the first surfel met: the front sheet
     np.testing.assert_allclose(md[c, c], 2.1, rtol=1e-4)
     np.testing.assert_array_equal(md, np.asarray(out.median_depth().array).reshape(32, 32))
     valid = np.zeros((32, 32), bool)

@@ -138,20 +138,20 @@ class RenderOutput:
         return self.surface_probe(level)[0]
 
     def surface_probe(self, level: float = 0.5):
-        """(median depth, first-hit opacity), TensorXf [H, W] each, no gradient: `median_depth`, and the
-        opacity of the first surfel each ray meets (0 where none contributes; for the depth-bias
-        diagnostics of `polgs eval`)."""
+        """(median depth, first-hit opacity, first-hit depth), TensorXf [H, W] each, no gradient:
+        `median_depth`, and the opacity and depth of the first surfel each ray meets (0 where none
+        contributes; for the depth-bias diagnostics of `polgs eval`)."""
         from ._kernels import pack, per_entry, surface_probe_kernel
 
         m = _b.ad()
         meta, W, H = self.meta, self.meta.width, self.meta.height
         P, bins = meta.projected, meta.bins
         if P is None or bins is None or meta.cam is None or bins.n_entries == 0:
-            return dr.zeros(m.TensorXf, (H, W)), dr.zeros(m.TensorXf, (H, W))
+            return tuple(dr.zeros(m.TensorXf, (H, W)) for _ in range(3))
         with dr.suspend_grad():
             G, _ = pack(P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, m.Float(0.0), 0, bins.rank_of)
-            d, o = surface_probe_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
-        return m.TensorXf(d, (H, W)), m.TensorXf(o, (H, W))
+            probes = surface_probe_kernel(per_entry(G, bins.ids), bins, meta.cam, level)
+        return tuple(m.TensorXf(x, (H, W)) for x in probes)
 
 
 def _check_finite(name, arr) -> None:

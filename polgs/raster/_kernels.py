@@ -239,8 +239,8 @@ def surface_probe_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
     """Forward only, no AD: per pixel, (1) the depth of the surfel at which the transmittance first falls
     below `level` (2DGS's median depth: the first surface the ray mostly stops at, instead of the alpha-
     weighted mean that mixes a semi-transparent front with what lies behind it; 0 where it never does),
-    and (2) the opacity of the first surfel the ray meets (the first one that contributes, alpha >=
-    ALPHA_MIN; 0 where none does): the number behind the eval's first-hit opacity diagnostics
+    (2) the opacity and (3) the depth of the first surfel the ray meets (the first one that contributes,
+    alpha >= ALPHA_MIN; 0 where none does): the numbers behind the eval's first-hit diagnostics
     (docs/roundtrip.md, "Depth bias"). Same compositing rules as forward_kernel (order, ALPHA_MIN/MAX,
     the T_MIN stop); G as there."""
     m = _b.ad()
@@ -259,7 +259,7 @@ def surface_probe_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
         g2 = dr.gather(m.Array4f, G, s4 + 2)
         S = [list(st) for st in S]
         for k, pk in enumerate(pixs):
-            T, done, md, o1 = S[k]
+            T, done, md, o1, d1 = S[k]
             _, _, _, _, _, alpha, ok = _surfel_alpha(g0, g1, pk["fpx"], pk["fpy"])
             tT = T * (1.0 - alpha)
             ok = ok & ~done
@@ -269,23 +269,25 @@ def surface_probe_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
             cross = ok & (tT < level)
             d, _ = _surfel_depth(g1, g2, pk["rx"], pk["ry"])
             S[k] = [dr.select(ok, tT, T), done | stop | cross, dr.select(cross, d, md),
-                    dr.select(first, g1.y, o1)]
+                    dr.select(first, g1.y, o1), dr.select(first, d, d1)]
         return i + 1, S
 
-    S0 = [[Fl(1.0), ~pk["inside"], Fl(0.0), Fl(0.0)] for pk in pixs]
+    S0 = [[Fl(1.0), ~pk["inside"], Fl(0.0), Fl(0.0), Fl(0.0)] for pk in pixs]
     _, S = dr.while_loop(state=(U(start), S0), cond=cond, body=body)
     out = dr.zeros(Fl, cam.H * cam.W)
     out_o = dr.zeros(Fl, cam.H * cam.W)
+    out_d1 = dr.zeros(Fl, cam.H * cam.W)
 
     def write(pix, inside, S):
         for k in range(K):
             dr.scatter(out, S[k][2], pix[k], active=inside[k])
             dr.scatter(out_o, S[k][3], pix[k], active=inside[k])
+            dr.scatter(out_d1, S[k][4], pix[k], active=inside[k])
 
     fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["inside"] for pk in pixs], S)
     with vector_gathers():
-        dr.eval(out, out_o)
-    return out, out_o
+        dr.eval(out, out_o, out_d1)
+    return out, out_o, out_d1
 
 
 def _capacity(n: int) -> int:
