@@ -580,6 +580,17 @@ def opacity_loss(opacity):
     return _mean(dr.exp(-20.0 * (a - 0.5) * (a - 0.5)) * w)
 
 
+def opacity_entropy_loss(opacity, eps: float = 1e-6):
+    """mean over surfels of the binary entropy -(a ln a + (1 - a) ln(1 - a)) of the opacities a (Float [N],
+    activated, clamped to [eps, 1 - eps]). Its gradient ln((1 - a) / a) pushes every opacity below ½ toward
+    0 and every one above toward 1, so a stack of translucent layers that the photometric terms need to
+    sum to an opaque surface concentrates onto fewer, opaque surfels (docs/roundtrip.md, "Depth bias")."""
+    import drjit as dr
+
+    a = dr.clip(opacity, eps, 1.0 - eps)
+    return _mean(-(a * dr.log(a) + (1.0 - a) * dr.log(1.0 - a)))
+
+
 # -------------------------------------------------------------------------------- the objective
 def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, ssim_target=None) -> dict:
     """{"rgb", "depth_normal", "curvature"} (weighted) with the windowed terms evaluated on `crop` only.
@@ -655,6 +666,8 @@ def objective(cfg, it: int, r, dv, aop_target=None):
         terms["mask"] = cfg.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
     if cfg.lambda_opacity > 0:
         terms["opacity"] = cfg.lambda_opacity * opacity_loss(r.act.opacities)
+    if cfg.lambda_opacity_entropy > 0:
+        terms["opacity_entropy"] = cfg.lambda_opacity_entropy * opacity_entropy_loss(r.act.opacities)
     total = None
     for v in terms.values():
         total = v if total is None else total + v
@@ -676,6 +689,7 @@ __all__ = [
     "alpha_bce",
     "masked_l1",
     "max_filter",
+    "opacity_entropy_loss",
     "opacity_loss",
     "rgb_loss",
     "ssim",

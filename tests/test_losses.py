@@ -320,6 +320,14 @@ def test_curvature_and_opacity_losses(name):
     dr.enable_grad(x)
     dr.backward_from(L.opacity_loss(x))
     assert np.all(np.isfinite(dr.grad(x).numpy()))
+    # the binary entropy: value against numpy, gradient against ln((1 - a) / a) / N (closed form)
+    ent = -(a * np.log(a) + (1 - a) * np.log(1 - a))
+    assert abs(val(L.opacity_entropy_loss(m.Float64(a))) - ent.mean()) < 1e-9
+    x = m.Float64(a)
+    dr.enable_grad(x)
+    dr.backward_from(L.opacity_entropy_loss(x))
+    np.testing.assert_allclose(dr.grad(x).numpy(), np.log((1 - a) / a) / a.size, rtol=1e-7, atol=1e-12)
+    assert val(L.opacity_entropy_loss(m.Float64(np.array([0.0, 1.0])))) < 1e-4  # clamped, finite at 0 and 1
 
 
 @pytest.mark.parametrize("name", BACKENDS)
