@@ -212,7 +212,8 @@ class Trainer:
         m = backend.ad()
         act = self.model.activated()
         feats = surfel_features(act, self.cfg.roughness)
-        out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats)
+        out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
+                     lowpass=self.cfg.raster_lowpass)
         H, W = dv.camera.height, dv.camera.width
         nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"

@@ -82,7 +82,7 @@ import numpy as np
 from .. import backend as _b
 from ..camera import Camera
 from ._binning import Bins, bin_tiles
-from ._project import CameraParams, Projected, camera_params, project
+from ._project import LOWPASS, CameraParams, Projected, camera_params, project
 
 __all__ = ["render", "project", "bin_tiles", "rasterize", "camera_params", "RenderOutput", "RenderMeta",
            "Projected", "Bins", "CameraParams"]
@@ -249,7 +249,7 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
 
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
-           near: float = 0.2, cull: str = "ellipse") -> RenderOutput:
+           near: float = 0.2, cull: str = "ellipse", lowpass: float = LOWPASS) -> RenderOutput:
     """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
     m = _b.ad()
     N, C = _validate(means, quats, scales, opacities, features)
@@ -262,7 +262,7 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
         none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout)
         f, a, d, n = rasterize(empty, none, cam, features, background, meta)
         return RenderOutput(f, a, d, n, meta)
-    proj = project(cam, means, quats, scales, opacities)
+    proj = project(cam, means, quats, scales, opacities, lowpass)
     # evaluate once: binning, packing and the AD graph all read these
     dr.eval(proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, proj.depth, proj.radius,
             proj.visible)

@@ -144,11 +144,12 @@ def _rot(R, v):
     return tuple(R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3))
 
 
-def project(camera: Camera | CameraParams, means, quats, scales, opacities) -> Projected:
+def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowpass: float = LOWPASS) -> Projected:
     """World -> screen for every surfel (differentiable w.r.t. means, quats, scales, opacities).
 
     means Array3f [N], quats Array4f [N] (w,x,y,z; normalized here), scales Array2f [N] (>0),
-    opacities Float [N] in [0,1]. Returns :class:`Projected`.
+    opacities Float [N] in [0,1]; lowpass: px² added to the projected covariance's diagonal (3DGS's
+    dilation, 0.3; docs/raster.md "Definitions"). Returns :class:`Projected`.
     """
     m = _b.ad()
     cp = camera if isinstance(camera, CameraParams) else camera_params(camera)
@@ -179,9 +180,9 @@ def project(camera: Camera | CameraParams, means, quats, scales, opacities) -> P
     fxz, fyz = cp.fx * inv_z, cp.fy * inv_z
     ax, ay = fxz * (tu[0] - xn * tu[2]), fyz * (tu[1] - yn * tu[2])
     bx, by = fxz * (tv[0] - xn * tv[2]), fyz * (tv[1] - yn * tv[2])
-    cxx = ax * ax + bx * bx + LOWPASS
+    cxx = ax * ax + bx * bx + lowpass
     cxy = ax * ay + bx * by
-    cyy = ay * ay + by * by + LOWPASS
+    cyy = ay * ay + by * by + lowpass
     det = cxx * cyy - cxy * cxy
     idet = 1.0 / det
     conic = m.Array3f(cyy * idet, -cxy * idet, cxx * idet)
