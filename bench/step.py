@@ -1,4 +1,4 @@
-"""Training-step profiler: K steps of a real polgs.fit.Trainer on a dataset, the step cut into stages.
+"""Training-step profiler: K steps of a real polgs.fit.Trainer on a dataset, timed stage by stage.
 
     python bench/step.py DATASET                         # 20k and 100k surfels, 20 timed steps each
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
@@ -9,19 +9,17 @@ stays fixed), and the iteration index is put past the warm-up (L_pol and the spe
 Two measurements per step, alternating, after warm-up steps that compile:
 
 * real: ``Trainer.step(it)`` as `polgs fit` runs it (wall time, kernel launches, kernel time);
-* staged: the same step recomputed stage by stage (:func:`staged_step`), with the AD graph cut into
-  pieces at detached leaves (projection outputs, raster outputs, Stokes images), so every forward
-  AND backward piece is evaluated on its own behind ``dr.eval`` + ``dr.sync_thread``. Per stage:
-  wall ms, kernel ms (the sum of Dr.Jit's per-kernel ``execution_time`` from
-  ``dr.kernel_history()`` with ``JitFlag.KernelHistory``), the rest (Python, tracing, scheduling,
-  host syncs: wall - kernel), kernel launches and compiles (kernel-cache misses).
+* staged: the same ``Trainer.step(it)`` with its timing hook set (polgs.fit.STAGES: render, shade,
+  objective, backward, read, optimizer, density): the trainer evaluates each stage's results and waits
+  for the device at its end, and the hook records per stage wall ms, kernel ms (the sum of Dr.Jit's
+  per-kernel ``execution_time`` from ``dr.kernel_history()`` with ``JitFlag.KernelHistory``), the rest
+  (Python, tracing, scheduling, host syncs: wall - kernel), kernel launches and compiles (kernel-cache
+  misses).
 
-The staged step performs the same update as ``Trainer.step`` (tests/test_bench_step.py checks the
-parameters after one step of each), but it evaluates more often: its total is an upper bound of
-the real step, and the difference is what fusing the stages into fewer kernels already saves.
-Cutting the graph adds one dot-product per cut (a few small kernels, listed under the backward
-stage that follows the cut). Timing is wall time of the whole machine: run it niced alongside other
-work only for ratios within one run, and report the load average it prints.
+The staged step is the trainer's own code, but it evaluates more often: its total is an upper bound of
+the real step, and the difference is what fusing the stages into fewer kernels saves. Timing is wall
+time of the whole machine: run it niced alongside other work only for ratios within one run, and report
+the load average it prints.
 """
 
 from __future__ import annotations
@@ -31,7 +29,6 @@ import os
 import sys
 import time
 from collections import defaultdict
-from types import SimpleNamespace
 
 import numpy as np
 
@@ -51,154 +48,35 @@ def _kernels(hist):
 
 
 class StageTimer:
-    """Runs one stage: trace `fn`, evaluate what it returns, wait; records wall/kernel/launches."""
+    """The Trainer's timing hook: per stage (wall ms, kernel ms, launches, compiles) of every timed step.
+
+    The trainer calls it at the end of each stage, after waiting for the device, so the kernels Dr.Jit
+    ran since the previous call (the history is cleared on each call and by `start`) are this stage's."""
 
     def __init__(self):
         self.rec = defaultdict(list)  # name -> [(wall ms, kernel ms, launches, compiles)]
         self.order: list[str] = []
 
-    def __call__(self, name, fn, ev=lambda r: r):
+    def start(self) -> None:
+        """Call before a timed step: forget kernels of earlier work."""
         dr.sync_thread()
-        dr.kernel_history()  # clear
-        t0 = time.perf_counter()
-        out = fn()
-        todo = ev(out)
-        if todo is not None:
-            dr.eval(todo)
-        dr.sync_thread()
-        wall = (time.perf_counter() - t0) * 1e3
+        dr.kernel_history()
+
+    def __call__(self, name: str, seconds: float) -> None:
         n, c, kms = _kernels(dr.kernel_history())
         if name not in self.rec:
             self.order.append(name)
-        self.rec[name].append((wall, kms, n, c))
-        return out
+        self.rec[name].append((seconds * 1e3, kms, n, c))
 
 
-def _leaf(x):
-    """A detached copy with gradients enabled: the graph is cut here."""
-    y = dr.detach(x)
-    dr.enable_grad(y)
-    return y
-
-
-def _dot(pairs):
-    """sum_k <x_k, g_k> over (x, g) pairs (TensorXf or Dr.Jit arrays): backward of it seeds x with g."""
-    tot = 0
-    for x, g in pairs:
-        xa = x.array if hasattr(x, "array") else x
-        ga = g.array if hasattr(g, "array") else g
-        if dr.depth_v(xa) > 1:
-            for i in range(len(xa)):
-                tot = tot + dr.sum(xa[i] * ga[i])
-        else:
-            tot = tot + dr.sum(xa * ga)
-    return tot
-
-
-def staged_step(tr, it: int, S: StageTimer):
-    """One Trainer.step(it), stage by stage (same update; see the module docstring)."""
-    from polgs import fit
-    from polgs import losses as Lo
-    from polgs.raster import RenderMeta, Projected, bin_tiles, camera_params, project, rasterize
-    from polgs.raster import _validate
-
-    cfg = tr.cfg
-    m = B.ad()
-    T = m.TensorXf
-    idx = tr._next_view()
-    dv = tr.dev[idx]
-    H, W = dv.camera.height, dv.camera.width
-
-    # ---- forward
-    def activate_project():
-        act = tr.model.activated()
-        cam = camera_params(dv.camera)
-        return act, cam, project(cam, act.means, act.quats, act.scales, act.opacities)
-
-    act, cam, proj = S("activate + project fwd", activate_project,
-                       lambda r: [r[2].xy, r[2].conic, r[2].opacity, r[2].plane, r[2].qmin, r[2].normal,
-                                  r[2].depth, r[2].radius, r[2].visible, r[0].colors])
-    feats = fit.surfel_features(act, cfg.roughness)
-    S("validate inputs (host sync)", lambda: _validate(act.means, act.quats, act.scales, act.opacities, feats),
-      lambda r: None)
-    P = Projected(xy=_leaf(proj.xy), conic=_leaf(proj.conic), opacity=_leaf(proj.opacity),
-                  plane=_leaf(proj.plane), qmin=_leaf(proj.qmin), normal=_leaf(proj.normal),
-                  depth=dr.detach(proj.depth), radius=proj.radius, visible=proj.visible)
-    feats_l = _leaf(feats)
-    bins = S("binning (host sync)", lambda: bin_tiles(P, cam), lambda b: [b.ids, b.start, b.end])
-    meta = RenderMeta(radii=proj.radius, visible=proj.visible, width=cam.width, height=cam.height,
-                      n_entries=bins.n_entries, projected=P, bins=bins)
-    R = S("raster fwd", lambda: rasterize(P, bins, cam, feats_l, None, meta), lambda r: list(r))
-    f_l, a_l, d_l, n_l = (_leaf(x) for x in R)
-
-    spec_on = it >= cfg.warmup and cfg.lobe != "diffuse"
-    spec_dom = []  # the AoP branch the model predicts (Trainer.render_view's specular_dominant)
-
-    def shade():
-        nrm = dr.unravel(m.Array3f, n_l.array)
-        sh, _ = fit.shade_pixels(cfg, tr.env, tr.eta, dv, f_l.array, a_l.array, nrm, spec_on)
-        pd = dr.detach(sh.polarized)
-        spec_dom.append((pd[0] + pd[1] + pd[2]) < 0)
-        return [T(dr.ravel(v), shape=(H, W, 3)) for v in (sh.s0, sh.s1, sh.s2)]
-
-    Simg = S("pBRDF + environment fwd", shade)
-    s0_l, s1_l, s2_l = (_leaf(x) for x in Simg)
-
-    # ---- loss terms: the trainer's objective (polgs.losses.objective) on the leaves, then backward into
-    # the leaves one term at a time
-    op_l = _leaf(act.opacities)
-    staged = SimpleNamespace(s0=s0_l, s1=s1_l, s2=s2_l, normal=Lo._split3(n_l),
-                             raster=SimpleNamespace(normal=n_l, depth=d_l, alpha=a_l),
-                             act=SimpleNamespace(opacities=op_l),
-                             specular_dominant=spec_dom[-1] if spec_dom else None)
-    aop = tr.aop_targets[idx] if tr.aop_targets is not None else None
-    _, terms = S("loss: all terms fwd", lambda: Lo.objective(cfg, it, staged, dv, aop),
-                 lambda r: list(r[1].values()))
-    for name, v in terms.items():
-        S(f"loss: {name} bwd", lambda v=v: dr.backward(v),
-          lambda r: [dr.grad(x) for x in (s0_l, s1_l, s2_l, f_l, a_l, d_l, n_l, op_l)])
-
-    # ---- backward through the cuts, last stage first
-    def seed(outs, leaves):
-        return _dot([(o, dr.detach(dr.grad(lf))) for o, lf in zip(outs, leaves)])
-
-    S("pBRDF + environment bwd", lambda: dr.backward(seed(Simg, (s0_l, s1_l, s2_l))),
-      lambda r: [dr.grad(x) for x in (f_l, a_l, n_l)] + [dr.grad(tr.env.texels)])
-    S("raster bwd", lambda: dr.backward(seed(R, (f_l, a_l, d_l, n_l))),
-      lambda r: [dr.grad(x) for x in (P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, feats_l)])
-    S("project + activate bwd", lambda: dr.backward(
-        seed((proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, feats, act.opacities),
-             (P.xy, P.conic, P.opacity, P.plane, P.qmin, P.normal, feats_l, op_l))),
-      lambda r: [dr.grad(p) for p in tr.opt.params.values()])
-
-    # ---- host side, optimizer, density control (as Trainer.step)
-    def host():
-        values = list(terms.values())
-        tot = values[0]
-        for v in values[1:]:
-            tot = tot + v
-        lv = float(tot.array[0]) if hasattr(tot, "array") else float(tot[0])
-        if not np.isfinite(lv):
-            raise RuntimeError(f"bench/step.py: loss {lv} at iteration {it}")
-        return lv, np.asarray(meta.mean2d_grad_norm(), np.float64), np.asarray(meta.radii, np.float64)
-
-    lv, grad2d, radii = S("host: loss value + densify stats (syncs)", host, lambda r: None)
-
-    def optimize():
-        tr.opt.lrs["means"] = fit._lr_means(cfg, tr.extent, it)
-        tr.opt.step()
-        tr.model.params = tr.opt.params
-        tr.env.texels = tr.opt.params["envmap"]
-
-    S("optimizer (Adam, all groups)", optimize, lambda r: None)
-
-    def density():
-        tr.densifier.observe(grad2d, radii)
-        if tr.densifier.step(it + 1, tr.model, tr.opt, len(tr.dev), cfg.iterations) is not None:
-            tr.env.texels = tr.opt.params["envmap"]
-
-    S("density control (host)", density, lambda r: None)
-    return lv
+def timed_step(tr, it: int, S: StageTimer) -> None:
+    """Trainer.step(it) with S as its timing hook (the hook is unset again afterwards)."""
+    S.start()
+    tr.timing = S
+    try:
+        tr.step(it)
+    finally:
+        tr.timing = None
 
 
 def real_step(tr, it: int):
@@ -234,19 +112,23 @@ def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
 
 
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None):
+    """(trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile."""
     tr = make_trainer(dataset_dir, n, out_dir)
     it0 = start_iteration(tr, steps, max(warmup_steps, 2 * len(tr.dev)), checkpoint)
     S = StageTimer()
     real = []
-    # warm-up: every view once in each mode (crops differ per view, so shapes do)
-    for k in range(max(warmup_steps, 2 * len(tr.dev))):
-        real_step(tr, it0 + k)
-        with LT.gathers():  # the LLVM gather lowering Trainer.step compiles with
-            staged_step(tr, it0 + k, StageTimer())
-    for k in range(steps):
-        real.append(real_step(tr, it0 + k))
-        with LT.gathers():
-            staged_step(tr, it0 + k, S)
+    history = dr.flag(dr.JitFlag.KernelHistory)
+    dr.set_flag(dr.JitFlag.KernelHistory, True)
+    try:
+        # warm-up: every view once in each mode (crops differ per view, so shapes do)
+        for k in range(max(warmup_steps, 2 * len(tr.dev))):
+            real_step(tr, it0 + k)
+            timed_step(tr, it0 + k, StageTimer())
+        for k in range(steps):
+            real.append(real_step(tr, it0 + k))
+            timed_step(tr, it0 + k, S)
+    finally:
+        dr.set_flag(dr.JitFlag.KernelHistory, history)
     return tr, S, np.array(real)
 
 
@@ -273,7 +155,6 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    dr.set_flag(dr.JitFlag.KernelHistory, True)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:

@@ -129,10 +129,22 @@ def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     return float(math.exp(math.log(lr0) * (1 - t) + math.log(lr1) * t))
 
 
-class Trainer:
-    """Fits one dataset; `run()` trains (or resumes) and returns the final model and environment."""
+STAGES = ("render", "shade", "objective", "backward", "read", "optimizer", "density")
+"""The stages of one training step (`Trainer.step`), in the order they run: rasterize the surfels into one
+view, shade them to Stokes with the pBRDF and the environment, the objective's terms, backpropagation, the
+host reads (loss value, density-control statistics), the Adam step, density control."""
 
-    def __init__(self, dataset, out_dir: str | os.PathLike, cfg: FitConfig, progress: bool = True):
+
+class Trainer:
+    """Fits one dataset; `run()` trains (or resumes) and returns the final model and environment.
+
+    timing: None, or a callable that gets (stage name, wall seconds) for every stage of every step (STAGES;
+    bench/step.py): with it set each stage's results are evaluated and the device synchronized at its end,
+    so the stages no longer fuse; without it (training) nothing is forced."""
+
+    def __init__(self, dataset, out_dir: str | os.PathLike, cfg: FitConfig, progress: bool = True,
+                 timing=None):
+        self.timing = timing
         from .envmap import EnvironmentCubemap
 
         self.cfg = cfg
@@ -202,18 +214,19 @@ class Trainer:
         return np.clip(col, 0.02, 0.98)
 
     # ---------------------------------------------------------------------------------- stepping
-    def _next_view(self) -> int:
-        return self.sampler.next()
-
-    def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
-        """Forward pass of one view (it: the iteration, None after training: everything on)."""
+    def rasterize_view(self, dv: DeviceView):
+        """Stage "render": (surfel activations, polgs.raster.RenderOutput) of view dv."""
         from .raster import render
 
-        m = backend.ad()
         act = self.model.activated()
         feats = surfel_features(act, self.cfg.roughness)
-        out = render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
-                     lowpass=self.cfg.raster_lowpass)
+        return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
+                           lowpass=self.cfg.raster_lowpass)
+
+    def shade_view(self, dv: DeviceView, act, out, it: int | None = None) -> ViewRender:
+        """Stage "shade": the pBRDF's Stokes images of view dv from its raster output (it: the iteration,
+        None after training: everything on)."""
+        m = backend.ad()
         H, W = dv.camera.height, dv.camera.width
         nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
@@ -224,39 +237,78 @@ class Trainer:
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
                           sh.polarized, roughness)
 
-    def step(self, it: int) -> StepStats:
-        """One training iteration; its kernels compile with the LLVM gather lowering that
-        polgs.llvm_target chose for this machine (docs/raster.md "Gathers on the CPU")."""
-        with llvm_target.gathers():
-            return self._step(it)
+    def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
+        """Forward pass of one view: the "render" and "shade" stages (it as in `shade_view`)."""
+        return self.shade_view(dv, *self.rasterize_view(dv), it)
 
-    def _step(self, it: int) -> StepStats:
+    def objective(self, it: int, r: ViewRender, idx: int):
+        """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (losses.objective)."""
         from . import losses as Lo
 
-        cfg = self.cfg
-        idx = self._next_view()
-        dv = self.dev[idx]
-        r = self.render_view(dv, it)
-        out = r.raster
         aop = self.aop_targets[idx] if self.aop_targets is not None else None
-        loss, terms = Lo.objective(cfg, it, r, dv, aop)
+        loss, terms = Lo.objective(self.cfg, it, r, self.dev[idx], aop)
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
-        dr.backward(loss)
+        return loss, terms
 
+    def read_loss(self, it: int, loss, out) -> tuple[float, np.ndarray, np.ndarray]:
+        """Stage "read" (host syncs): the loss value (TrainingError when it is not finite) and the raster's
+        per-surfel statistics density control needs (screen-space gradient norm, radius)."""
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
         if not math.isfinite(lv):
             raise TrainingError(f"the loss became {lv} at iteration {it}; last good checkpoint kept "
                                 f"({self.out / 'checkpoint.npz'}); try a lower learning rate")
-        grad2d = np.asarray(out.meta.mean2d_grad_norm(), np.float64)
-        radii = np.asarray(out.meta.radii, np.float64)
-        self.opt.lrs["means"] = _lr_means(cfg, self.extent, it)
+        return lv, np.asarray(out.meta.mean2d_grad_norm(), np.float64), np.asarray(out.meta.radii, np.float64)
+
+    def optimize(self, it: int) -> None:
+        """Stage "optimizer": the position learning rate of iteration it, one Adam step of every group."""
+        self.opt.lrs["means"] = _lr_means(self.cfg, self.extent, it)
         self.opt.step()
         self.model.params = self.opt.params
         self.env.texels = self.opt.params["envmap"]
+
+    def control_density(self, it: int, grad2d: np.ndarray, radii: np.ndarray) -> dict | None:
+        """Stage "density": accumulate the step's statistics, then clone/split/prune/reset when due
+        (what was done, or None)."""
         self.densifier.observe(grad2d, radii)
-        info = self.densifier.step(it + 1, self.model, self.opt, len(self.dev), cfg.iterations)
+        info = self.densifier.step(it + 1, self.model, self.opt, len(self.dev), self.cfg.iterations)
         if info is not None:
             self.env.texels = self.opt.params["envmap"]
+        return info
+
+    def _stage(self, name: str, fn, *args, evaluate=lambda out: out):
+        """fn(*args); with a timing hook set, the stage's results (`evaluate(out)`) are evaluated and the
+        device waited for, and the hook gets (name, wall seconds). Without one nothing is forced: the
+        stages fuse as Dr.Jit traces them."""
+        if self.timing is None:
+            return fn(*args)
+        dr.sync_thread()
+        t0 = time.perf_counter()
+        out = fn(*args)
+        todo = evaluate(out)
+        if todo is not None:
+            dr.eval(todo)
+        dr.sync_thread()
+        self.timing(name, time.perf_counter() - t0)
+        return out
+
+    def step(self, it: int) -> StepStats:
+        """One training iteration, the stages of STAGES in order; its kernels compile with the LLVM gather
+        lowering that polgs.llvm_target chose for this machine (docs/raster.md "Gathers on the CPU")."""
+        with llvm_target.gathers():
+            return self._step(it)
+
+    def _step(self, it: int) -> StepStats:
+        stage = self._stage
+        idx = self.sampler.next()
+        dv = self.dev[idx]
+        act, out = stage("render", self.rasterize_view, dv,
+                         evaluate=lambda r: [r[1].features, r[1].alpha, r[1].depth, r[1].normal])
+        r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
+        loss, terms = stage("objective", self.objective, it, r, idx, evaluate=lambda t: [t[0], *t[1].values()])
+        stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.opt.params.values()])
+        lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, evaluate=lambda _: None)
+        stage("optimizer", self.optimize, it, evaluate=lambda _: None)
+        info = stage("density", self.control_density, it, grad2d, radii, evaluate=lambda _: None)
         if self.model.n == 0:
             raise TrainingError(f"every surfel was pruned at iteration {it}")
         return StepStats(lv, self.model.n, terms, info)

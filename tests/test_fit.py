@@ -275,3 +275,30 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
             assert abs(g[j] - fd) <= 0.02 * abs(fd) + 1e-6, (j, g[j], fd)
     finally:
         dr.set_thread_count(old)
+
+
+def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_path, monkeypatch):
+    """Trainer(timing=hook): the hook gets each stage of polgs.fit.STAGES once per step, in order, with a wall
+    time; the timed step makes the same update as an untimed one; without a hook the step waits for the
+    device nowhere (dr.sync_thread is never called)."""
+    import drjit as dr
+
+    from polgs.fit import STAGES
+
+    cfg = tiny(iterations=6, warmup=1)
+    ds = load_dataset(sphere)
+    seen = []
+    timed = Trainer(ds, tmp_path / "a", cfg, progress=False, timing=lambda n, s: seen.append((n, s)))
+    plain = Trainer(ds, tmp_path / "b", cfg, progress=False)
+    syncs = []
+    real_sync = dr.sync_thread
+    monkeypatch.setattr(dr, "sync_thread", lambda: (syncs.append(1), real_sync())[1])
+    for it in range(3):  # before and after the warm-up
+        plain.step(it)
+    assert syncs == []
+    for it in range(3):
+        timed.step(it)
+    assert [n for n, _ in seen] == list(STAGES) * 3 and all(s >= 0 for _, s in seen) and syncs
+    for k, p in plain.model.params.items():
+        np.testing.assert_array_equal(np.asarray(timed.model.params[k]), np.asarray(p), err_msg=k)
+    np.testing.assert_array_equal(np.asarray(timed.env.texels), np.asarray(plain.env.texels))

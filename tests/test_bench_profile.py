@@ -1,0 +1,43 @@
+"""bench/step.py profiles the trainer's own stages through its timing hook (polgs.fit.STAGES), on seeded
+surfels or a checkpoint's trained ones, and its command line rejects bad input with one line."""
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from bench_scripts import ROOT, load, sphere_dataset
+
+
+@pytest.fixture(scope="module")
+def sphere(tmp_path_factory):
+    return sphere_dataset(tmp_path_factory, "sphere-step")
+
+
+def test_cli_bad_dataset_one_line(tmp_path):
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(tmp_path / "nope")],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "no dataset directory" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
+    """--checkpoint: the profiled trainer holds the checkpoint's surfels (not the seeds), past the warm-up;
+    every stage is timed once per timed step, and the hook is unset afterwards; a missing checkpoint file
+    is one line."""
+    from polgs.config import FitConfig
+    from polgs.dataset import load_dataset
+    from polgs.fit import STAGES, Trainer
+
+    bs = load("step")
+    fit = Trainer(load_dataset(sphere), tmp_path / "fit", FitConfig(n_init=300, hull_grid=32, iterations=3),
+                  progress=False).run()
+    tr, S, real = bs.profile(sphere, 1000, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
+                             checkpoint=tmp_path / "fit" / "checkpoint.npz")
+    assert tr.model.n == fit.model.n != 1000 and len(real) == 2 and tr.timing is None
+    np.testing.assert_array_equal(tr.densifier.state.count.shape, (fit.model.n,))
+    assert S.order == list(STAGES) and all(len(S.rec[n]) == 2 for n in STAGES)
+    assert sum(r[2] for r in S.rec["render"]) > 0  # the stage's kernels were attributed to it
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--checkpoint",
+                        str(tmp_path / "none.npz")], capture_output=True, text=True)
+    assert r.returncode != 0 and "no checkpoint file" in r.stderr and "Traceback" not in r.stderr
