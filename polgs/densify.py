@@ -31,7 +31,7 @@ from .activation import expit, inverse_sigmoid
 from .init_hull import grow_mask, mask_lookup
 from .model import SurfelModel
 from .rotation import quat_to_matrix
-from .optim import Adam
+from .optim import Adam, update_params
 
 
 @dataclass
@@ -221,8 +221,7 @@ class Densifier:
             keep[np.argmax(opac)] = True  # never prune everything
         new = {k: v[keep] for k, v in new.items()}
         idx = idx[keep]
-        opt.remap(idx, new)
-        model.params = opt.params
+        update_params([model], new, opt, idx)
         m = len(idx)
         self.state = DensifyState(np.zeros(m), np.zeros(m), np.zeros(m))
         return {"cloned": int(len(clone)), "split": int(len(split)), "pruned": int(prune.sum()), "n": m,
@@ -232,7 +231,6 @@ class Densifier:
         h = model.to_host()
         opac = expit(h["opacity_logit"])
         h["opacity_logit"] = inverse_sigmoid(opac * self.cfg.opacity_reset_factor).astype(np.float32)
-        opt.remap(np.arange(len(opac)), {"opacity_logit": h["opacity_logit"]})
-        model.params = opt.params
+        update_params([model], {"opacity_logit": h["opacity_logit"]})
         opt.reset_moments("opacity_logit")
         self.resets += 1

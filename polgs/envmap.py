@@ -247,7 +247,7 @@ class EnvironmentCubemap:
         texels = np.asarray(texels, np.float64)
         if texels.shape != (6, R, R, 3):
             raise ValueError(f"texels must be [6, {R}, {R}, 3], got {texels.shape}")
-        self.texels = self._Float(texels.reshape(-1))
+        self.texels = self._leaf(texels.reshape(-1))
         self._pad = self._pad_tables(R)
         self._pad_idx, self._pad_w, self._corner = self._pad
         self._mip = None  # pyramid tables, built on the first rough lookup
@@ -455,9 +455,18 @@ class EnvironmentCubemap:
             return self.lookup(r)
         return self.lookup_level(r, roughness_to_level(roughness, self.resolution, self.n_levels))
 
-    def parameters(self) -> dict:
-        """Optimizable Dr.Jit leaves by name (for an Adam over {name: array})."""
+    @property
+    def params(self) -> dict:
+        """The environment's parameter by name: {"envmap": the raw texels}; the optimizer keeps only its
+        state, new values come back through `assign` (polgs.optim.update_params)."""
         return {"envmap": self.texels}
+
+    def assign(self, values: dict) -> None:
+        """Take a new value of the texels (values: {"envmap": flat Float AD leaf})."""
+        unknown = [k for k in values if k != "envmap"]
+        if unknown:
+            raise KeyError(f"the environment has no parameter {', '.join(unknown)}")
+        self.texels = values["envmap"]
 
     def state_dict(self) -> dict:
         """The raw texels [6, R, R, 3] on the host, with the resolution and activation they mean."""
@@ -478,4 +487,12 @@ class EnvironmentCubemap:
         if not np.isfinite(tex).all():
             raise ValueError("the environment state contains NaN or inf")
         dtype = np.float64 if self._Float is self._m.Float64 else np.float32
-        self.texels = self._Float(np.array(tex, dtype).reshape(-1))
+        self.texels = self._leaf(np.array(tex, dtype).reshape(-1))
+
+    def _leaf(self, values: np.ndarray):
+        """Flat host values as the texels' Dr.Jit type, an AD leaf (the texels are trained)."""
+        import drjit as dr
+
+        t = self._Float(values)
+        dr.enable_grad(t)
+        return t

@@ -31,7 +31,7 @@ from .densify import Densifier
 from .atomic import save_npz_atomic
 from .init_hull import HullInit, hull_points
 from .model import DEFAULTS, GROUPS, SurfelModel
-from .optim import Adam
+from .optim import Adam, update_params
 from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
 
@@ -177,12 +177,10 @@ class Trainer:
             from .azimuth import make_target
 
             self.aop_targets = [make_target(v, cfg.aop_dop_min) for v in self.views]
-        dr.enable_grad(self.env.texels)
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
                "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env,
                "roughness_logit": cfg.lr_roughness}
-        self.opt = Adam({**self.model.params, "envmap": self.env.texels}, lrs, {**GROUPS, "envmap": 3})
-        self._share_params()
+        self.opt = Adam(self.params, lrs, {**GROUPS, "envmap": 3})
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
         if states is not None:
             self._from_checkpoint(lambda: self.load_state_dict(states))
@@ -262,18 +260,13 @@ class Trainer:
     def optimize(self, it: int) -> None:
         """Stage "optimizer": the position learning rate of iteration it, one Adam step of every group."""
         self.opt.lrs["means"] = _lr_means(self.cfg, self.extent, it)
-        self.opt.step()
-        self.model.params = self.opt.params
-        self.env.texels = self.opt.params["envmap"]
+        update_params((self.model, self.env), self.opt.step(self.params))
 
     def control_density(self, it: int, grad2d: np.ndarray, radii: np.ndarray) -> dict | None:
         """Stage "density": accumulate the step's statistics, then clone/split/prune/reset when due
         (what was done, or None)."""
         self.densifier.observe(grad2d, radii)
-        info = self.densifier.step(it + 1, self.model, self.opt, len(self.dev), self.cfg.iterations)
-        if info is not None:
-            self.env.texels = self.opt.params["envmap"]
-        return info
+        return self.densifier.step(it + 1, self.model, self.opt, len(self.dev), self.cfg.iterations)
 
     def _stage(self, name: str, fn, *args, evaluate=lambda out: out):
         """fn(*args); with a timing hook set, the stage's results (`evaluate(out)`) are evaluated and the
@@ -305,7 +298,7 @@ class Trainer:
                          evaluate=lambda r: [r[1].features, r[1].alpha, r[1].depth, r[1].normal])
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
         loss, terms = stage("objective", self.objective, it, r, idx, evaluate=lambda t: [t[0], *t[1].values()])
-        stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.opt.params.values()])
+        stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.params.values()])
         lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, evaluate=lambda _: None)
         stage("optimizer", self.optimize, it, evaluate=lambda _: None)
         info = stage("density", self.control_density, it, grad2d, radii, evaluate=lambda _: None)
@@ -314,10 +307,11 @@ class Trainer:
         return StepStats(lv, self.model.n, terms, info)
 
     # ------------------------------------------------------------------------------ checkpoints
-    def _share_params(self) -> None:
-        """The model and the environment render from the optimizer's leaves (it owns copies)."""
-        self.model.params = self.opt.params
-        self.env.texels = self.opt.params["envmap"]
+    @property
+    def params(self) -> dict:
+        """Every trained array by name, as its owner holds it: the model's groups and the environment's
+        "envmap" (the optimizer keeps only its state; polgs.optim.update_params hands new values back)."""
+        return {**self.model.params, **self.env.params}
 
     def state_dict(self) -> dict[str, dict]:
         """Every component's state: surfels, environment, optimizer, density control, view sampler."""
@@ -331,9 +325,7 @@ class Trainer:
             raise ValueError(f"it has no {', '.join(missing)} state")
         self.model.load_state_dict(states["model"])
         self.env.load_state_dict(states["env"])
-        self.opt.update({**self.model.params, "envmap": self.env.texels})
-        self.opt.load_state_dict(states["opt"], fresh=tuple(DEFAULTS))  # older checkpoints lack those groups
-        self._share_params()
+        self.opt.load_state_dict(states["opt"], self.params, fresh=tuple(DEFAULTS))  # (groups old checkpoints lack)
         self.densifier.load_state_dict(states["dens"])
         if len(self.densifier.state.count) != self.model.n:
             raise ValueError(f"its density-control state covers {len(self.densifier.state.count)} surfels, "

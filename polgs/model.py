@@ -29,6 +29,13 @@ ROUGHNESS_INIT = 0.1  # initial GGX roughness of every surfel (mid-range for glo
 DEFAULTS: dict[str, float] = {"roughness_logit": float(inverse_sigmoid(np.array(ROUGHNESS_INIT)))}
 
 
+def _leaf(a: np.ndarray):
+    """A host array as a flat float32 Dr.Jit AD leaf."""
+    p = backend.device(a)
+    dr.enable_grad(p)
+    return p
+
+
 def color_to_dc(rgb: np.ndarray) -> np.ndarray:
     return (np.asarray(rgb) - 0.5) / SH_C0
 
@@ -46,7 +53,8 @@ class Activated:
 
 
 class SurfelModel:
-    """N surfels; `params` is the dict the optimizer updates in place."""
+    """N surfels; `params` (name -> flat Float AD leaf, the groups of GROUPS) is theirs: the optimizer keeps
+    only its state, and new values come back through `assign` (polgs.optim.update_params)."""
 
     def __init__(self, host: dict[str, np.ndarray]):
         self.params: dict = {}
@@ -88,9 +96,15 @@ class SurfelModel:
                 raise ValueError(f"surfel group {k} has {len(a)} rows, expected {n}")
             if not np.isfinite(a).all():
                 raise ValueError(f"surfel group {k} contains NaN or inf")
-            p = backend.device(a)
-            dr.enable_grad(p)
-            self.params[k] = p
+            self.params[k] = _leaf(a)
+
+    def assign(self, values: dict) -> None:
+        """Replace some groups: Dr.Jit arrays (the optimizer's new AD leaves) as they are, host arrays
+        [n, rows] (density control's) as new leaves. Called by polgs.optim.update_params."""
+        for k, v in values.items():
+            if k not in GROUPS:
+                raise KeyError(f"the surfel model has no group {k}")
+            self.params[k] = _leaf(v) if isinstance(v, np.ndarray) else v
 
     def to_host(self) -> dict[str, np.ndarray]:
         return {k: backend.host(self.params[k]).reshape(-1, r) for k, r in GROUPS.items()}

@@ -14,7 +14,7 @@ from polgs.dataset import load_dataset
 from polgs.densify import DensifyConfig, Densifier, grow_mask
 from polgs.fit import Trainer
 from polgs.model import GROUPS, SurfelModel
-from polgs.optim import Adam
+from polgs.optim import Adam, update_params
 
 R = 0.5  # sphere radius
 
@@ -111,8 +111,7 @@ def test_trainer_with_mask_prune_keeps_every_centre_on_the_masks(sphere_ds, tmp_
     # a floater, as a badly placed split child would be: added far above the sphere
     h = tr.model.to_host()
     h["means"][0] = [0.0, 0.0, 1.35 * RADIUS]
-    tr.opt.remap(np.arange(tr.model.n), {"means": h["means"]})
-    tr.model.params = tr.opt.params
+    update_params([tr.model], {"means": h["means"]})  # same count: the moments stay
     assert tr.densifier.off_mask(h["means"][:1])[0] > 0
     for it in range(10):
         stats = tr.step(it)

@@ -5,6 +5,8 @@ import re
 import subprocess
 from pathlib import Path
 
+import numpy as np
+
 ROOT = Path(__file__).resolve().parents[1]
 # Files the lead is rewriting at the time of writing; their citations of the outside design file move to
 # docs/conventions.md with that edit. Remove a name here once it no longer cites that file.
@@ -51,3 +53,52 @@ def test_architecture_page_names_every_module_and_only_files_that_exist():
     cited = set(re.findall(r"`((?:polgs|polsynth|tests)/[\w/]+\.py)", text))
     assert len(cited) > 30
     assert not [c for c in cited if not (ROOT / c).is_file()], sorted(c for c in cited if not (ROOT / c).is_file())
+
+
+def _ownership_rows() -> dict[str, tuple[str, str, str]]:
+    """docs/architecture.md's "Which component owns what state": component -> (class, file, state cell)."""
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    part = text.split("## Which component owns what state", 1)[1].split("\n## ", 1)[0]
+    rows = {}
+    for line in part.splitlines():
+        m = re.match(r"\| ([\w ]+) \| `(\w+)` \(`([\w/]+\.py)`\) \| (.+) \|$", line)
+        if m:
+            rows[m.group(1)] = m.groups()[1:]
+    return rows
+
+
+def test_ownership_table_says_what_the_code_does():
+    """Every row's class lives in the file it names; the model's and the environment's rows list exactly the
+    parameters they own (SurfelModel.params, EnvironmentCubemap.params); the optimizer holds no values."""
+    import importlib
+
+    import drjit as dr
+    import pytest
+
+    from polgs import backend
+    from polgs.envmap import EnvironmentCubemap
+    from polgs.model import GROUPS, SurfelModel
+    from polgs.optim import Adam
+
+    rows = _ownership_rows()
+    assert set(rows) == {"model", "environment", "optimizer", "density controller", "view order", "trainer"}
+    for cls, path, _ in rows.values():
+        mod = importlib.import_module(path[:-3].replace("/", "."))
+        assert isinstance(getattr(mod, cls, None), type), f"{path} defines no class {cls}"
+
+    def names(cell):  # the plain identifiers in a state cell (not `Class.attr`, not files)
+        return set(re.findall(r"`([a-z_]+)`", cell))
+
+    model = SurfelModel.from_points(np.zeros((2, 3)), np.tile([0.0, 0.0, 1.0], (2, 1)), 0.1)
+    assert names(rows["model"][2]) == set(model.params) == set(GROUPS)
+    env = EnvironmentCubemap(2)
+    assert names(rows["environment"][2]) == set(env.params)
+    assert "no parameter values" in rows["optimizer"][2]
+    opt = Adam({**model.params, **env.params}, dict.fromkeys([*GROUPS, "envmap"], 0.01), {**GROUPS, "envmap": 3})
+    assert all(s[0] is None for s in opt.state.values())
+    with pytest.raises(TypeError, match="holds no parameter values"):
+        opt["means"]
+    dr.backward(dr.sum(model.params["means"]) + dr.sum(env.params["envmap"]))
+    new = opt.step({**model.params, **env.params})
+    assert set(new) == set(GROUPS) | {"envmap"} and all(s[0] is None for s in opt.state.values())
+    assert isinstance(new["means"], backend.ad().Float)

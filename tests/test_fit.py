@@ -40,9 +40,7 @@ def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):
     tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=5), progress=False)
     h = tr.model.to_host()
     h["color_dc"][:] = 1e30  # overflows to inf in the colours -> inf/NaN loss
-    tr.model.load_host(h)
-    tr.opt.update(tr.model.params)  # the optimizer owns copies: give it the damaged ones, render from them
-    tr._share_params()
+    tr.model.load_host(h)  # the model owns its arrays: the next step renders and optimizes these
     with pytest.raises(TrainingError, match="iteration 0"):
         tr.run()
 
@@ -147,15 +145,15 @@ def test_step_gradients_are_reproducible(sphere, tmp_path):
     import drjit as dr
 
     tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=10, warmup=0), progress=False)
-    tr.opt.step = lambda *a, **k: None  # keep the state fixed
+    tr.optimize = lambda it: None  # keep the state fixed
     tr.densifier.step = lambda *a, **k: None
     grads = []
     for _ in range(8):
-        for p in tr.opt.params.values():
+        for p in tr.params.values():
             dr.clear_grad(p)
         tr.sampler.order = [0]
         tr.step(5)
-        grads.append({k: np.asarray(dr.grad(p)).copy() for k, p in tr.opt.params.items()})
+        grads.append({k: np.asarray(dr.grad(p)).copy() for k, p in tr.params.items()})
     for g in grads[1:]:
         for k in g:
             scale = np.abs(grads[0][k]).max() + 1e-30
@@ -224,7 +222,7 @@ def test_same_seed_same_run_with_one_thread(tmp_path):
     for k in a:
         assert a[k].shape == b[k].shape and np.array_equal(a[k], b[k]), k
     assert any(a[k].shape != c[k].shape or not np.array_equal(a[k], c[k]) for k in a)
-    np.testing.assert_array_equal(runs[0].opt.params["envmap"].numpy(), runs[1].opt.params["envmap"].numpy())
+    np.testing.assert_array_equal(runs[0].env.texels.numpy(), runs[1].env.texels.numpy())
 
 
 @pytest.mark.parametrize("kw", [dict(lobe="fresnel"), dict(lambda_aop=0.5, aop_branch="pbrdf"),
@@ -257,7 +255,7 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
         return azimuth_loss(r.normal, tr.aop_targets[0], "min", r.specular_dominant)
 
     try:
-        q = tr.opt.params["quats"]
+        q = tr.model.params["quats"]
         dr.backward(loss())
         g = dr.grad(q).numpy().copy()
         qh = q.numpy().copy()
@@ -283,6 +281,7 @@ def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_p
     device nowhere (dr.sync_thread is never called)."""
     import drjit as dr
 
+    from polgs import llvm_target
     from polgs.fit import STAGES
 
     cfg = tiny(iterations=6, warmup=1)
@@ -290,6 +289,8 @@ def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_p
     seen = []
     timed = Trainer(ds, tmp_path / "a", cfg, progress=False, timing=lambda n, s: seen.append((n, s)))
     plain = Trainer(ds, tmp_path / "b", cfg, progress=False)
+    with llvm_target.gathers():  # its one-time probe (the first step of a process) waits for the device
+        pass
     syncs = []
     real_sync = dr.sync_thread
     monkeypatch.setattr(dr, "sync_thread", lambda: (syncs.append(1), real_sync())[1])

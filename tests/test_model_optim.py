@@ -1,4 +1,5 @@
-"""Surfel model activations, Adam against a closed-form quadratic, densification bookkeeping."""
+"""Surfel model activations, Adam against a closed-form quadratic and torch, densification bookkeeping, and
+who owns the parameters (the model and the environment; the optimizer only its state)."""
 
 import drjit as dr
 import numpy as np
@@ -8,7 +9,7 @@ from polgs import backend
 from polgs.densify import DensifyConfig, Densifier
 from polgs.rotation import quat_to_matrix
 from polgs.model import GROUPS, SurfelModel
-from polgs.optim import Adam
+from polgs.optim import Adam, update_params
 
 
 def _model(n=50, seed=0):
@@ -45,12 +46,12 @@ def test_adam_minimizes_quadratic():
     p = Float(np.zeros(30, np.float32))
     dr.enable_grad(p)
     opt = Adam({"x": p}, {"x": 0.05}, {"x": 1})
+    params = {"x": p}
     for _ in range(400):
-        x = opt.params["x"]
-        loss = dr.sum(dr.square(x - Float(target)))
+        loss = dr.sum(dr.square(params["x"] - Float(target)))
         dr.backward(loss)
-        opt.step()
-    np.testing.assert_allclose(np.asarray(opt.params["x"]), target, atol=2e-3)
+        params = opt.step(params)
+    np.testing.assert_allclose(np.asarray(params["x"]), target, atol=2e-3)
 
 
 def test_densify_clones_splits_prunes_and_keeps_moments():
@@ -62,7 +63,7 @@ def test_densify_clones_splits_prunes_and_keeps_moments():
     m = SurfelModel(h)
     opt = Adam(m.params, {k: 0.01 for k in GROUPS}, GROUPS)
     # fake moments: element i has moment i
-    opt.load_state_dict({**opt.state_dict(), "m.means": np.repeat(np.arange(6, dtype=np.float32), 3)})
+    opt.load_state_dict({**opt.state_dict(), "m.means": np.repeat(np.arange(6, dtype=np.float32), 3)}, m.params)
     d = Densifier(DensifyConfig(grad_threshold=1.0, percent_dense=0.01), extent=10.0, n=6)
     d.observe(np.array([2.0, 0, 2.0, 2.0, 0, 0]), np.ones(6))
     info = d.densify_and_prune(m, opt, prune_big=False)
@@ -84,11 +85,11 @@ def test_opacity_reset_scales_opacity():
 
 
 # ------------------------------------------------------------------ Adam against torch.optim.Adam
-def _feed(opt, grads):
-    """Give every group of `opt` exactly the gradient `grads[name]` (loss = sum(p * g))."""
+def _feed(params, grads):
+    """Give every array of `params` exactly the gradient `grads[name]` (loss = sum(p * g))."""
     Float = backend.ad().Float
     loss = 0
-    for k, p in opt.params.items():
+    for k, p in params.items():
         loss = loss + dr.sum(p * Float(grads[k].reshape(-1).astype(np.float32)))
     dr.backward(loss)
 
@@ -124,7 +125,10 @@ def test_adam_matches_torch_through_lr_changes_remap_and_moment_reset():
     host = {"a": rng.normal(size=(6, 3)), "b": rng.normal(size=(5, 1))}
     lrs = {"a": 0.01, "b": 0.05}
     Float = backend.ad().Float
-    opt = Adam({k: Float(v.reshape(-1).astype(np.float32)) for k, v in host.items()}, lrs, rows)
+    params = {k: Float(v.reshape(-1).astype(np.float32)) for k, v in host.items()}
+    for p in params.values():
+        dr.enable_grad(p)
+    opt = Adam(params, lrs, rows)
     tp = {k: torch.nn.Parameter(torch.tensor(v.astype(np.float32).astype(np.float64))) for k, v in host.items()}
     topt = torch.optim.Adam([{"params": [tp["a"]], "lr": lrs["a"]}, {"params": [tp["b"]], "lr": lrs["b"]}],
                             betas=tuple(float(np.float32(b)) for b in (0.9, 0.999)), eps=1e-15)
@@ -135,13 +139,13 @@ def test_adam_matches_torch_through_lr_changes_remap_and_moment_reset():
         lr_a = 0.01 * 0.8 ** s  # changes every step
         opt.lrs["a"] = lr_a
         topt.param_groups[0]["lr"] = lr_a
-        _feed(opt, grads)
-        opt.step()
+        _feed(params, grads)
+        params.update(opt.step(params))
         for k in tp:
             tp[k].grad = torch.tensor(grads[k].astype(np.float64))
         topt.step()
         for k in tp:
-            got = np.asarray(opt.params[k]).reshape(tp[k].shape)
+            got = np.asarray(params[k]).reshape(tp[k].shape)
             want = tp[k].detach().numpy()
             np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7, err_msg=f"{k} after step {s}")
             m, v = opt.moments(k)
@@ -153,9 +157,11 @@ def test_adam_matches_torch_through_lr_changes_remap_and_moment_reset():
         step(s)
     # clone element 2, drop 1 and 4, add a fresh one (zero moments)
     index = np.array([0, 2, 2, 3, -1, 5])
-    cur = np.asarray(opt.params["a"]).reshape(-1, 3)
+    cur = np.asarray(params["a"]).reshape(-1, 3)
     new = np.where((index >= 0)[:, None], cur[np.maximum(index, 0)], rng.normal(size=(6, 3))).astype(np.float32)
-    opt.remap(index, {"a": new})
+    opt.remap(index, ["a"])
+    params["a"] = backend.device(new)
+    dr.enable_grad(params["a"])
     _torch_remap(topt, tp, "a", index, new.astype(np.float64))
     assert opt.state_dict()["t.a"] == 4  # the step count goes on
     for s in range(4, 7):
@@ -174,12 +180,14 @@ def test_adam_lr_change_does_not_recompile():
     opaquely): after two warm-up steps every kernel launch of a step is a cache hit."""
     Float = backend.ad().Float
     p = Float(np.linspace(-1, 1, 64).astype(np.float32))
-    opt = Adam({"x": p}, {"x": 0.1}, {"x": 1})
+    dr.enable_grad(p)
+    params = {"x": p}
+    opt = Adam(params, {"x": 0.1}, {"x": 1})
 
     def one(lr):
         opt.lrs["x"] = lr
-        dr.backward(dr.sum(dr.square(opt.params["x"] - 0.25)))
-        opt.step()
+        dr.backward(dr.sum(dr.square(params["x"] - 0.25)))
+        params.update(opt.step(params))
 
     one(0.1)
     one(0.09)
@@ -197,20 +205,53 @@ def test_adam_lr_change_does_not_recompile():
 
 def test_adam_state_dict_roundtrip_and_refuses_wrong_sizes():
     Float = backend.ad().Float
-    mk = lambda: Adam({"x": Float(np.arange(6, dtype=np.float32))}, {"x": 0.1}, {"x": 2})  # noqa: E731
+    x = Float(np.arange(6, dtype=np.float32))
+    dr.enable_grad(x)
+    params = {"x": x}
+    mk = lambda: Adam(params, {"x": 0.1}, {"x": 2})  # noqa: E731
     a = mk()
     for _ in range(3):
-        dr.backward(dr.sum(dr.square(a.params["x"])))
-        a.step()
+        dr.backward(dr.sum(dr.square(params["x"])))
+        params = a.step(params)
     a.lrs["x"] = 0.03
     b = mk()
-    b["x"] = a.params["x"]
-    b.load_state_dict(a.state_dict())
+    b.load_state_dict(a.state_dict(), params)
     sa, sb = a.state_dict(), b.state_dict()
     assert sa.keys() == sb.keys() and int(sb["t.x"]) == 3 and float(sb["lr.x"]) == pytest.approx(0.03)
     for k in sa:
         np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
     with pytest.raises(ValueError, match="m.x hold 4 values"):
-        b.load_state_dict({**sa, "m.x": np.zeros(4, np.float32)})
+        b.load_state_dict({**sa, "m.x": np.zeros(4, np.float32)}, params)
     with pytest.raises(ValueError, match="no moments for x"):
-        b.load_state_dict({})
+        b.load_state_dict({}, params)
+
+
+def test_update_params_hands_values_to_their_owners_and_resizes_the_moments():
+    """update_params: each owner takes its groups; with an index the moments follow (clone element 1, drop 0,
+    one fresh); a group nobody owns, an index of the wrong length, or a step on arrays of another size than
+    the moments are refused."""
+    from polgs.envmap import EnvironmentCubemap
+
+    m, _, _ = _model(3)
+    env = EnvironmentCubemap(2)
+    opt = Adam({**m.params, **env.params}, dict.fromkeys([*GROUPS, "envmap"], 0.01), {**GROUPS, "envmap": 3})
+    opt.load_state_dict({**opt.state_dict(), "m.means": np.repeat(np.arange(1, 4, dtype=np.float32), 3)},
+                        {**m.params, **env.params})
+    texels = env.texels
+    h = m.to_host()
+    index = np.array([1, 1, 2, -1])
+    new = {k: np.concatenate([v[[1, 1, 2]], v[:1]]) for k, v in h.items()}
+    update_params([m, env], new, opt, index)
+    assert m.n == 4 and env.texels is texels  # the environment keeps its texels
+    np.testing.assert_array_equal(m.to_host()["means"], new["means"])
+    np.testing.assert_array_equal(opt.moments("means")[0][:, 0], [2, 2, 3, 0])
+    step = opt.step({**m.params, **env.params})  # sizes agree again (no gradients: a zero step)
+    update_params([m, env], step)
+    assert m.params["means"] is step["means"] and env.texels is step["envmap"]
+    with pytest.raises(KeyError, match="no owner holds nope"):
+        update_params([m, env], {"nope": np.zeros(3)})
+    with pytest.raises(ValueError, match="the index 2"):
+        update_params([m], {"means": np.zeros((4, 3), np.float32)}, opt, np.array([0, 1]))
+    assert m.params["means"] is step["means"]  # refused before anything changed
+    with pytest.raises(ValueError, match="a resize goes through update_params"):
+        opt.step({**m.params, "means": backend.device(np.zeros((5, 3))), **env.params})

@@ -37,7 +37,6 @@ def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, re
         np.testing.assert_allclose(np.asarray(out.roughness)[cov], r, rtol=1e-3, atol=1e-5)
         spec[r] = np.asarray(out.specular.array).reshape(-1, 3)[cov]
     assert np.abs(spec[0.3] - spec[1e-6]).max() > 1e-3
-    tr.opt.params.update(tr.model.params)
     tr.run()
     moved = np.abs(_rough(tr) - 0.3)
     assert moved.max() > 1e-4  # the roughness logits get gradients and move
