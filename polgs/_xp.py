@@ -61,3 +61,10 @@ def xp(*xs) -> SimpleNamespace:
             _DR = _dr_ns()
         return _DR
     return _NP
+
+
+def array_module(x):
+    """The Dr.Jit module that defines the type of array x (e.g. drjit.llvm.ad): its Float, UInt32, TensorXf."""
+    import importlib
+
+    return importlib.import_module(type(x).__module__)

@@ -47,7 +47,7 @@ class TrainingInterrupted(TrainingError):
 @dataclass
 class StepStats:
     """One step: the total loss, the surfel count, the objective's weighted terms (Dr.Jit scalars, read
-    only when logged: losses.objective) and what density control did (None: nothing this step)."""
+    only when logged: polgs.objective) and what density control did (None: nothing this step)."""
 
     loss: float
     n: int
@@ -240,11 +240,11 @@ class Trainer:
         return self.shade_view(dv, *self.rasterize_view(dv), it)
 
     def objective(self, it: int, r: ViewRender, idx: int):
-        """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (losses.objective)."""
-        from . import losses as Lo
+        """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (polgs.objective)."""
+        from .objective import objective
 
         aop = self.aop_targets[idx] if self.aop_targets is not None else None
-        loss, terms = Lo.objective(self.cfg, it, r, self.dev[idx], aop)
+        loss, terms = objective(self.cfg, it, r, self.dev[idx], aop)
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 

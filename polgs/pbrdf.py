@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from polgs import fresnel as F
-from polgs._xp import xp
+from polgs._xp import array_module
 
 _TINY = 1e-12
 
@@ -67,13 +67,6 @@ def safe_normalize(v):
 
     n2 = dr.squared_norm(v)
     return v * dr.rsqrt(dr.maximum(n2, _TINY))
-
-
-def reflect(d, n):
-    """Mirror direction d - 2 (d.n) n of incoming direction d about unit normal n (3-vectors)."""
-    import drjit as dr
-
-    return d - 2.0 * dr.dot(d, n) * n
 
 
 def stokes_frame(d, up):
@@ -186,7 +179,7 @@ def image_to_vec3(img):
 
     if len(img.shape) != 3 or img.shape[2] != 3:
         raise ValueError(f"expected an image tensor [H, W, 3], got shape {img.shape}")
-    m = _module_of(img)
+    m = array_module(img)
     V = m.Array3f64 if "64" in type(img).__name__ else m.Array3f
     return dr.unravel(V, img.array)
 
@@ -195,15 +188,9 @@ def vec3_to_image(v, height: int, width: int):
     """Array3f [H*W] -> TensorXf [H, W, 3], differentiable."""
     import drjit as dr
 
-    m = _module_of(v)
+    m = array_module(v)
     Tn = m.TensorXf64 if "64" in type(v).__name__ else m.TensorXf
     return Tn(dr.ravel(v), shape=(height, width, 3))
-
-
-def _module_of(x):
-    import importlib
-
-    return importlib.import_module(type(x).__module__)
 
 
 def render_stokes_image(normal, ray_d, up, diffuse, specular, **kwargs):
@@ -212,25 +199,6 @@ def render_stokes_image(normal, ray_d, up, diffuse, specular, **kwargs):
     vs = [image_to_vec3(t) for t in (normal, ray_d, diffuse, specular)]
     out = render_stokes(vs[0], vs[1], up, vs[2], vs[3], **kwargs)
     return tuple(vec3_to_image(s, H, W) for s in out)
-
-
-# ---------------------------------------------------------------------- polarization read-outs
-def aop(s1, s2):
-    """Angle of polarization 1/2 atan2(s2, s1) in (-pi/2, pi/2], radians (numpy or Dr.Jit)."""
-    return 0.5 * xp(s1, s2).atan2(s2, s1)
-
-
-def dop(s0, s1, s2):
-    """Degree of linear polarization sqrt(s1^2 + s2^2)/s0 (0 where s0 <= 0), numpy or Dr.Jit."""
-    ops = xp(s0, s1, s2)
-    lin = ops.sqrt(ops.maximum(s1 * s1 + s2 * s2, _TINY * _TINY))
-    return ops.where(s0 > 0, lin / ops.maximum(s0, _TINY), 0.0)
-
-
-def polarizer_intensity(s0, s1, s2, angle):
-    """Intensity behind a linear polarizer at `angle` (radians, CCW from image right): 1/2(s0+s1cos2a+s2sin2a)."""
-    ops = xp(s0, s1, s2, angle)
-    return 0.5 * (s0 + s1 * ops.cos(2.0 * angle) + s2 * ops.sin(2.0 * angle))
 
 
 # ----------------------------------------------------------------------------- float64 reference

@@ -14,7 +14,7 @@ import numpy as np
 from . import backend
 from .camera import Camera
 from .dataset import DatasetError
-from .losses import SSIMTarget
+from .imageops import SSIMTarget
 
 
 @dataclass
@@ -72,7 +72,7 @@ class DeviceView:
     ray_d: object  # Array3f [H*W] world ray directions (row-major pixels)
     up: object  # Array3f [1]: the camera's up vector in world coordinates (opaque: no per-view kernel)
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
-    ssim_target: object  # losses.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
+    ssim_target: object  # imageops.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
 
 
 def to_device(v: TrainView) -> DeviceView:

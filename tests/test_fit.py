@@ -167,7 +167,7 @@ def test_windowed_losses_on_the_crop_equal_the_full_image():
 
     from polgs import backend
     from polgs.camera import Camera, intrinsics_from_fov, look_at
-    from polgs.losses import windowed_losses
+    from polgs.objective import windowed_losses
     from polgs.views import loss_crop
 
     m = backend.ad()

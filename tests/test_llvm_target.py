@@ -10,7 +10,7 @@ import drjit as dr
 
 from polgs import backend as B
 from polgs import llvm_target as LT
-from polgs.losses import SSIMTarget, ssim_fused
+from polgs.imageops import SSIMTarget, ssim_fused
 from raster_scenes import random_scene, to_drjit
 
 

@@ -1,4 +1,4 @@
-"""Losses: SSIM vs float64 references, zero on identical inputs, gradients vs torch autograd / finite differences."""
+"""Losses and the image ops under them (polgs.losses, polgs.imageops; references in tests/loss_reference.py): SSIM vs float64 references, zero on identical inputs, gradients vs torch autograd / finite differences."""
 
 from __future__ import annotations
 
@@ -7,6 +7,8 @@ import pytest
 from scipy import ndimage
 
 from _shading_backends import BACKENDS, use_backend
+import loss_reference as R
+from polgs import imageops as I
 from polgs import losses as L
 from polgs.camera import intrinsics_from_fov
 
@@ -22,7 +24,7 @@ def val(x):
 
 def ssim_ref(a, b):
     """float64 numpy/scipy SSIM of 3DGS: separable Gaussian 11 / 1.5, zero padding."""
-    g = L.gaussian_window(11, 1.5)
+    g = I.gaussian_window(11, 1.5)
 
     def blur(x):
         x = ndimage.correlate1d(x, g, axis=0, mode="constant", cval=0.0)
@@ -47,16 +49,16 @@ def images(H=23, W=31, C=3, seed=0):
 def test_ssim_matches_reference(name):
     m = use_backend(name)
     a, b = images()
-    assert abs(val(L.ssim(T(m, a), T(m, b))) - ssim_ref(a, b)) < 2e-5
-    assert abs(val(L.ssim(T(m, a, True), T(m, b, True))) - ssim_ref(a, b)) < 1e-12
-    assert abs(val(L.dssim(T(m, a), T(m, a)))) < 1e-6
-    assert abs(val(L.rgb_loss(T(m, a), T(m, a)))) < 1e-6
+    assert abs(val(R.ssim(T(m, a), T(m, b))) - ssim_ref(a, b)) < 2e-5
+    assert abs(val(R.ssim(T(m, a, True), T(m, b, True))) - ssim_ref(a, b)) < 1e-12
+    assert abs(val(R.dssim(T(m, a), T(m, a)))) < 1e-6
+    assert abs(val(R.rgb_loss(T(m, a), T(m, a)))) < 1e-6
     ref = 0.8 * np.abs(a - b).mean() + 0.2 * (1 - ssim_ref(a, b))
-    assert abs(val(L.rgb_loss(T(m, a), T(m, b))) - ref) < 2e-5
+    assert abs(val(R.rgb_loss(T(m, a), T(m, b))) - ref) < 2e-5
     # torch, when present, as a second reference (3DGS's own conv2d formulation)
     torch = pytest.importorskip("torch")
     F = torch.nn.functional
-    g = torch.tensor(L.gaussian_window(), dtype=torch.float64)
+    g = torch.tensor(I.gaussian_window(), dtype=torch.float64)
     w = (g[:, None] * g[None]).expand(3, 1, 11, 11)
     x, y = (torch.tensor(v).permute(2, 0, 1)[None] for v in (a, b))
     mu1, mu2 = F.conv2d(x, w, padding=5, groups=3), F.conv2d(y, w, padding=5, groups=3)
@@ -72,9 +74,9 @@ def test_blur_is_self_adjoint_and_matches_scipy(name):
     m = use_backend(name)
     r = np.random.default_rng(1)
     x, y = r.normal(size=(2, 17, 13, 2))
-    bx = L.gaussian_blur(T(m, x, True)).numpy()
-    by = L.gaussian_blur(T(m, y, True)).numpy()
-    g = L.gaussian_window()
+    bx = R.gaussian_blur(T(m, x, True)).numpy()
+    by = R.gaussian_blur(T(m, y, True)).numpy()
+    g = I.gaussian_window()
     ref = ndimage.correlate1d(ndimage.correlate1d(x, g, 0, mode="constant"), g, 1, mode="constant")
     assert np.allclose(bx, ref, atol=1e-12)
     assert abs(np.sum(bx * y) - np.sum(x * by)) < 1e-10
@@ -88,7 +90,7 @@ def test_rgb_loss_gradient_vs_torch_and_fd(name):
     a, b = images(15, 18, seed=2)
     p = T(m, a, True)
     dr.enable_grad(p)
-    loss = L.rgb_loss(p, T(m, b, True))
+    loss = R.rgb_loss(p, T(m, b, True))
     dr.backward_from(loss)
     g = dr.grad(p).numpy()
     # finite differences on a few elements against the float64 numpy reference
@@ -104,7 +106,7 @@ def test_rgb_loss_gradient_vs_torch_and_fd(name):
         assert abs(g[i] - fd) < 1e-6, (i, g[i], fd)
     torch = pytest.importorskip("torch")
     F = torch.nn.functional
-    gw = torch.tensor(L.gaussian_window(), dtype=torch.float64)
+    gw = torch.tensor(I.gaussian_window(), dtype=torch.float64)
     w = (gw[:, None] * gw[None]).expand(3, 1, 11, 11)
     x = torch.tensor(a).permute(2, 0, 1)[None].requires_grad_(True)
     y = torch.tensor(b).permute(2, 0, 1)[None]
@@ -126,16 +128,16 @@ def test_fused_ssim_equals_the_reference_value_and_gradients(name):
 
     a, b = images(19, 26, seed=4)
     for f64, tol in ((True, 1e-12), (False, 2e-5)):
-        ref = L.ssim(T(m, a, f64), T(m, b, f64))
+        ref = R.ssim(T(m, a, f64), T(m, b, f64))
         p = T(m, a, f64)
         dr.enable_grad(p)
-        fused = L.ssim_fused(p, L.SSIMTarget(T(m, b, f64)))
+        fused = I.ssim_fused(p, I.SSIMTarget(T(m, b, f64)))
         assert abs(val(fused) - ssim_ref(a, b)) < tol and abs(val(fused) - val(ref)) < tol
         dr.backward_from(fused)
         g = dr.grad(p).numpy()
         q = T(m, a, f64)
         dr.enable_grad(q)
-        dr.backward_from(L.ssim(q, T(m, b, f64)))
+        dr.backward_from(R.ssim(q, T(m, b, f64)))
         g_ref = dr.grad(q).numpy()
         assert np.abs(g_ref).max() > 1e-5  # a gradient that can differ
         assert np.abs(g - g_ref).max() < (1e-9 if f64 else 1e-4) * np.abs(g_ref).max()
@@ -145,10 +147,10 @@ def test_fused_ssim_equals_the_reference_value_and_gradients(name):
     p = T(m, a, True)
     dr.enable_grad(p)
     dr.set_grad(p, T(m, v, True))
-    out = L.ssim_fused(p, L.SSIMTarget(T(m, b, True)))
+    out = I.ssim_fused(p, I.SSIMTarget(T(m, b, True)))
     assert abs(float(dr.forward_to(out)[0]) - float(np.sum(g64 * v))) < 1e-12
     with pytest.raises(ValueError, match="shapes differ"):
-        L.ssim_fused(T(m, a), L.SSIMTarget(T(m, b[:-1])))
+        I.ssim_fused(T(m, a), I.SSIMTarget(T(m, b[:-1])))
 
 
 @pytest.mark.parametrize("name", BACKENDS)
@@ -184,16 +186,16 @@ def test_mask_loss(name):
     mask[8:20, 10:25] = 1
     op = r.uniform(size=(30, 40, 1))
     dil = ndimage.maximum_filter(mask, size=(9, 9, 1), mode="nearest")
-    assert np.array_equal(L.max_filter(T(m, mask), 9).numpy(), dil)
+    assert np.array_equal(R.max_filter(T(m, mask), 9).numpy(), dil)
     ref = np.mean(op * (1 - dil))
     o = T(m, op)
     dr.enable_grad(o)
-    loss = L.mask_loss(o, T(m, mask))
+    loss = R.mask_loss(o, T(m, mask))
     assert abs(val(loss) - ref) < 1e-6
     dr.backward_from(loss)
     assert np.allclose(dr.grad(o).numpy(), (1 - dil) / op.size)
     # opacity only inside the dilated mask costs nothing
-    assert val(L.mask_loss(T(m, dil * op), T(m, mask))) == 0.0
+    assert val(R.mask_loss(T(m, dil * op), T(m, mask))) == 0.0
 
 
 def plane_depth(K, H, W, n, d0, kind="z"):
@@ -216,12 +218,12 @@ def test_depth_to_normal_plane_and_sphere(name, kind):
     n /= np.linalg.norm(n)  # faces the camera (negative z)
     depth = plane_depth(K, H, W, n, -3.0 * 1.0, kind)
     assert np.all(depth > 0)
-    nd = L.depth_to_normal(T(m, depth, True), K, kind=kind).numpy()
+    nd = R.depth_to_normal(T(m, depth, True), K, kind=kind).numpy()
     assert np.allclose(nd, n, atol=1e-9)
     # mask: outside pixels give 0, border pixels next to the mask still get the plane normal
     mask = np.zeros((H, W, 1))
     mask[5:15, 6:20] = 1
-    ndm = L.depth_to_normal(T(m, depth, True), K, T(m, mask, True), kind=kind).numpy()
+    ndm = R.depth_to_normal(T(m, depth, True), K, T(m, mask, True), kind=kind).numpy()
     assert np.allclose(ndm[mask[..., 0] == 1], n, atol=1e-9) and np.all(ndm[mask[..., 0] == 0] == 0)
     # sphere of radius 1 at z = 4: interior normals close to analytic ones
     u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
@@ -234,7 +236,7 @@ def test_depth_to_normal_plane_and_sphere(name, kind):
     t = b - np.sqrt(np.maximum(disc, 0))
     X = rn * t[..., None]
     dep = (X[..., 2] if kind == "z" else t)[..., None] * hit[..., None] + (~hit[..., None]) * 1.0
-    nsp = L.depth_to_normal(T(m, dep, True), K, T(m, hit[..., None].astype(float), True), kind=kind).numpy()
+    nsp = R.depth_to_normal(T(m, dep, True), K, T(m, hit[..., None].astype(float), True), kind=kind).numpy()
     gt = (X - c) / np.linalg.norm(X - c, axis=-1, keepdims=True)
     inner = ndimage.binary_erosion(hit, iterations=1)
     cosd = np.sum(nsp * gt, -1)[inner]

@@ -1,4 +1,4 @@
-"""The training objective (polgs.losses.objective): named weighted terms, their sum, the log."""
+"""The training objective (polgs.objective.objective): named weighted terms, their sum, the log."""
 
 from __future__ import annotations
 
@@ -7,7 +7,8 @@ import json
 import drjit as dr
 import pytest
 
-from polgs import losses as Lo
+import loss_reference as ref_losses
+from polgs import objective as Lo
 from polgs.config import FitConfig
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer
@@ -39,7 +40,7 @@ def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restor
     # the official mask term, its dilation precomputed per view, equals the reference mask_loss
     m = type(r.raster.alpha)
     H, W = r.raster.alpha.shape
-    ref = Lo.mask_loss(m(r.raster.alpha.array, shape=(H, W, 1)), m(dv.mask.array, shape=(H, W, 1)))
+    ref = ref_losses.mask_loss(m(r.raster.alpha.array, shape=(H, W, 1)), m(dv.mask.array, shape=(H, W, 1)))
     assert _f(terms["mask"]) == pytest.approx(tr.cfg.lambda_mask * _f(ref), rel=1e-5, abs=1e-9)
     # weights: a term scales with its weight, and weight 0 leaves it out
     cfg2 = _cfg(lambda_pol=0.2, lambda_curv=0.0)

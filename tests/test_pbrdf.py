@@ -9,6 +9,7 @@ from _shading_backends import BACKENDS, use_backend
 from polgs import fresnel as F
 from polgs import pbrdf as P
 from polgs.camera import Camera, intrinsics_from_fov, look_at, stokes_frame
+from polgs.stokes import aop, dop
 
 
 def V(m, a, f64=False):
@@ -86,12 +87,12 @@ def test_sphere_aop_dop(name, roll):
 
     s_d = [N(s) for s in P.render_stokes(V(m, n), V(m, d), up, V(m, one), V(m, zero))]
     s_s = [N(s) for s in P.render_stokes(V(m, n), V(m, d), up, V(m, zero), V(m, one))]
-    aop_d = P.aop(s_d[1][:, 0], s_d[2][:, 0])
-    aop_s = P.aop(s_s[1][:, 0], s_s[2][:, 0])
+    aop_d = aop(s_d[1][:, 0], s_d[2][:, 0])
+    aop_s = aop(s_s[1][:, 0], s_s[2][:, 0])
     assert np.abs(np.degrees(wrap(aop_d - phi))[sel]).max() < 0.05
     assert np.abs(np.degrees(wrap(aop_s - phi - np.pi / 2))[sel]).max() < 0.05
-    assert np.allclose(P.dop(*(s[:, 0] for s in s_d))[sel], F.rho_d(theta[sel]), atol=1e-5)
-    assert np.allclose(P.dop(*(s[:, 0] for s in s_s))[sel], F.rho_s(theta[sel]), atol=1e-5)
+    assert np.allclose(dop(*(s[:, 0] for s in s_d))[sel], F.rho_d(theta[sel]), atol=1e-5)
+    assert np.allclose(dop(*(s[:, 0] for s in s_s))[sel], F.rho_s(theta[sel]), atol=1e-5)
     # independent of the frame algebra: the diffuse AoP of a sphere points radially in the image
     uv, _ = cam.project(np.zeros((1, 3)))
     v_idx, u_idx = np.divmod(np.arange(cam.width * cam.height), cam.width)
@@ -112,28 +113,11 @@ def test_up_rotation_rotates_aop(name):
     up_rot = up_perp * np.cos(alpha) + np.cross(d, up_perp) * np.sin(alpha)
     s = [N(x) for x in P.render_stokes(V(m, normal), V(m, d), V(m, up_b), V(m, C), V(m, L))]
     t = [N(x) for x in P.render_stokes(V(m, normal), V(m, d), V(m, up_rot), V(m, C), V(m, L))]
-    a0, a1 = P.aop(s[1], s[2]), P.aop(t[1], t[2])
+    a0, a1 = aop(s[1], s[2]), aop(t[1], t[2])
     diff = (a1 - a0 - alpha + np.pi / 2) % np.pi - np.pi / 2
-    big = front[:, None] & (P.dop(*s) > 1e-3)
+    big = front[:, None] & (dop(*s) > 1e-3)
     assert np.abs(diff[big]).max() < 1e-3
-    assert np.allclose(s[0], t[0]) and np.allclose(P.dop(*s), P.dop(*t), atol=1e-5)
-
-
-def test_polarizer_identities():
-    r = np.random.default_rng(1)
-    s0 = r.uniform(0.5, 2, 100)
-    lin = r.uniform(0, 1, 100) * s0
-    ang = r.uniform(-np.pi / 2, np.pi / 2, 100)
-    s1, s2 = lin * np.cos(2 * ang), lin * np.sin(2 * ang)
-    I = [P.polarizer_intensity(s0, s1, s2, np.radians(a)) for a in (0, 45, 90, 135)]
-    assert np.allclose((I[0] + I[1] + I[2] + I[3]) / 2, s0)
-    assert np.allclose(I[0] - I[2], s1) and np.allclose(I[1] - I[3], s2)
-    assert np.allclose(P.aop(s1, s2), ang) and np.allclose(P.dop(s0, s1, s2), lin / s0)
-    # Malus: the maximum over the polarizer angle is at the AoP and equals (s0 + |s_lin|)/2
-    a = np.linspace(-np.pi / 2, np.pi / 2, 3601)[:, None]
-    Ia = P.polarizer_intensity(s0, s1, s2, a)
-    assert np.allclose(Ia.max(0), (s0 + lin) / 2, atol=1e-6)
-    assert np.all(np.abs(((a[Ia.argmax(0), 0] - ang + np.pi / 2) % np.pi) - np.pi / 2) < 2e-3)
+    assert np.allclose(s[0], t[0]) and np.allclose(dop(*s), dop(*t), atol=1e-5)
 
 
 @pytest.mark.parametrize("name", BACKENDS)

@@ -7,6 +7,7 @@ from polgs.stokes import (
     aop,
     dop,
     polarizer_images_to_stokes,
+    polarizer_intensity,
     rotate_stokes,
     stokes_from_polarizer_lsq,
     stokes_to_polarizer_images,
@@ -56,3 +57,21 @@ def test_rotation_shifts_aop_and_keeps_dop():
     np.testing.assert_allclose(dop(s0, r1, r2), p, atol=1e-12)
     b1, b2 = rotate_stokes(r1, r2, -theta)
     np.testing.assert_allclose([b1, b2], [s1, s2], atol=1e-12)
+
+
+def test_polarizer_identities():
+    """Four polarizer images give back s0, s1, s2; AoP and DoP of a known linear polarization; Malus's law."""
+    r = np.random.default_rng(1)
+    s0 = r.uniform(0.5, 2, 100)
+    lin = r.uniform(0, 1, 100) * s0
+    ang = r.uniform(-np.pi / 2, np.pi / 2, 100)
+    s1, s2 = lin * np.cos(2 * ang), lin * np.sin(2 * ang)
+    I = [polarizer_intensity(s0, s1, s2, np.radians(a)) for a in (0, 45, 90, 135)]
+    assert np.allclose((I[0] + I[1] + I[2] + I[3]) / 2, s0)
+    assert np.allclose(I[0] - I[2], s1) and np.allclose(I[1] - I[3], s2)
+    assert np.allclose(aop(s1, s2), ang) and np.allclose(dop(s0, s1, s2), lin / s0)
+    # Malus: the maximum over the polarizer angle is at the AoP and equals (s0 + |s_lin|)/2
+    a = np.linspace(-np.pi / 2, np.pi / 2, 3601)[:, None]
+    Ia = polarizer_intensity(s0, s1, s2, a)
+    assert np.allclose(Ia.max(0), (s0 + lin) / 2, atol=1e-6)
+    assert np.all(np.abs(((a[Ia.argmax(0), 0] - ang + np.pi / 2) % np.pi) - np.pi / 2) < 2e-3)
