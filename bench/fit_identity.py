@@ -11,8 +11,9 @@ schedule that puts the warm-up's end, two densifications and an opacity reset in
 * `resumed`: 120 iterations, then `--resume --iterations 240` (the checkpoint's optimizer moments,
   density-control state and view order carried across).
 
-The digest holds every logged loss term (not the rate), the SHA-256 of each run's surfels.ply and of
-each array in its checkpoint.npz (the arrays, not the zip: its entries carry a time stamp). Make the
+The digest holds every logged loss term (not the rate), the SHA-256 of each run's surfels.ply and
+envmap.exr (the learned environment exported through `EnvironmentCubemap.lookup`) and of each array in
+its checkpoint.npz (the arrays, not the zip: its entries carry a time stamp). Make the
 reference on the commit before the change, the comparison after it (docs/bench.md).
 """
 
@@ -43,13 +44,13 @@ def _fit(dataset: str, run: Path, *extra: str) -> None:
 
 
 def digest(run: Path) -> dict:
-    """Logged losses per line, and SHA-256 of surfels.ply and of every checkpoint array."""
+    """Logged losses per line, and SHA-256 of surfels.ply, envmap.exr and every checkpoint array."""
     log = [{k: v for k, v in json.loads(line).items() if k != "it_per_s"}
            for line in (run / "log.jsonl").read_text().splitlines() if line.strip()]
     with np.load(run / "checkpoint.npz", allow_pickle=False) as z:
         ck = {k: hashlib.sha256(np.ascontiguousarray(z[k]).tobytes()).hexdigest() for k in sorted(z.files)}
-    return {"log": log, "surfels.ply": hashlib.sha256((run / "surfels.ply").read_bytes()).hexdigest(),
-            "checkpoint": ck}
+    files = {f: hashlib.sha256((run / f).read_bytes()).hexdigest() for f in ("surfels.ply", "envmap.exr")}
+    return {"log": log, **files, "checkpoint": ck}
 
 
 def differences(ref: dict, new: dict, prefix: str = "") -> list[str]:

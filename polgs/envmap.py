@@ -31,7 +31,7 @@ from typing import Literal
 
 import numpy as np
 
-from polgs._xp import is_drjit, xp
+from polgs._xp import array_module, is_drjit, xp
 from polgs.activation import expit, inverse_sigmoid, sigmoid
 
 Activation = Literal["sigmoid", "exp", "none"]
@@ -41,8 +41,10 @@ Activation = Literal["sigmoid", "exp", "none"]
 def dir_to_face_st(x, y, z):
     """Cube face index and face coordinates (s, t) in [-1, 1] of direction components x, y, z.
 
-    Works on numpy arrays (face: int64) or Dr.Jit Floats (face: the matching UInt32). Ties go to
-    x over y over z. A zero direction maps to face +Z with (s, t) = (0, 0).
+    Works on numpy arrays (face: int64) or Dr.Jit Floats (face: the matching UInt32). The one home of the
+    face choice (docs/conventions.md, "Cube maps"): the major axis is the largest |component|, ties going
+    to x over y over z; its sign picks the face, a zero component counting as positive, so the zero
+    direction maps to face +X with (s, t) = (0, 0).
     """
     ops = xp(x, y, z)
     x, y, z = ops.asarray(x), ops.asarray(y), ops.asarray(z)
@@ -58,9 +60,7 @@ def dir_to_face_st(x, y, z):
         is_x, ops.where(pos_x, 0.0, 1.0), ops.where(is_y, ops.where(pos_y, 2.0, 3.0), ops.where(pos_z, 4.0, 5.0))
     )
     if ops.is_dr:
-        import importlib
-
-        face = importlib.import_module(type(face_f).__module__).UInt32(face_f)
+        face = array_module(face_f).UInt32(face_f)
     else:
         face = face_f.astype(np.int64)
     return face, sc * inv, tc * inv
@@ -182,30 +182,40 @@ def roughness_to_level(alpha, resolution: int, n_levels: int):
 
 
 # ------------------------------------------------------------------------------- lat-long helpers
-def _latlong_dirs(height, width, to_world, convention):
-    """Pixel directions of an H x W lat-long image in one of polgs.latlong's two layouts."""
+def _latlong_layout(convention, to_world):
+    """(directions(height, width), lookup(img, dirs)) of one of polgs.latlong's two lat-long layouts."""
     from . import latlong
 
     if convention == "polgs":
         if to_world is not None:
             raise ValueError("to_world applies to the 'mitsuba' lat-long convention only")
-        return latlong.latlong_directions(height=height, width=width)
+        return (lambda h, w: latlong.latlong_directions(height=h, width=w),
+                lambda img, d: latlong.latlong_lookup(img, d).astype(np.float64))
     if convention == "mitsuba":
-        return latlong.mitsuba_latlong_directions(height=height, width=width, to_world=to_world)
+        return (lambda h, w: latlong.mitsuba_latlong_directions(height=h, width=w, to_world=to_world),
+                lambda img, d: latlong.mitsuba_latlong_lookup(img, d, to_world=to_world))
     raise ValueError(f"unknown lat-long convention {convention!r}")
 
 
-def _latlong_sample(img, dirs, to_world, convention):
-    """Bilinear lookup of a lat-long image along world directions in one of polgs.latlong's layouts."""
-    from . import latlong
+# ---------------------------------------------------------------------------------- the activation
+def activate(raw, activation: Activation):
+    """The cube map's activation of raw texel values, numpy or Dr.Jit: "exp" (HDR radiance), "sigmoid"
+    (radiance in (0, 1), official) or "none"."""
+    if activation == "none":
+        return raw
+    if is_drjit(raw):
+        import drjit as dr
 
-    if convention == "polgs":
-        if to_world is not None:
-            raise ValueError("to_world applies to the 'mitsuba' lat-long convention only")
-        return latlong.latlong_lookup(img, dirs).astype(np.float64)
-    if convention == "mitsuba":
-        return latlong.mitsuba_latlong_lookup(img, dirs, to_world=to_world)
-    raise ValueError(f"unknown lat-long convention {convention!r}")
+        return dr.exp(raw) if activation == "exp" else sigmoid(raw)
+    return np.exp(raw) if activation == "exp" else expit(raw)
+
+
+def deactivate(values: np.ndarray, activation: Activation) -> np.ndarray:
+    """Raw values whose activation is `values` (numpy), clipped to the activation's range first: [1e-4,
+    1 - 1e-4] for the sigmoid, >= 1e-4 for exp."""
+    if activation == "sigmoid":
+        return inverse_sigmoid(values, 1e-4)
+    return np.log(np.maximum(values, 1e-4)) if activation == "exp" else values
 
 
 # ---------------------------------------------------------------------------------------- the map
@@ -217,8 +227,6 @@ class EnvironmentCubemap:
     and the built-in scenes' skies, which reach 100; the physically based lobe needs it because R+ is
     only 0.04 at normal incidence) or "none". dtype: "float32" (training) or "float64" (reference tests).
     """
-
-    lr: float = 0.05  # official Adam learning rate of the cube map
 
     def __init__(
         self,
@@ -282,8 +290,8 @@ class EnvironmentCubemap:
         img = np.asarray(img, np.float64)
         if img.ndim != 3 or img.shape[2] != 3:
             raise ValueError(f"lat-long image must be [H, W, 3], got {img.shape}")
-        vals = _latlong_sample(img, texel_directions(resolution), to_world, convention)
-        raw = inverse_sigmoid(vals, 1e-4) if activation == "sigmoid" else np.log(np.maximum(vals, 1e-4)) if activation == "exp" else vals
+        _, sample = _latlong_layout(convention, to_world)
+        raw = deactivate(sample(img, texel_directions(resolution)), activation)
         return cls(resolution, activation, texels=raw, dtype=dtype)
 
     def to_latlong(self, height: int = 256, width: int | None = None, to_world: np.ndarray | None = None,
@@ -295,7 +303,8 @@ class EnvironmentCubemap:
         import drjit as dr
 
         width = 2 * height if width is None else width
-        d = _latlong_dirs(height, width, to_world, convention).reshape(-1, 3)
+        directions, _ = _latlong_layout(convention, to_world)
+        d = directions(height, width).reshape(-1, 3)
         with dr.suspend_grad():
             v = self.lookup(self._Vec(d[:, 0], d[:, 1], d[:, 2]))
             out = np.stack([np.asarray(v[i].numpy()) for i in range(3)], -1)
@@ -304,9 +313,7 @@ class EnvironmentCubemap:
     def texel_values(self) -> np.ndarray:
         """Activated texel values [6, R, R, 3] (numpy)."""
         raw = self.texels.numpy().astype(np.float64).reshape(6, self.resolution, self.resolution, 3)
-        if self.activation == "exp":
-            return np.exp(raw)
-        return expit(raw) if self.activation == "sigmoid" else raw
+        return activate(raw, self.activation)
 
     # -- lookup
     def padded(self, values=None, tables=None):
@@ -323,14 +330,6 @@ class EnvironmentCubemap:
         g1 = dr.gather(self._Float, values, idx[1], corner)
         g2 = dr.gather(self._Float, values, idx[2], corner)
         return (g0 + g1 + g2) * w
-
-    def activate(self, raw):
-        """The activation of this map applied to raw values (Dr.Jit)."""
-        import drjit as dr
-
-        if self.activation == "exp":
-            return dr.exp(raw)
-        return sigmoid(raw) if self.activation == "sigmoid" else raw
 
     @property
     def n_levels(self) -> int:
@@ -359,7 +358,7 @@ class EnvironmentCubemap:
         import drjit as dr
 
         sizes, children, pads, _, _ = self._mip_tables()
-        level = self.activate(self.texels)
+        level = activate(self.texels, self.activation)
         out = [self.padded(level, pads[0])]
         for k in range(1, len(sizes)):
             c = children[k - 1]
@@ -369,7 +368,8 @@ class EnvironmentCubemap:
         return dr.concat(out)
 
     def _bilinear(self, tex, dirs, size, offset):
-        """Seamless bilinear lookup in padded faces of size `size` (Float [N]) starting at texel `offset`."""
+        """Seamless bilinear lookup in padded faces of size `size` (an int, or Float [N] per direction) starting
+        at texel `offset` (likewise): the raw interpolated values, no activation."""
         import drjit as dr
 
         m = self._m
@@ -410,39 +410,11 @@ class EnvironmentCubemap:
         b = self._bilinear(tex, dirs, dr.gather(self._Float, sizes, k1), dr.gather(m.UInt32, offsets, k1))
         return a * (1.0 - w1) + b * w1
 
-    def lookup(self, dirs, raw: bool = False):
-        """RGB radiance along world directions `dirs` (Array3f [N], any non-zero length) -> Array3f [N].
-
-        Differentiable w.r.t. `texels` and `dirs`. raw=True skips the activation.
-        """
-        import drjit as dr
-
-        m = self._m
-        R = self.resolution
-        P = R + 2
-        face, s, t = dir_to_face_st(dirs[0], dirs[1], dirs[2])
-        # continuous coordinates in the padded face, texel centres at integer + 0.5
-        u = (s + 1.0) * (0.5 * R) + 1.0 - 0.5
-        v = (t + 1.0) * (0.5 * R) + 1.0 - 0.5
-        c0f = dr.clip(dr.floor(dr.detach(u)), 0, R)
-        r0f = dr.clip(dr.floor(dr.detach(v)), 0, R)
-        fu = dr.clip(u - c0f, 0.0, 1.0)
-        fv = dr.clip(v - r0f, 0.0, 1.0)
-        c0 = m.UInt32(c0f)
-        r0 = m.UInt32(r0f)
-        base = face * (P * P) + r0 * P + c0
-        tex = self.padded()
-        V = self._Vec
-        t00 = dr.gather(V, tex, base)
-        t01 = dr.gather(V, tex, base + 1)
-        t10 = dr.gather(V, tex, base + P)
-        t11 = dr.gather(V, tex, base + P + 1)
-        val = (t00 * (1.0 - fu) + t01 * fu) * (1.0 - fv) + (t10 * (1.0 - fu) + t11 * fu) * fv
-        if raw or self.activation == "none":
-            return val
-        if self.activation == "exp":
-            return dr.exp(val)
-        return sigmoid(val)
+    def lookup(self, dirs):
+        """RGB radiance along world directions `dirs` (Array3f [N], any non-zero length) -> Array3f [N]:
+        seamless bilinear interpolation of the raw texels, then the activation (the official order).
+        Differentiable w.r.t. `texels` and `dirs`."""
+        return activate(self._bilinear(self.padded(), dirs, self.resolution, 0), self.activation)
 
     def specular(self, ray_d, normal, roughness=None):
         """L_r along reflect(d, n) for unit Array3f ray directions and normals [N].

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from polgs.envmap import dir_to_face_st
 from polgs.latlong import mitsuba_latlong_directions
 
 _KTX_MAGIC = b"\xabKTX 11\xbb\r\n\x1a\n"
@@ -72,18 +73,13 @@ def read_ktx_cubemap(path: str | Path) -> np.ndarray:
 
 
 def cube_lookup(faces: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Bilinear lookup of OpenGL-convention cube faces [6, N, N, C] in directions d [..., 3]."""
+    """Bilinear lookup of OpenGL-convention cube faces [6, N, N, C] in directions d [..., 3] (faces and
+    their (s, t) as polgs.envmap.dir_to_face_st: docs/conventions.md, "Cube maps")."""
     d = np.asarray(d, np.float64)
-    x, y, z = d[..., 0], d[..., 1], d[..., 2]
-    ax, ay, az = np.abs(x), np.abs(y), np.abs(z)
-    face = np.where((ax >= ay) & (ax >= az), np.where(x > 0, 0, 1),
-                    np.where(ay >= az, np.where(y > 0, 2, 3), np.where(z > 0, 4, 5)))
-    ma = np.choose(face, [ax, ax, ay, ay, az, az])
-    sc = np.choose(face, [-z, z, x, x, x, -x])
-    tc = np.choose(face, [-y, -y, z, -z, -y, -y])
+    face, sc, tc = dir_to_face_st(d[..., 0], d[..., 1], d[..., 2])  # the face table polgs learns in
     n = faces.shape[1]
-    s = (sc / ma + 1) * 0.5 * n - 0.5
-    t = (tc / ma + 1) * 0.5 * n - 0.5
+    s = (sc + 1) * 0.5 * n - 0.5
+    t = (tc + 1) * 0.5 * n - 0.5
     s0 = np.clip(np.floor(s), 0, n - 2).astype(int)
     t0 = np.clip(np.floor(t), 0, n - 2).astype(int)
     ws = np.clip(s - s0, 0, 1)[..., None]

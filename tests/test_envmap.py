@@ -52,6 +52,41 @@ def test_face_mapping_round_trip():
     assert np.array_equal(f * R * R + row * R + col, np.arange(6 * R * R))
 
 
+def _documented_face(d):
+    """docs/conventions.md, "Cube maps", written out: major axis the first largest |component| (x, y, z),
+    + face where that component is >= 0 (a zero counts as positive)."""
+    out = []
+    for v in d:
+        k = int(np.argmax(np.abs(v)))  # argmax keeps the first of equal values: x over y over z
+        out.append(2 * k + (0 if v[k] >= 0 else 1))
+    return np.array(out)
+
+
+def test_face_ties_follow_the_docs_in_polgs_and_in_polsynths_gt():
+    """Ties between axes, signed zeros and the zero direction: polgs's face choice (numpy and Dr.Jit) is the
+    documented rule, and polsynth's cube lookup (the GT environment from KTX faces) picks the same face."""
+    from polgs import backend
+    from polsynth.envmap import cube_lookup
+
+    signs = np.array([[a, b, c] for a in (1, -1) for b in (1, -1) for c in (1, -1)], float)
+    ties = np.concatenate([signs * w for w in ([1, 1, 0], [1, 0, 1], [0, 1, 1], [1, 1, 1], [1, 1, 0.5],
+                                              [0.5, 1, 1], [1, 0.5, 1], [0, 0, 1], [0, 1, 0], [1, 0, 0])])
+    ties = np.concatenate([ties, [[0.0, 0.0, 0.0], [-0.0, 0.0, 0.0], [-0.0, -0.0, -0.0], [-0.0, 0.0, -1.0]],
+                           np.random.default_rng(2).normal(size=(50, 3))])
+    want = _documented_face(ties)
+    assert set(want) == set(range(6))
+    f, s, t = E.dir_to_face_st(ties[:, 0], ties[:, 1], ties[:, 2])
+    np.testing.assert_array_equal(f, want)
+    assert np.isfinite(s).all() and np.isfinite(t).all()
+    assert f[-54] == 0 and s[-54] == 0 and t[-54] == 0  # the zero direction: the centre of +X
+    m = backend.ad()
+    fd, _, _ = E.dir_to_face_st(*(m.Float(ties[:, k].astype(np.float32)) for k in range(3)))
+    np.testing.assert_array_equal(np.asarray(fd), want)
+    # faces of constant, distinct values: the bilinear lookup returns the value of the face it picked
+    faces = np.broadcast_to(np.arange(6, dtype=np.float64)[:, None, None, None], (6, 4, 4, 1))
+    np.testing.assert_array_equal(cube_lookup(faces, ties)[:, 0], want)
+
+
 def test_padding_tables_are_neighbours():
     """Every pad texel's source is the texel nearest to it on the sphere among the other faces."""
     R = 6
