@@ -219,6 +219,11 @@ def test_same_seed_same_run_with_one_thread(tmp_path):
         dr.set_thread_count(old)
     a, b, c = (r.model.to_host() for r in runs)
     assert runs[0].model.n != 500  # densification ran
+    # one owner per parameter: the optimizer holds no values, its moments fit the owners' resized arrays
+    tr = runs[0]
+    assert all(st[0] is None for st in tr.opt.state.values())
+    assert {k: len(tr.opt.moments(k)[0]) * tr.opt.rows[k] for k in tr.opt.state} == \
+        {k: dr.width(v) for k, v in tr.params.items()}
     for k in a:
         assert a[k].shape == b[k].shape and np.array_equal(a[k], b[k]), k
     assert any(a[k].shape != c[k].shape or not np.array_equal(a[k], c[k]) for k in a)
