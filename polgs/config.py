@@ -32,6 +32,7 @@ class FitConfig:
     lambda_curv: float = 0.005  # normal smoothness (curvature) weight (official 0.005)
     lambda_opacity: float = 0.01  # per-surfel opacity regularizer pushing opacities to 0 or 1 (official 0.01)
     raster_lowpass: float = 0.3  # px² added to each surfel's projected covariance (3DGS's dilation; it widens silhouettes by ~1 px, docs/roundtrip.md "Depth bias")
+    lambda_distortion: float = 0.0  # 2DGS depth distortion (squared, in px²): pulls each ray's weights onto one depth (docs/roundtrip.md "Depth bias")
     lambda_opacity_entropy: float = 0.0  # mean binary entropy of the surfel opacities: translucent layers become opaque or vanish (docs/roundtrip.md "Depth bias")
     warmup: int = 1000  # iterations before L_pol and the specular lobe switch on (official 1000)
     eta: float | None = None  # refractive index of the pBRDF (None: the dataset's, else 1.5)
@@ -127,7 +128,7 @@ RULES: dict[str, tuple] = {
     # iterations 0: no training, the outputs of the initialization (tests/test_roundtrip.py uses it)
     "iterations": _int(0), "seed": _int(0), "backend": ("choice",), "use_pol": ("bool",),
     "lambda_pol": _num(0), "lambda_dssim": _num(0, 1), "lambda_mask": _num(0), "lambda_dn": _num(0),
-    "lambda_curv": _num(0), "lambda_opacity": _num(0), "lambda_opacity_entropy": _num(0), "raster_lowpass": _num(0, 10, lo_open=True), "warmup": _int(0), "eta": _num(1, 10, lo_open=True, none=True),
+    "lambda_curv": _num(0), "lambda_opacity": _num(0), "lambda_opacity_entropy": _num(0), "lambda_distortion": _num(0), "raster_lowpass": _num(0, 10, lo_open=True), "warmup": _int(0), "eta": _num(1, 10, lo_open=True, none=True),
     "detach_pol_colors": ("bool",), "n_init": _int(16), "hull_grid": _int(8, 1024), "env_resolution": _int(2, 4096),
     "lr_means": _num(0, lo_open=True), "lr_quats": _num(0), "lr_scales": _num(0), "lr_opacity": _num(0),
     "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),

@@ -219,7 +219,7 @@ class Trainer:
         act = self.model.activated()
         feats = surfel_features(act, self.cfg.roughness)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
-                           lowpass=self.cfg.raster_lowpass)
+                           lowpass=self.cfg.raster_lowpass, depth2=self.cfg.lambda_distortion > 0)
 
     def shade_view(self, dv: DeviceView, act, out, it: int | None = None) -> ViewRender:
         """Stage "shade": the pBRDF's Stokes images of view dv from its raster output (it: the iteration,

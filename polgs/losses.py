@@ -187,3 +187,17 @@ def opacity_entropy_loss(opacity, eps: float = 1e-6):
 
     a = dr.clip(opacity, eps, 1.0 - eps)
     return _mean(-(a * dr.log(a) + (1.0 - a) * dr.log(1.0 - a)))
+
+
+def depth_distortion_loss(alpha, depth, depth2, focal):
+    """2DGS's depth distortion in its squared form, in pixel footprints²: per pixel
+    sum_ij w_i w_j (z_i - z_j)² / 2 = alpha depth2 - depth² (alpha = sum w, depth = sum w z, depth2 =
+    sum w z², the rasterizer's outputs, flat Float [H*W]), divided by the squared pixel footprint
+    (z̄ / focal)² at the pixel's expected depth z̄ = depth / alpha (detached), mean over all pixels. Zero
+    when every ray's weight sits at one depth; a stack of translucent layers spread over k footprints
+    costs ~alpha² k² / 4 (docs/roundtrip.md, "Depth bias")."""
+    import drjit as dr
+
+    zbar = dr.detach(depth / dr.maximum(alpha, 1e-4))
+    var = dr.maximum(alpha * depth2 - depth * depth, 0.0)
+    return _mean(var * (focal * focal) / dr.maximum(zbar * zbar, 1e-4))

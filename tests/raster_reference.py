@@ -42,6 +42,7 @@ class ReferenceOutput:
     stopped: torch.Tensor  # [H, W] bool: the pixel ended early on the T < 1e-4 rule
     median_depth: torch.Tensor | None = None  # [H, W] depth where T first drops below 0.5 (0: never)
     median_ambiguous: torch.Tensor | None = None  # [H, W] bool: some T is near 0.5 (the median could flip)
+    depth2: torch.Tensor | None = None  # [H, W] sum_i w_i z_i² (the depth-distortion moment)
 
 
 def quat_to_rotmat(q: torch.Tensor) -> torch.Tensor:
@@ -140,6 +141,7 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
     amb = torch.zeros(H, W, dtype=torch.bool)
     F = torch.zeros(H, W, C, dtype=dt)
     D = torch.zeros(H, W, dtype=dt)
+    D2 = torch.zeros(H, W, dtype=dt)
     Nrm = torch.zeros(H, W, 3, dtype=dt)
     MD = torch.zeros(H, W, dtype=dt)
     crossed = torch.zeros(H, W, dtype=torch.bool)
@@ -171,6 +173,7 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
         wk = torch.where(ok, w, torch.zeros_like(w))
         F = F + wk[..., None] * features[i]
         D = D + wk * depth
+        D2 = D2 + wk * depth * depth
         Nrm = Nrm + wk[..., None] * pr["normal"][i]
         with torch.no_grad():
             cross = ok & ~crossed & (test_T < 0.5)
@@ -181,7 +184,7 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
     if background is not None:
         bg = torch.as_tensor(np.asarray(background, dtype=np.float64), dtype=dt).reshape(C)
         F = F + T[..., None] * bg
-    return ReferenceOutput(F, 1 - T, D, Nrm, pr["visible"], pr["radii"], amb, done, MD, amb | amb_md)
+    return ReferenceOutput(F, 1 - T, D, Nrm, pr["visible"], pr["radii"], amb, done, MD, amb | amb_md, D2)
 
 
 def render_reference_tiled(camera: Camera, means, quats, scales, opacities, features, tile: int = 8,

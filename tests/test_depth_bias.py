@@ -58,3 +58,81 @@ def test_the_trainer_renders_with_the_configured_lowpass(sphere, tmp_path):
         with dr.suspend_grad():
             cover.append(float(np.asarray(tr.render_view(tr.dev[0], 0).raster.alpha.array).sum()))
     assert cover[0] > cover[1] > 0
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_depth2_matches_the_reference_forward_and_backward(seed):
+    """render(..., depth2=True): sum w d² and its VJP (a random cotangent on depth2 and one on depth)
+    against the float64 torch reference; the other outputs are the same with and without it."""
+    import drjit as dr
+    import torch
+
+    from raster_reference import render_reference
+    from raster_scenes import random_scene, to_drjit, to_torch
+
+    m = B.ad()
+    cam, *arrs = random_scene(seed, n=24)
+    H, W = cam.height, cam.width
+    tin = to_torch(*arrs, grad=True)
+    ref = render_reference(cam, *tin)
+    keep = (~ref.ambiguous.numpy()).astype(np.float64)
+    rng = np.random.default_rng(seed)
+    c2, c1 = rng.normal(size=(H, W)) * keep, rng.normal(size=(H, W)) * keep
+    (torch.tensor(c2) * ref.depth2 + torch.tensor(c1) * ref.depth).sum().backward()
+    xs = to_drjit(*arrs, grad=True)
+    out = render(cam, *xs, depth2=True)
+    plain = render(cam, *to_drjit(*arrs))
+    np.testing.assert_array_equal(out.depth.numpy(), plain.depth.numpy())
+    np.testing.assert_array_equal(out.features.numpy(), plain.features.numpy())
+    ok = keep > 0
+    d2 = ref.depth2.detach().numpy()
+    assert np.abs(out.depth2.numpy() - d2)[ok].max() <= 1e-4 * (1 + np.abs(d2).max())
+    assert d2[ok].max() > 1.0  # the scene covers pixels
+    lf = dr.sum(m.TensorXf(c2.astype(np.float32)) * out.depth2, axis=None) + \
+        dr.sum(m.TensorXf(c1.astype(np.float32)) * out.depth, axis=None)
+    dr.backward(lf)
+    for name, x, t in zip(("means", "quats", "scales", "opacities"), xs, tin):
+        g = np.asarray(dr.grad(x).numpy(), np.float64)
+        g = g.T if g.ndim == 2 else g
+        gr = t.grad.numpy()
+        rel = np.linalg.norm(g - gr) / max(np.linalg.norm(gr), 1e-12)
+        assert rel <= 2e-3, f"{name}: relative VJP error {rel:.3g}"
+
+
+def test_depth_distortion_is_the_pairwise_spread_in_footprints():
+    """Two weights per pixel at z and z + k footprints: alpha depth2 - depth² = w1 w2 (Δz)², so the loss
+    reads w1 w2 k² (footprints²); one depth costs nothing; gradients are finite."""
+    import drjit as dr
+
+    from polgs import losses as L
+
+    m = B.ad()
+    f, z, k = 50.0, 2.0, 3.0
+    w1, w2 = 0.6, 0.3
+    dz = k * z / f
+    alpha = m.Float(np.full(4, w1 + w2, np.float32))
+    depth = m.Float(np.full(4, w1 * z + w2 * (z + dz), np.float32))
+    depth2 = m.Float(np.full(4, w1 * z * z + w2 * (z + dz) ** 2, np.float32))
+    zbar = (w1 * z + w2 * (z + dz)) / (w1 + w2)
+    want = w1 * w2 * dz * dz * f * f / zbar ** 2
+    got = float(L.depth_distortion_loss(alpha, depth, depth2, m.Float(f))[0])
+    assert got == pytest.approx(want, rel=1e-3) and want == pytest.approx(w1 * w2 * k * k, rel=0.1)
+    flat = L.depth_distortion_loss(alpha, m.Float(np.full(4, (w1 + w2) * z, np.float32)),
+                                   m.Float(np.full(4, (w1 + w2) * z * z, np.float32)), m.Float(f))
+    assert abs(float(flat[0])) < 1e-5
+    dr.enable_grad(depth2)
+    dr.backward(L.depth_distortion_loss(alpha, depth, depth2, m.Float(f)))
+    g = dr.grad(depth2).numpy()
+    assert np.isfinite(g).all() and (g > 0).all()
+
+
+def test_the_trainer_steps_with_the_distortion_term(sphere, tmp_path):
+    """--lambda-distortion > 0: the step renders depth2 and logs the term (> 0 on the seeded hull)."""
+    from polgs.config import FitConfig
+    from polgs.fit import Trainer
+
+    cfg = FitConfig(iterations=2, n_init=300, hull_grid=32, env_resolution=8, warmup=1, lambda_distortion=0.01)
+    tr = Trainer(sphere, tmp_path / "run", cfg, progress=False)
+    st = tr.step(0)
+    d = float(st.terms["distortion"].array[0]) if hasattr(st.terms["distortion"], "array") else float(st.terms["distortion"][0])
+    assert np.isfinite(st.loss) and d > 0

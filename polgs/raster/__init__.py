@@ -31,6 +31,9 @@ Outputs (``RenderOutput``), every field differentiable w.r.t. every input throug
                                   NOT normalized (neither by alpha nor to unit length)
     meta      RenderMeta          radii [N] (Float pixels, 0 = culled), visible [N] (Bool),
                                   ``mean2d_grad_norm()`` after dr.backward (densification statistic)
+    depth2    TensorXf [H, W]     sum_i w_i z_i(pixel)², only with render(..., depth2=True) (None
+                                  otherwise): with alpha and depth it gives the depth distortion
+                                  sum_ij w_i w_j (z_i - z_j)² / 2 = alpha depth2 - depth²
 
 with w_i = alpha_i * T_i, T_i = prod_{j<i} (1 - alpha_j) over the surfels that contributed to the
 pixel, front to back by centre depth.
@@ -126,6 +129,7 @@ class RenderOutput:
     depth: object  # TensorXf [H, W], alpha-weighted sum (not normalized)
     normal: object  # TensorXf [H, W, 3], alpha-weighted sum of world normals (not normalized)
     meta: RenderMeta
+    depth2: object = None  # TensorXf [H, W], sum w_i d_i² (render(..., depth2=True) only)
 
     def normalized_depth(self, eps: float = 1e-6):
         """depth / max(alpha, eps) (expected depth of the visible surface)."""
@@ -212,9 +216,10 @@ class _Sink:
 
 
 def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, background=None,
-              meta: RenderMeta | None = None):
+              meta: RenderMeta | None = None, depth2: bool = False):
     """Composite the binned surfels (dr.CustomOp). Returns TensorXf (features [H,W,C], alpha [H,W],
-    depth [H,W], normal [H,W,3]); see the module docstring for the definitions."""
+    depth [H,W], normal [H,W,3]) and with `depth2` also sum w_i d_i² [H,W] (the second depth moment of
+    the depth-distortion loss, differentiable like the depth); see the module docstring."""
     from ._kernels import RasterOp
 
     m = _b.ad()
@@ -231,6 +236,8 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
         fill = np.broadcast_to(bg_np.astype(np.float32), (H, W, C)).copy()
         feats = m.TensorXf(fill) if C > 0 else dr.zeros(m.TensorXf, (H, W, 0))
         out = [feats, dr.zeros(m.TensorXf, (H, W)), dr.zeros(m.TensorXf, (H, W)), dr.zeros(m.TensorXf, (H, W, 3))]
+        if depth2:
+            out.append(dr.zeros(m.TensorXf, (H, W)))
         if N > 0:
             # keep every output connected to every input (with zero derivative), so dr.backward works
             # on a view where nothing is visible
@@ -242,14 +249,15 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
             z = z * dr.opaque(m.Float, 0.0)  # opaque: a literal 0 would be folded away with the edge
             out = [o + z for o in out]
         return tuple(out)
-    f, a, d, n = dr.custom(RasterOp, proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal,
-                           features.array, C, bins, cam, bg, _Sink(meta))
+    f, a, d, n, *d2 = dr.custom(RasterOp, proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal,
+                                features.array, C, bins, cam, bg, _Sink(meta), depth2)
     ft = m.TensorXf(f, (H, W, C)) if C > 0 else dr.zeros(m.TensorXf, (H, W, 0))
-    return (ft, m.TensorXf(a, (H, W)), m.TensorXf(d, (H, W)), m.TensorXf(n, (H, W, 3)))
+    return (ft, m.TensorXf(a, (H, W)), m.TensorXf(d, (H, W)), m.TensorXf(n, (H, W, 3))) + \
+        tuple(m.TensorXf(x, (H, W)) for x in d2)
 
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
-           near: float = 0.2, cull: str = "ellipse", lowpass: float = LOWPASS) -> RenderOutput:
+           near: float = 0.2, cull: str = "ellipse", lowpass: float = LOWPASS, depth2: bool = False) -> RenderOutput:
     """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
     m = _b.ad()
     N, C = _validate(means, quats, scales, opacities, features)
@@ -260,8 +268,8 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
         empty.opacity = m.Float()
         ntx, nty, _, _ = cam.layout.counts(cam.width, cam.height)
         none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout)
-        f, a, d, n = rasterize(empty, none, cam, features, background, meta)
-        return RenderOutput(f, a, d, n, meta)
+        f, a, d, n, *d2 = rasterize(empty, none, cam, features, background, meta, depth2)
+        return RenderOutput(f, a, d, n, meta, *d2)
     proj = project(cam, means, quats, scales, opacities, lowpass)
     # evaluate once: binning, packing and the AD graph all read these
     dr.eval(proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, proj.depth, proj.radius,
@@ -269,5 +277,5 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
     bins = bin_tiles(proj, cam, cull)
     meta = RenderMeta(radii=proj.radius, visible=proj.visible, width=cam.width, height=cam.height,
                       n_entries=bins.n_entries, projected=proj, bins=bins, cam=cam)
-    f, a, d, n = rasterize(proj, bins, cam, features, background, meta)
-    return RenderOutput(f, a, d, n, meta)
+    f, a, d, n, *d2 = rasterize(proj, bins, cam, features, background, meta, depth2)
+    return RenderOutput(f, a, d, n, meta, *d2)

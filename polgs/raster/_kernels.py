@@ -149,8 +149,9 @@ def _entries_left(end):
     return cond
 
 
-def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
-    """Front-to-back compositing. Returns image buffers and the state the backward pass needs."""
+def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg, depth2: bool = False):
+    """Front-to-back compositing. Returns image buffers (with `depth2` also sum w_i d_i², the second depth
+    moment behind the depth-distortion loss) and the state the backward pass needs."""
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
     W, H = cam.width, cam.height
@@ -192,8 +193,10 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
                 w = ws[k]
                 d, _ = _surfel_depth(g1, g2, pk["rx"], pk["ry"])
                 D, N0, N1, N2, *fa = acc[k]
-                out.append([D + w * d, N0 + w * g3.x, N1 + w * g3.y, N2 + w * g3.z] +
-                           [a + w * fc for a, fc in zip(fa, f)])
+                row = [D + w * d, N0 + w * g3.x, N1 + w * g3.y, N2 + w * g3.z] + [a + w * fc for a, fc in zip(fa, f)]
+                if depth2:  # the last accumulator (after the C features): sum w d²
+                    row.append(fa[C] + w * (d * d))
+                out.append(row)
             return (out,)
 
         acc = [st[3:] for st in S]
@@ -202,9 +205,10 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
         return i + 1, S
 
     zero = Fl(0)
-    S0 = [[Fl(1.0), ~pk["inside"], U(start)] + [zero] * (4 + C) for pk in pixs]
+    S0 = [[Fl(1.0), ~pk["inside"], U(start)] + [zero] * (4 + C + depth2) for pk in pixs]
     _, S = dr.while_loop(state=(U(start), S0), cond=cond, body=body)
 
+    out_d2 = dr.zeros(Fl, H * W) if depth2 else None
     out_f = dr.zeros(Fl, max(H * W * C, 1))
     out_a = dr.zeros(Fl, H * W)
     out_d = dr.zeros(Fl, H * W)
@@ -218,6 +222,8 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
         for k in range(K):
             T, _, last, D, N0, N1, N2, *acc = S[k]
             a = inside[k]
+            if depth2:
+                dr.scatter(out_d2, acc[C], pix[k], active=a)
             for c in range(C):
                 dr.scatter(out_f, acc[c] + T * bg[c], pix[k] * C + c, active=a)
             dr.scatter(out_a, 1.0 - T, pix[k], active=a)
@@ -230,9 +236,10 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg):
 
     fused(tile >= 0, write, [pk["pix"] for pk in pixs], [pk["tm"] for pk in pixs],
            [pk["inside"] for pk in pixs], S)
+    outs = (out_f, out_a, out_d, out_n) + ((out_d2,) if depth2 else ())
     with vector_gathers():
-        dr.eval(out_f, out_a, out_d, out_n, T_fin, last_all, tile_last)
-    return (out_f, out_a, out_d, out_n), (T_fin, last_all, tile_last)
+        dr.eval(*outs, T_fin, last_all, tile_last)
+    return outs, (T_fin, last_all, tile_last)
 
 
 def surface_probe_kernel(G, bins: Bins, cam: CameraParams, level: float = 0.5):
@@ -313,7 +320,8 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
     T_fin, last_all, tile_last = saved
-    gF, gA, gD, gN = grads
+    gF, gA, gD, gN = grads[:4]
+    gD2 = grads[4] if len(grads) > 4 else None
     K = cam.layout.k_bwd
     V = _grad_width(C)
     tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
@@ -328,6 +336,7 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
         pk["gf"] = [dr.gather(Fl, gF, pix * C + c, active=inside) for c in range(C)]
         pk["ga"] = dr.gather(Fl, gA, pix, active=inside)
         pk["gd"] = dr.gather(Fl, gD, pix, active=inside)
+        pk["gd2"] = dr.gather(Fl, gD2, pix, active=inside) if gD2 is not None else None
         pk["gn"] = [dr.gather(Fl, gN, pix * 3 + j, active=inside) for j in range(3)]
         gR0 = Fl(0)
         for c in range(C):
@@ -374,6 +383,10 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
                 gv = pk["ga"] + pk["gd"] * d + pk["gn"][0] * g3.x + pk["gn"][1] * g3.y + pk["gn"][2] * g3.z
                 for c in range(C):
                     gv = gv + pk["gf"][c] * f[c]
+                gdd = pk["gd"]  # dL/dd per unit weight: from D, and with depth2 from sum w d² (2 d)
+                if pk["gd2"] is not None:
+                    gv = gv + pk["gd2"] * (d * d)
+                    gdd = gdd + 2.0 * d * pk["gd2"]
                 da = dr.select(ok, Ti * (gv - gRs[k]), 0.0)
                 gRs[k] = dr.select(ok, alpha * gv + (1.0 - alpha) * gRs[k], gRs[k])
                 Ts[k] = dr.select(ok, Ti, Ts[k])
@@ -382,7 +395,7 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
                 gn0 = gn0 + w * pk["gn"][0]
                 gn1 = gn1 + w * pk["gn"][1]
                 gn2 = gn2 + w * pk["gn"][2]
-                dinv = -(d * d) * (w * pk["gd"])
+                dinv = -(d * d) * (w * gdd)
                 dm = dr.select(clamped, 0.0, dinv)
                 gq = gq + dr.select(clamped, dinv, 0.0)
                 gm0 = gm0 + dm * pk["rx"]
@@ -417,14 +430,14 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
 class RasterOp(dr.CustomOp):
     """Forward: composite; backward: back-to-front gradients. Inputs are per-surfel screen data."""
 
-    def eval(self, xy, conic, opacity, plane, qmin, normal, feats, C, bins, cam, bg, meta):
+    def eval(self, xy, conic, opacity, plane, qmin, normal, feats, C, bins, cam, bg, meta, depth2=False):
         m = _b.ad()
-        self.C, self.bins, self.cam, self.bg, self.meta = C, bins, cam, bg, meta
+        self.C, self.bins, self.cam, self.bg, self.meta, self.depth2 = C, bins, cam, bg, meta, depth2
         self.N = dr.width(opacity)
         self.G, self.F = pack(xy, conic, opacity, plane, qmin, normal, feats, C, bins.rank_of)
         dr.eval(self.G, self.F)
         self.GE = per_entry(self.G, bins.ids)
-        outs, self.saved = forward_kernel(self.GE, self.F, C, bins, cam, bg)
+        outs, self.saved = forward_kernel(self.GE, self.F, C, bins, cam, bg, depth2)
         return outs
 
     def forward(self):
@@ -436,7 +449,7 @@ class RasterOp(dr.CustomOp):
         grads = self.grad_out()
         W, H, C = self.cam.width, self.cam.height, self.C
         # unused outputs may come back as scalar literals: broadcast them to full buffers
-        sizes = (H * W * C, H * W, H * W, H * W * 3)
+        sizes = (H * W * C, H * W, H * W, H * W * 3) + ((H * W,) if self.depth2 else ())
         grads = tuple(g if dr.width(g) == s else dr.zeros(m.Float, max(s, 1)) + g for g, s in zip(grads, sizes))
         dB = backward_kernel(self.GE, self.N, self.F, C, self.bins, self.cam, self.bg, self.saved, grads)
         V = _grad_width(C)
