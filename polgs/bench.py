@@ -160,10 +160,6 @@ def write_tables(out: Path, rows: list[dict], options: dict) -> None:
 
 def run_bench(args) -> int:
     """The `polgs bench` command (args: polgs.cli.Bench)."""
-    import sys
-
-    from .executor import ExecutorError, Unit, list_files, pack_files, ray_init, run_units, unpack_files
-
     from .commandline import UsageError
 
     for name, v in (("--workers", args.workers), ("--threads", args.threads), ("--points", args.points)):
@@ -182,6 +178,18 @@ def run_bench(args) -> int:
     default = FitConfig().to_json()
     changed = {k: v for k, v in fit_options.items() if v != default.get(k)}
     datasets = find_datasets(root)
+    from .folderlock import held
+
+    with held(out, "polgs bench", what="bench folder"):
+        return _bench_locked(args, root, out, datasets, fit_options, changed)
+
+
+def _bench_locked(args, root: Path, out: Path, datasets, fit_options: dict, changed: dict) -> int:
+    """run_bench with the bench folder locked."""
+    import sys
+
+    from .executor import ExecutorError, Unit, list_files, pack_files, ray_init, run_units, unpack_files
+
     try:
         (out / "runs").mkdir(parents=True, exist_ok=True)
     except OSError as e:

@@ -191,19 +191,28 @@ def _check_optional_dependencies(cfg: FitConfig) -> None:
 
 
 def cmd_fit(args: Fit) -> int:
-    """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too)."""
-    from . import runinfo
-    from .fit import Trainer
-    from .outputs import write_outputs
+    """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too). Every input is
+    opened and checked before the run folder is locked (polgs/folderlock.py) and prepared (emptied by
+    --force): a mistyped dataset never costs the old run (docs/guarantees.md)."""
+    from .folderlock import held
 
     out = Path(args.output)
     cfg = args.config
     _refuse_contradictions(args)
     _check_optional_dependencies(cfg)
+    ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
+    with held(out, "polgs fit", what="run folder"):
+        return _fit_locked(args, ds, out, cfg)
+
+
+def _fit_locked(args: Fit, ds, out: Path, cfg: FitConfig) -> int:
+    from . import runinfo
+    from .fit import Trainer
+    from .outputs import write_outputs
+
     if not cfg.resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
         runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
-    ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, progress=not args.quiet)
     if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
@@ -316,10 +325,11 @@ def main(argv=None) -> int:
     """polgs's exit status and error lines follow polgs/commandline.py (POLGS_DEBUG=1 shows tracebacks)."""
     from .backend import BackendError
     from .fit import TrainingError, TrainingInterrupted
+    from .folderlock import LockError
 
     argv = list(sys.argv[1:] if argv is None else argv)
     prog = "polgs" + (f" {argv[0]}" if argv and argv[0] in COMMANDS else "")
-    return run(prog, _dispatch, argv, debug_env="POLGS_DEBUG", failures=(DatasetError, TrainingError, BackendError),
+    return run(prog, _dispatch, argv, debug_env="POLGS_DEBUG", failures=(DatasetError, TrainingError, BackendError, LockError),
                interrupted=(TrainingInterrupted,))
 
 

@@ -291,11 +291,14 @@ def _is_within(a: Path, b: Path) -> bool:
 def prepare_output(out: str | os.PathLike, force: bool, inputs: tuple = (), what: str = "output folder",
                    hint: str = "") -> Path:
     """Make `out` an empty, writable folder: a non-empty one is refused unless `force`, which empties it
-    (refused when it is or holds an input, the working directory or the home folder)."""
+    (refused when it is or holds an input, the working directory or the home folder). Lock files
+    (polgs/folderlock.py) do not count and stay: the caller holds the folder's lock first."""
+    from .folderlock import is_lock_file
+
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise DatasetError(f"{what} {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()):
+    if out.is_dir() and any(not is_lock_file(p.name) for p in out.iterdir()):
         if not force:
             raise DatasetError(f"{what} {out} is not empty; choose a new folder, {hint}or pass --force to empty "
                                "it first")
@@ -305,6 +308,8 @@ def prepare_output(out: str | os.PathLike, force: bool, inputs: tuple = (), what
             if _is_within(g, r):
                 raise DatasetError(f"--force would empty {out}, which holds {g}; choose another {what}")
         for p in out.iterdir():
+            if is_lock_file(p.name):  # this command's own lock (polgs/folderlock.py)
+                continue
             if p.is_dir() and not p.is_symlink():
                 shutil.rmtree(p)
             else:

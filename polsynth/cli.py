@@ -116,10 +116,13 @@ def cmd_suite(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     """polsynth's exit status and error lines follow polgs/commandline.py (POLSYNTH_DEBUG=1 shows tracebacks)."""
     args = build_parser().parse_args(argv)
+    from polgs.folderlock import LockError
+
     from .scene import SceneError
     from .suite import SuiteError
 
-    return run("polsynth", args.func, args, debug_env="POLSYNTH_DEBUG", failures=(SceneError, SuiteError, DatasetError),
+    return run("polsynth", args.func, args, debug_env="POLSYNTH_DEBUG",
+               failures=(SceneError, SuiteError, DatasetError, LockError),
                interrupt_note="interrupted; rerun the same command to resume")
 
 
@@ -189,8 +192,10 @@ def _check_config(root: Path, config: dict) -> None:
 
 def _has_content(folder: Path) -> bool:
     """Anything in `folder` besides an empty views/ (which a first run creates before its polsynth.json)."""
+    from polgs.folderlock import is_lock_file
+
     for p in folder.iterdir():
-        if not (p.name == "views" and p.is_dir() and not any(p.iterdir())):
+        if not (is_lock_file(p.name) or p.name == "views" and p.is_dir() and not any(p.iterdir())):
             return True
     return False
 
@@ -258,6 +263,14 @@ def cmd_render(args) -> int:
     }
     if model:
         config["camera"] = {"type": "sensor", **model.to_json()}
+    from polgs.folderlock import held
+
+    with held(out, "polsynth", span=(a, b), what="dataset folder"):  # shards of other views may run beside
+        return _render_locked(args, loaded, plan, config, model, out, a, b, t0)
+
+
+def _render_locked(args, loaded, plan, config: dict, model, out: Path, a: int, b: int, t0: float) -> int:
+    n, W, H = len(plan.cameras), plan.cameras[0].width, plan.cameras[0].height
     writer = DatasetWriter(out, colors=("Y",) if "mono" in args.variant else ("R", "G", "B"))
     _check_config(out, config)
     names = [f"{i:04d}" for i in range(n)]

@@ -589,9 +589,19 @@ def _store_returned(out: Path, entry: Entry, files: dict) -> None:
 
 def run_suite(suite_path, out, executor="local", workers=None, threads=None, address=None, shared_fs=False,
               retries=2, views_per_unit=None, progress=True, dry_run=False) -> int:
-    from polgs.executor import ExecutorError, Unit, run_units
+    from polgs.folderlock import held
 
     out = Path(out)
+    load_suite(suite_path)  # a bad suite file is refused before OUT is created and locked
+    with held(out, "polsynth suite", what="suite folder"):
+        return _run_suite_locked(suite_path, out, executor, workers, threads, address, shared_fs, retries,
+                                 views_per_unit, progress, dry_run)
+
+
+def _run_suite_locked(suite_path, out: Path, executor, workers, threads, address, shared_fs, retries,
+                      views_per_unit, progress, dry_run) -> int:
+    from polgs.executor import ExecutorError, Unit, run_units
+
     header, entries = expand(suite_path, out)
     vpu = views_per_unit or header["views_per_unit"]
     if vpu < 1:

@@ -1,0 +1,168 @@
+"""What polgs guarantees on the run side (issue 23; docs/guarantees.md), each case through the CLI in a real
+subprocess: one writer per folder (two processes), --force only after the inputs open, bad and absurd option
+values refused up front, SIGTERM/SIGINT end as Ctrl-C. Tiny data: the analytic sphere at 32², 4 views."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+from analytic_scene import make_sphere_dataset
+from polsynth_helpers import DIFFUSE_PPLASTIC, sphere_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8",
+        "--mesh", "none", "--checkpoint-every", "1", "--log-every", "1", "--quiet"]
+SMALL = ["--views", "2", "--width", "16", "--height", "16", "--spp", "1"]
+ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), str(ROOT / "tests"), os.environ.get("PYTHONPATH", "")])}
+ENV.pop("POLGS_DEBUG", None)
+ENV.pop("POLSYNTH_DEBUG", None)
+
+
+def cmd(prog: str, *args) -> list[str]:
+    return [sys.executable, "-m", f"{prog}.cli", *map(str, args)]
+
+
+def run(prog: str, *args, timeout=300):
+    return subprocess.run(cmd(prog, *args), capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+
+
+def one_line_error(r, rc: int, *needles: str) -> str:
+    """rc as expected, exactly one error line on stderr holding every needle, no traceback."""
+    assert r.returncode == rc, (r.returncode, r.stderr)
+    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    for n in needles:
+        assert n in lines[0], (n, lines[0])
+    return lines[0]
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("guards")
+    make_sphere_dataset(root / "A", n_views=4, size=32)
+    return root
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    return sphere_scene(tmp_path_factory.mktemp("scene") / "s.xml", DIFFUSE_PPLASTIC)
+
+
+class Holder:
+    """Another process holding a folder's lock (polgs/folderlock.py) until it is told to go or killed."""
+
+    def __init__(self, folder: Path, span=None):
+        code = textwrap.dedent(f"""
+            import sys
+            from polgs.folderlock import held
+            with held({str(folder)!r}, "holder", span={span!r}):
+                print("locked", flush=True)
+                sys.stdin.readline()
+        """)
+        self.p = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  text=True, env=ENV)
+        assert self.p.stdout.readline().strip() == "locked"
+        self.pid = self.p.pid
+
+    def release(self):
+        self.p.communicate("go\n", timeout=60)
+        assert self.p.returncode == 0
+
+    def kill(self):
+        self.p.kill()
+        self.p.wait()
+
+
+# ---------------------------------------------------------------------------- one writer per folder (item 2)
+def test_a_paused_fit_holds_its_run_folder(data, tmp_path):
+    run_dir = tmp_path / "run"
+    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY[:-1], "--iterations", "150"),
+                         stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    t0 = time.time()
+    while not (run_dir / "checkpoint.npz").is_file() and time.time() - t0 < 120 and p.poll() is None:
+        time.sleep(0.05)
+    os.kill(p.pid, signal.SIGSTOP)  # a first fit, paused mid-run
+    try:
+        for extra in ([], ["--force"], ["--resume"]):
+            r = run("polgs", "fit", data / "A", "-o", run_dir, *TINY, *extra)
+            one_line_error(r, 1, f"run folder {run_dir} is in use by pid {p.pid}")
+    finally:
+        os.kill(p.pid, signal.SIGCONT)
+    _, err = p.communicate(timeout=300)
+    assert p.returncode == 0 and "polgs fit: done" in err, err
+    its = [json.loads(ln)["iteration"] for ln in (run_dir / "log.jsonl").read_text().splitlines()]
+    assert its == list(range(1, 151))  # one run's lines only
+    assert not (run_dir / ".polgs-lock").exists()  # released at the end
+
+
+def test_a_stale_lock_is_taken_over(data, tmp_path):
+    run_dir = tmp_path / "run"
+    h = Holder(run_dir)
+    h.kill()  # SIGKILL: the lock file stays, its holder is gone
+    assert json.loads((run_dir / ".polgs-lock").read_text())["pid"] == h.pid
+    r = run("polgs", "fit", data / "A", "-o", run_dir, *TINY)
+    assert r.returncode == 0, r.stderr
+    assert f"took over the stale lock {run_dir / '.polgs-lock'} (held by pid {h.pid}" in r.stderr
+    assert not (run_dir / ".polgs-lock").exists()
+
+
+def test_a_lock_of_another_host_is_refused_with_the_file_to_remove(data, tmp_path):
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    (run_dir / ".polgs-lock").write_text(json.dumps({"pid": 1, "host": "elsewhere", "start": 1}))
+    r = run("polgs", "fit", data / "A", "-o", run_dir, *TINY)
+    one_line_error(r, 1, "in use by pid 1 on host elsewhere", f"remove {run_dir / '.polgs-lock'}")
+
+
+def test_bench_suite_and_render_refuse_a_held_folder(data, scene, tmp_path):
+    bench = tmp_path / "bench"
+    h = Holder(bench)
+    try:
+        one_line_error(run("polgs", "bench", data, "-o", bench, *TINY[:-1]), 1,
+                       f"bench folder {bench} is in use by pid {h.pid}")
+    finally:
+        h.release()
+    suite = tmp_path / "suite.toml"
+    suite.write_text('name = "t"\n[render]\nwidth = 16\nheight = 16\nspp = 1\n[rig]\nviews = 2\n'
+                     '[[scenes]]\nfamily = "blob"\n[[materials]]\nname = "p"\ntype = "pplastic"\n'
+                     '[[environments]]\nprocedural = "sky"\n')
+    out = tmp_path / "suite"
+    h = Holder(out)
+    try:
+        one_line_error(run("polsynth", "suite", suite, "-o", out, "--dry-run"), 1,
+                       f"suite folder {out} is in use by pid {h.pid}")
+        assert sorted(p.name for p in out.iterdir()) == [".polgs-lock"]  # nothing written
+    finally:
+        h.release()
+    ds = tmp_path / "ds"
+    h = Holder(ds, span=(1, 2))  # a shard rendering view 1
+    try:
+        one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL), 1,
+                       f"dataset folder {ds} is in use by pid {h.pid}")
+        r = run("polsynth", "render", scene, "-o", ds, *SMALL, "--views-range", "0:1")  # the other shard
+        assert r.returncode == 0 and "1 of 2 views remain" in r.stderr, r.stderr
+    finally:
+        h.release()
+    r = run("polsynth", "render", scene, "-o", ds, *SMALL)
+    assert r.returncode == 0 and "dataset complete" in r.stderr, r.stderr
+    assert not list(ds.glob(".polgs-lock*"))
+
+
+# ---------------------------------------------------------------------------- --force after the inputs (item 3)
+def test_force_with_a_mistyped_dataset_keeps_the_old_run(data, tmp_path):
+    run_dir = tmp_path / "run"
+    assert run("polgs", "fit", data / "A", "-o", run_dir, *TINY).returncode == 0
+    before = sorted(p.relative_to(run_dir) for p in run_dir.rglob("*"))
+    r = run("polgs", "fit", data / "typo", "-o", run_dir, *TINY, "--force")
+    one_line_error(r, 1, str(data / "typo"))
+    assert sorted(p.relative_to(run_dir) for p in run_dir.rglob("*")) == before
+    assert (run_dir / "checkpoint.npz").is_file()
