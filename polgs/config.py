@@ -124,24 +124,40 @@ def _num(lo=None, hi=None, lo_open=False, none=False):
     return ("float", lo, hi, none, lo_open)
 
 
+# Upper bounds: past them a value is a typo, not a plan (docs/guarantees.md, "Limits"); the sizes that
+# decide memory (n_init, hull_grid, env_resolution, mesh_resolution, the images) are also checked against the
+# machine's memory before the work starts (polgs/limits.py).
+MAX_ITERATIONS = 10_000_000  # iterations and every schedule in iterations (> a week of a fit at ~15 it/s)
+MAX_SEED = 2**32 - 1  # seeds are 32-bit (numpy and Dr.Jit generators)
+MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices
+MAX_LAMBDA = 1e3  # loss weights (the defaults are <= 5)
+MAX_LR = 1.0  # Adam learning rates (lr_means × the scene's extent): a step of 1 moves a value by ~1
+_IT = _int(0, MAX_ITERATIONS)
+_W = _num(0, MAX_LAMBDA)
+_LR = _num(0, MAX_LR)
+
 RULES: dict[str, tuple] = {
     # iterations 0: no training, the outputs of the initialization (tests/test_roundtrip.py uses it)
-    "iterations": _int(0), "seed": _int(0), "backend": ("choice",), "use_pol": ("bool",),
-    "lambda_pol": _num(0), "lambda_dssim": _num(0, 1), "lambda_mask": _num(0), "lambda_dn": _num(0),
-    "lambda_curv": _num(0), "lambda_opacity": _num(0), "lambda_opacity_entropy": _num(0), "lambda_distortion": _num(0), "raster_lowpass": _num(0, 10, lo_open=True), "warmup": _int(0), "eta": _num(1, 10, lo_open=True, none=True),
-    "detach_pol_colors": ("bool",), "n_init": _int(16), "hull_grid": _int(8, 1024), "env_resolution": _int(2, 4096),
-    "lr_means": _num(0, lo_open=True), "lr_quats": _num(0), "lr_scales": _num(0), "lr_opacity": _num(0),
-    "lr_color": _num(0), "lr_env": _num(0), "densify": ("densify",), "mesh": ("choice",),
-    "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1), "log_every": _int(1), "resume": ("bool",),
-    "lobe": ("choice",), "env_activation": ("choice",), "pol_loss": ("choice",), "lambda_aop": _num(0),
-    "aop_branch": ("choice",), "aop_dop_min": _num(0, 1), "lambda_mask_bce": _num(0), "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True), "mesh_depth": ("choice",), "lr_roughness": _num(0),
+    "iterations": _IT, "seed": _int(0, MAX_SEED), "backend": ("choice",), "use_pol": ("bool",),
+    "lambda_pol": _W, "lambda_dssim": _num(0, 1), "lambda_mask": _W, "lambda_dn": _W,
+    "lambda_curv": _W, "lambda_opacity": _W, "lambda_opacity_entropy": _W, "lambda_distortion": _W,
+    "raster_lowpass": _num(0, 10, lo_open=True), "warmup": _IT, "eta": _num(1, 10, lo_open=True, none=True),
+    "detach_pol_colors": ("bool",), "n_init": _int(16, MAX_COUNT), "hull_grid": _int(8, 1024),
+    "env_resolution": _int(2, 4096), "lr_means": _num(0, MAX_LR, lo_open=True), "lr_quats": _LR, "lr_scales": _LR,
+    "lr_opacity": _LR, "lr_color": _LR, "lr_env": _LR, "densify": ("densify",), "mesh": ("choice",),
+    "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1, MAX_ITERATIONS),
+    "log_every": _int(1, MAX_ITERATIONS), "resume": ("bool",), "lobe": ("choice",), "env_activation": ("choice",),
+    "pol_loss": ("choice",), "lambda_aop": _W, "aop_branch": ("choice",), "aop_dop_min": _num(0, 1),
+    "lambda_mask_bce": _W, "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True),
+    "mesh_depth": ("choice",), "lr_roughness": _LR,
 }
 DENSIFY_RULES: dict[str, tuple] = {
-    "start": _int(0), "stop": _int(0, none=True), "interval": _int(1), "grad_threshold": _num(0),
-    "percent_dense": _num(0, lo_open=True), "min_opacity": _num(0, 1), "max_screen_radius": _num(0, lo_open=True),
-    "max_world_scale": _num(0, lo_open=True), "opacity_reset_every": _int(1),
-    "opacity_reset_factor": _num(0, 1, lo_open=True), "max_surfels": _int(1),
-    "budget_per_pixel": _num(0), "grad_threshold_res": _num(0), "mask_prune": ("bool",), "mask_prune_px": _num(0),
+    "start": _IT, "stop": _int(0, MAX_ITERATIONS, none=True), "interval": _int(1, MAX_ITERATIONS),
+    "grad_threshold": _num(0), "percent_dense": _num(0, lo_open=True), "min_opacity": _num(0, 1),
+    "max_screen_radius": _num(0, lo_open=True), "max_world_scale": _num(0, lo_open=True),
+    "opacity_reset_every": _int(1, MAX_ITERATIONS), "opacity_reset_factor": _num(0, 1, lo_open=True),
+    "max_surfels": _int(1, MAX_COUNT), "budget_per_pixel": _num(0), "grad_threshold_res": _num(0),
+    "mask_prune": ("bool",), "mask_prune_px": _num(0),
 }
 
 

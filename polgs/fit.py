@@ -24,7 +24,7 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from . import backend, llvm_target, runinfo
+from . import backend, divergence, llvm_target, runinfo
 from .config import FitConfig
 from .dataset import DatasetError
 from .densify import Densifier
@@ -253,8 +253,7 @@ class Trainer:
         per-surfel statistics density control needs (screen-space gradient norm, radius)."""
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
         if not math.isfinite(lv):
-            raise TrainingError(f"the loss became {lv} at iteration {it}; last good checkpoint kept "
-                                f"({self.out / 'checkpoint.npz'}); try a lower learning rate")
+            raise TrainingError(divergence.diverged(self.cfg, self.views, f"the loss became {lv}", it))
         return lv, np.asarray(out.meta.mean2d_grad_norm(), np.float64), np.asarray(out.meta.radii, np.float64)
 
     def optimize(self, it: int) -> None:
@@ -405,6 +404,8 @@ class Trainer:
                     if bar is not None:
                         bar.update(1)
                     if it % cfg.log_every == 0 or it == cfg.iterations:
+                        if (why := divergence.check(self, it)) is not None:  # where the loss is read anyway
+                            raise TrainingError(why)
                         rate = (it - it0) / max(time.perf_counter() - t0, 1e-9)
                         rec = {"iteration": it, "loss": stats.loss, **stats.log_terms(), "surfels": stats.n,
                                **dens, "it_per_s": rate}

@@ -105,9 +105,10 @@ def build_parser() -> Parser:
 def cmd_suite(args) -> int:
     from .suite import run_suite
 
-    for name, v in (("--workers", args.workers), ("--threads", args.threads)):
-        if v is not None and v < 1:
-            raise CliError(f"{name} must be at least 1")
+    for name, v, lo in (("--workers", args.workers, 1), ("--threads", args.threads, 1),
+                        ("--views-per-unit", args.views_per_unit, 1), ("--retries", args.retries, 0)):
+        if v is not None and v < lo:  # before anything is written (0 views per unit is not "the suite's")
+            raise CliError(f"{name} must be at least {lo}, got {v}")
     return run_suite(args.suite, args.output, executor=args.executor, workers=args.workers, threads=args.threads,
                      address=args.address, shared_fs=args.shared_fs, retries=args.retries,
                      views_per_unit=args.views_per_unit, dry_run=args.dry_run)

@@ -603,7 +603,7 @@ def _run_suite_locked(suite_path, out: Path, executor, workers, threads, address
     from polgs.executor import ExecutorError, Unit, run_units
 
     header, entries = expand(suite_path, out)
-    vpu = views_per_unit or header["views_per_unit"]
+    vpu = header["views_per_unit"] if views_per_unit is None else views_per_unit
     if vpu < 1:
         raise SuiteError("--views-per-unit must be at least 1")
     units, by_key = [], {}

@@ -45,9 +45,9 @@ def sky_latlong(height=32):
 
 
 def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0, sizes=None,
-                        envmap=False):
+                        envmap=False, stokes_scale=1.0):
     """sizes: per-view image sizes (views of several sizes), else every view size x size; envmap: write the
-    analytic sky as the GT environment."""
+    analytic sky as the GT environment; stokes_scale multiplies every Stokes image (data far off s0 ~ 1)."""
     w = DatasetWriter(root)
     names = []
     for i in range(n_views):
@@ -66,7 +66,7 @@ def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albed
         bg = sky(d)
         s = np.zeros((4, size, size, 3), np.float32)
         for k, v in enumerate((s0, s1, s2)):
-            s[k] = np.where(hit[..., None], v, bg if k == 0 else 0.0)
+            s[k] = np.where(hit[..., None], v, bg if k == 0 else 0.0) * stokes_scale
         name = f"{i:03d}"
         w.write_view(name, cam, s, hit, n.astype(np.float32), z.astype(np.float32))
         names.append(name)

@@ -166,3 +166,62 @@ def test_force_with_a_mistyped_dataset_keeps_the_old_run(data, tmp_path):
     one_line_error(r, 1, str(data / "typo"))
     assert sorted(p.relative_to(run_dir) for p in run_dir.rglob("*")) == before
     assert (run_dir / "checkpoint.npz").is_file()
+
+
+# ---------------------------------------------------------------------------- bad option values (item 5)
+@pytest.mark.parametrize("args, needle", [
+    (["--lr-means", "1e30"], "--lr-means (lr_means) must be at most 1.0"),
+    (["--iterations", "100000000000000000000000"], "--iterations (iterations) must be at most 10000000"),
+    (["--seed", str(2**40)], "--seed (seed) must be at most"),
+    (["--lambda-dn", "1e30"], "--lambda-dn (lambda_dn) must be at most"),
+    (["--densify.max-surfels", str(2**40)], "--densify.max-surfels (max_surfels) must be at most"),
+])
+def test_absurd_config_values_are_refused(data, tmp_path, args, needle):
+    r = run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, *args)
+    one_line_error(r, 2, needle)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("args, needle", [(["--views-per-unit", "0"], "--views-per-unit must be at least 1, got 0"),
+                                          (["--retries", "-1"], "--retries must be at least 0, got -1")])
+def test_bad_suite_options_are_refused_before_anything_is_written(tmp_path, args, needle):
+    suite = tmp_path / "suite.toml"
+    suite.write_text('name = "t"\n[[scenes]]\nfamily = "blob"\n[[materials]]\nname = "p"\ntype = "pplastic"\n'
+                     '[[environments]]\nprocedural = "sky"\n')
+    one_line_error(run("polsynth", "suite", suite, "-o", tmp_path / "out", *args), 2, needle)
+    assert not (tmp_path / "out").exists()
+
+
+def test_stokes_far_out_of_range_blame_the_data_not_the_learning_rate(tmp_path):
+    make_sphere_dataset(tmp_path / "big", n_views=4, size=32, stokes_scale=1e38)
+    r = run("polgs", "fit", tmp_path / "big", "-o", tmp_path / "run", *TINY, "--iterations", "5")
+    line = one_line_error(r, 1, "training diverged at iteration", "Stokes values reach", "not the learning rate")
+    assert "--lr" not in line
+
+
+def test_surfels_leaving_the_scene_stop_the_fit_and_name_the_learning_rate(data, tmp_path):
+    run_dir = tmp_path / "run"
+    assert run("polgs", "fit", data / "A", "-o", run_dir, *TINY).returncode == 0
+    import numpy as np
+
+    ck = dict(np.load(run_dir / "checkpoint.npz"))
+    ck["model.means"] = ck["model.means"] * 50  # as a far too large step would leave them
+    np.savez(run_dir / "checkpoint.npz", **ck)
+    r = run("polgs", "fit", data / "A", "-o", run_dir, *TINY, "--iterations", "4", "--resume", "--lr-means", "0.5")
+    one_line_error(r, 1, "training diverged at iteration 3: surfels left the scene",
+                   "--lr-means 0.5 is 3.12e+03x its default")
+
+
+def test_the_divergence_check_leaves_the_fit_bit_identical(data, tmp_path):
+    """The check reads the surfels at every log line: logging every iteration or only at the end trains the
+    same model (--threads 1: bit-reproducible)."""
+    import numpy as np
+
+    outs = []
+    for every in ("1", "1000"):
+        r = run("polgs", "fit", data / "A", "-o", tmp_path / every, *TINY, "--iterations", "12", "--log-every", every,
+                "--checkpoint-every", "1000", "--threads", "1")
+        assert r.returncode == 0, r.stderr
+        outs.append(np.load(tmp_path / every / "checkpoint.npz"))
+    keys = [k for k in outs[0] if k.startswith(("model.", "env.", "opt."))]
+    assert keys and all(np.array_equal(outs[0][k], outs[1][k]) for k in keys)
