@@ -167,6 +167,9 @@ def run_bench(args) -> int:
             raise UsageError(f"{name} must be at least 1")
     if args.retries < 0:
         raise UsageError("--retries must be at least 0")
+    from .limits import check, fit_needs
+
+    check(fit_needs(args.config))  # every fit's sizes, before the bench folder is made
     root = Path(args.root)
     out = Path(args.output) if args.output else root / "bench"
     from .config import FitConfig

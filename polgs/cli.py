@@ -20,7 +20,7 @@ from typing import Annotated, Literal, Optional
 import tyro
 from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
 
-from . import __version__
+from . import __version__, limits
 from .atomic import clean_stale_parts, write_json_atomic
 from .commandline import UsageError, run, tyro_cli
 from .config import FLAG_NAMES, PRESETS, FitConfig, preset_config, validate
@@ -200,6 +200,7 @@ def cmd_fit(args: Fit) -> int:
     cfg = args.config
     _refuse_contradictions(args)
     _check_optional_dependencies(cfg)
+    limits.check(limits.fit_needs(cfg))
     ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
     with held(out, "polgs fit", what="run folder"):
         return _fit_locked(args, ds, out, cfg)

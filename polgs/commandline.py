@@ -59,6 +59,12 @@ def run(prog: str, func: Callable, args, *, debug_env: str, failures: tuple = ()
     except KeyboardInterrupt:
         print(f"{prog}: {interrupt_note}", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except MemoryError as e:  # past the estimates (polgs/limits.py): still one line
+        if debug:
+            raise
+        print(f"{prog}: error: out of memory{f' ({one_line(e)})' if str(e) else ''}; use smaller sizes "
+              "(docs/guarantees.md, Limits)", file=sys.stderr)
+        return EXIT_FAILURE
     except (*failures, FileNotFoundError, ValueError) as e:
         if debug:
             raise

@@ -131,6 +131,7 @@ MAX_ITERATIONS = 10_000_000  # iterations and every schedule in iterations (> a 
 MAX_SEED = 2**32 - 1  # seeds are 32-bit (numpy and Dr.Jit generators)
 MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices
 MAX_LAMBDA = 1e3  # loss weights (the defaults are <= 5)
+MAX_TSDF = 1290  # mesh_resolution: open3d's UniformTSDFVolume counts its resolution³ voxels in a 32-bit int
 MAX_LR = 1.0  # Adam learning rates (lr_means × the scene's extent): a step of 1 moves a value by ~1
 _IT = _int(0, MAX_ITERATIONS)
 _W = _num(0, MAX_LAMBDA)
@@ -145,7 +146,7 @@ RULES: dict[str, tuple] = {
     "detach_pol_colors": ("bool",), "n_init": _int(16, MAX_COUNT), "hull_grid": _int(8, 1024),
     "env_resolution": _int(2, 4096), "lr_means": _num(0, MAX_LR, lo_open=True), "lr_quats": _LR, "lr_scales": _LR,
     "lr_opacity": _LR, "lr_color": _LR, "lr_env": _LR, "densify": ("densify",), "mesh": ("choice",),
-    "mesh_resolution": _int(8, 4096), "checkpoint_every": _int(1, MAX_ITERATIONS),
+    "mesh_resolution": _int(8, MAX_TSDF), "checkpoint_every": _int(1, MAX_ITERATIONS),
     "log_every": _int(1, MAX_ITERATIONS), "resume": ("bool",), "lobe": ("choice",), "env_activation": ("choice",),
     "pol_loss": ("choice",), "lambda_aop": _W, "aop_branch": ("choice",), "aop_dop_min": _num(0, 1),
     "lambda_mask_bce": _W, "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True),

@@ -245,6 +245,9 @@ def cmd_render(args) -> int:
 
     mi.set_log_level(mi.LogLevel.Error)
     plan = _plan_cameras(args, loaded)
+    from polgs.limits import check, render_needs
+
+    check(render_needs(plan.cameras[0].width, plan.cameras[0].height, args.spp))  # before anything is written
     n = len(plan.cameras)
     a, b = (0, n) if args.views_range is None else _range(args.views_range, "--views-range", int)
     if not (0 <= a < b <= n):

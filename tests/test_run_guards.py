@@ -225,3 +225,45 @@ def test_the_divergence_check_leaves_the_fit_bit_identical(data, tmp_path):
         outs.append(np.load(tmp_path / every / "checkpoint.npz"))
     keys = [k for k in outs[0] if k.startswith(("model.", "env.", "opt."))]
     assert keys and all(np.array_equal(outs[0][k], outs[1][k]) for k in keys)
+
+
+# ---------------------------------------------------------------------------- sizes (item 6)
+MEM = {"POLGS_MEMORY_GIB": "16"}  # the estimates compared against 16 GiB whatever this machine has
+
+
+def run_mem(prog, *args, env=MEM):
+    return subprocess.run(cmd(prog, *args), capture_output=True, text=True, cwd=ROOT, env={**ENV, **env},
+                          timeout=300)
+
+
+@pytest.mark.parametrize("args, needle", [
+    (["--hull-grid", "1024"], "--hull-grid 1024 needs about 150 GiB of memory (estimate), more than this machine's 16 GiB"),
+    (["--n-init", "1000000000"], "--n-init 1000000000 needs about 2.38e+03 GiB"),
+    (["--env-resolution", "4096"], "--env-resolution 4096 needs about 28.1 GiB"),
+    (["--mesh", "tsdf", "--mesh-resolution", "1024"], "--mesh-resolution 1024 needs about 48 GiB"),
+])
+def test_sizes_past_the_memory_are_refused_before_any_work(data, tmp_path, args, needle):
+    r = run_mem("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, *args)
+    one_line_error(r, 2, needle)
+    assert not (tmp_path / "run").exists()
+    r = run_mem("polgs", "bench", data, "-o", tmp_path / "bench", *TINY[:-1], *args)
+    one_line_error(r, 2, needle)
+    assert not (tmp_path / "bench").exists()
+
+
+def test_library_limits_and_a_bad_memory_setting(data, tmp_path, scene):
+    one_line_error(run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, "--mesh-resolution", "4096"), 2,
+                   "--mesh-resolution (mesh_resolution) must be at most 1290")
+    one_line_error(run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, "--n-init", str(2**31)), 2,
+                   "--n-init (n_init) must be at most 2147483647")
+    one_line_error(run_mem("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, env={"POLGS_MEMORY_GIB": "x"}),
+                   2, "POLGS_MEMORY_GIB='x' must be a positive number")
+    ds = tmp_path / "ds"
+    one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, "--spp", "99999999999"), 2,
+                   "--spp 99999999999 at 16x16", "at most 4294967295 (2^32 - 1) per view")
+    one_line_error(run("polsynth", "render", scene, "-o", ds, "--views", "1", "--width", "100000"), 2,
+                   "--spp 256 at 100000x256 is 6553600000 samples per view")
+    one_line_error(run_mem("polsynth", "render", scene, "-o", ds, "--views", "1", "--width", "100000", "--spp", "1",
+                           env={"POLGS_MEMORY_GIB": "8"}), 2,
+                   "--width 100000 --height 256 needs about 12.2 GiB", "more than this machine's 8 GiB")
+    assert not ds.exists()
