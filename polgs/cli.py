@@ -22,7 +22,7 @@ from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
 
 from . import __version__, limits
 from .atomic import clean_stale_parts, write_json_atomic
-from .commandline import UsageError, run, tyro_cli
+from .commandline import UsageError, handle_signals, run, tyro_cli
 from .config import FLAG_NAMES, PRESETS, FitConfig, preset_config, validate
 from .dataset import DatasetError
 from .densify import DensifyConfig
@@ -194,6 +194,7 @@ def cmd_fit(args: Fit) -> int:
     """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too). Every input is
     opened and checked before the run folder is locked (polgs/folderlock.py) and prepared (emptied by
     --force): a mistyped dataset never costs the old run (docs/guarantees.md)."""
+    from .fit import TrainingInterrupted
     from .folderlock import held
 
     out = Path(args.output)
@@ -203,7 +204,13 @@ def cmd_fit(args: Fit) -> int:
     limits.check(limits.fit_needs(cfg))
     ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
     with held(out, "polgs fit", what="run folder"):
-        return _fit_locked(args, ds, out, cfg)
+        try:
+            return _fit_locked(args, ds, out, cfg)
+        except KeyboardInterrupt:  # SIGINT/SIGTERM outside the training loop (which checkpoints itself)
+            ck = out / "checkpoint.npz"
+            raise TrainingInterrupted("interrupted; " + (
+                f"{ck} holds the last checkpoint: rerun with --resume to continue" if ck.is_file() else
+                "no checkpoint was written yet: rerun the same command with --force to start over")) from None
 
 
 def _fit_locked(args: Fit, ds, out: Path, cfg: FitConfig) -> int:
@@ -324,6 +331,7 @@ def _dispatch(argv: list[str]) -> int:
 
 def main(argv=None) -> int:
     """polgs's exit status and error lines follow polgs/commandline.py (POLGS_DEBUG=1 shows tracebacks)."""
+    handle_signals()
     from .backend import BackendError
     from .fit import TrainingError, TrainingInterrupted
     from .folderlock import LockError

@@ -40,14 +40,41 @@ def os_error_text(e: OSError) -> str:
     return msg
 
 
+# ------------------------------------------------------------------------------------ signals
+# SIGTERM is Ctrl-C: both commands call handle_signals() first thing in main(), so from then on either
+# signal raises KeyboardInterrupt (where a loop has its own handler, polgs.fit's training, that one
+# applies: it stops after the step with a checkpoint). A KeyboardInterrupt raised inside a Python callback
+# of Dr.Jit or Mitsuba comes back as their RuntimeError; `run` tells it by the signal recorded here.
+_signalled: list[int] = []
+
+
+def _on_signal(signum, frame):  # noqa: ARG001
+    _signalled.append(signum)
+    raise KeyboardInterrupt
+
+
+def handle_signals() -> None:
+    """SIGINT and SIGTERM raise KeyboardInterrupt (recorded for `run`) from now on in this process."""
+    import signal
+
+    _signalled.clear()  # a command run in-process again (polsynth suite's units) starts afresh
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, _on_signal)
+
+
 def run(prog: str, func: Callable, args, *, debug_env: str, failures: tuple = (),
         interrupted: tuple = (), interrupt_note: str = "interrupted") -> int:
     """func(args) with the exit-status rule above: UsageError -> 2; `failures` (expected runtime errors,
-    ValueError, FileNotFoundError, OSError) and anything unforeseen -> 1; KeyboardInterrupt and `interrupted`
-    -> 130 (their message, or `interrupt_note`)."""
+    ValueError, FileNotFoundError, OSError) and anything unforeseen -> 1; KeyboardInterrupt, `interrupted`
+    and any error after a SIGINT/SIGTERM (handle_signals) -> 130 (their message, or `interrupt_note`)."""
     debug = bool(os.environ.get(debug_env))
     try:
-        return func(args)
+        try:
+            return func(args)
+        except Exception as e:
+            if _signalled and not debug and not isinstance(e, interrupted):
+                raise KeyboardInterrupt from None  # the interrupt, wrapped by Dr.Jit/Mitsuba (or what it broke)
+            raise
     except UsageError as e:
         if debug:
             raise

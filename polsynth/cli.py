@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from polgs.camera import Camera
-from polgs.commandline import Parser, UsageError, run
+from polgs.commandline import Parser, UsageError, handle_signals, run
 from polgs.dataset import DatasetError, DatasetWriter
 
 from . import __version__
@@ -116,6 +116,7 @@ def cmd_suite(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     """polsynth's exit status and error lines follow polgs/commandline.py (POLSYNTH_DEBUG=1 shows tracebacks)."""
+    handle_signals()
     args = build_parser().parse_args(argv)
     from polgs.folderlock import LockError
 

@@ -267,3 +267,44 @@ def test_library_limits_and_a_bad_memory_setting(data, tmp_path, scene):
                            env={"POLGS_MEMORY_GIB": "8"}), 2,
                    "--width 100000 --height 256 needs about 12.2 GiB", "more than this machine's 8 GiB")
     assert not ds.exists()
+
+
+# ---------------------------------------------------------------------------- signals (item 7)
+def _wait_for(p, cond, what, timeout=120):
+    t0 = time.time()
+    while not cond():
+        assert p.poll() is None, f"the command ended before {what}"
+        assert time.time() - t0 < timeout, f"no {what} after {timeout} s"
+        time.sleep(0.02)
+
+
+def test_sigterm_during_fit_start_up_is_an_interrupt(data, tmp_path):
+    run_dir = tmp_path / "run"
+    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY, "--hull-grid", "128"),
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    _wait_for(p, (run_dir / ".polgs-lock").is_file, "run-folder lock")  # past the inputs, in the set-up
+    p.send_signal(signal.SIGTERM)
+    out, err = p.communicate(timeout=120)
+    assert p.returncode == 130 and "Traceback" not in err and "error" not in err, err
+    assert "polgs fit: interrupted; no checkpoint was written yet: rerun the same command with --force" in err
+    assert not (run_dir / ".polgs-lock").exists() and not (run_dir / "checkpoint.npz").exists()
+    r = run("polgs", "fit", data / "A", "-o", run_dir, *TINY, "--force")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_during_a_render_is_an_interrupt_and_the_render_resumes(scene, tmp_path, sig):
+    ds = tmp_path / "ds"
+    args = ["--views", "2", "--width", "48", "--height", "48", "--spp", "512"]
+    p = subprocess.Popen(cmd("polsynth", "render", scene, "-o", ds, *args), stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
+    head = p.stderr.readline()
+    assert "rendering 2 of views 0:2" in head, head
+    time.sleep(0.3)  # inside Mitsuba's render of view 0
+    p.send_signal(sig)
+    out, err = p.communicate(timeout=300)
+    assert p.returncode == 130 and "Traceback" not in err and "error" not in err, err
+    assert "polsynth: interrupted; rerun the same command to resume" in err
+    assert not list(ds.glob(".polgs-lock*"))
+    r = run("polsynth", "render", scene, "-o", ds, *args)
+    assert r.returncode == 0 and "dataset complete" in r.stderr, r.stderr
