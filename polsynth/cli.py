@@ -224,11 +224,14 @@ def _view_seed(seed: int, i: int) -> int:
 
 
 def cmd_render(args) -> int:
-    from .scene import load_scene
+    from .scene import load_scene, variant_problem
 
-    for name, v, lo in (("--spp", args.spp, 1), ("--max-depth", args.max_depth, 1)):
-        if v < lo:
-            raise CliError(f"{name} must be at least {lo}")
+    for name, v, lo in (("--spp", args.spp, 1), ("--max-depth", args.max_depth, 1), ("--seed", args.seed, 0)):
+        if v < lo:  # every option before anything is written (a bad seed used to fail after view 0)
+            raise CliError(f"{name} must be at least {lo}, got {v}")
+    why = variant_problem(args.variant)
+    if why:
+        raise CliError(f"--variant {why}")
     for name, v in (("--width", args.width), ("--height", args.height)):
         if v is not None and v < 2:
             raise CliError(f"{name} must be at least 2")

@@ -33,16 +33,31 @@ def one_line(msg: object, limit: int = 400) -> str:
     return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
-def set_variant(variant: str):
-    """Import mitsuba and select a polarized variant; returns the mitsuba module."""
+def _mitsuba():
     try:
         import mitsuba as mi
     except ImportError:
         raise SceneError("mitsuba is not installed (pip install mitsuba==3.9.1)") from None
-    if "polarized" not in variant:
-        raise SceneError(f"variant {variant!r} is not polarized; polsynth needs a *_polarized variant")
+    return mi
+
+
+def variant_problem(variant: str) -> str | None:
+    """Why `variant` cannot render a polsynth dataset (unknown to this Mitsuba, or not polarized), else None."""
+    mi = _mitsuba()
+    polarized = [v for v in mi.variants() if "polarized" in v]
     if variant not in mi.variants():
-        raise SceneError(f"unknown Mitsuba variant {variant!r}; available: {', '.join(mi.variants())}")
+        return f"{variant!r} is not a variant of this Mitsuba build; its polarized ones: {', '.join(polarized)}"
+    if "polarized" not in variant:
+        return f"{variant!r} is not polarized; polsynth needs one of {', '.join(polarized)}"
+    return None
+
+
+def set_variant(variant: str):
+    """Import mitsuba and select a polarized variant; returns the mitsuba module."""
+    mi = _mitsuba()
+    why = variant_problem(variant)
+    if why:
+        raise SceneError(f"variant {why}")
     try:
         mi.set_variant(variant)
     except Exception as e:  # cuda without a GPU, missing LLVM

@@ -308,3 +308,19 @@ def test_a_signal_during_a_render_is_an_interrupt_and_the_render_resumes(scene, 
     assert not list(ds.glob(".polgs-lock*"))
     r = run("polsynth", "render", scene, "-o", ds, *args)
     assert r.returncode == 0 and "dataset complete" in r.stderr, r.stderr
+
+
+# ---------------------------------------------------------------------------- messages (item 8)
+@pytest.mark.parametrize("args, needle", [
+    (["--variant", "nosuchvariant"], "--variant 'nosuchvariant' is not a variant of this Mitsuba build; its "
+                                     "polarized ones: "),
+    (["--variant", "scalar_rgb"], "--variant 'scalar_rgb' is not polarized; polsynth needs one of "),
+    (["--camera", "sensor", "--seed", "-1"], "--seed must be at least 0, got -1"),
+])
+def test_bad_render_options_are_usage_errors_before_anything_is_written(scene, tmp_path, args, needle):
+    ds = tmp_path / "ds"
+    line = one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, *args), 2, needle)
+    assert "llvm_ad_spectral_polarized" in line or "--seed" in line
+    assert not ds.exists()  # nothing pinned: the corrected command starts afresh
+    r = run("polsynth", "render", scene, "-o", ds, *SMALL, *[a for a in args if a in ("--camera", "sensor")])
+    assert r.returncode == 0, r.stderr
