@@ -90,7 +90,7 @@ def run(prog: str, func: Callable, args, *, debug_env: str, failures: tuple = ()
         if debug:
             raise
         print(f"{prog}: error: out of memory{f' ({one_line(e)})' if str(e) else ''}; use smaller sizes "
-              "(docs/guarantees.md, Limits)", file=sys.stderr)
+              "(docs/guarantees.md, 'The limits it enforces')", file=sys.stderr)
         return EXIT_FAILURE
     except (*failures, FileNotFoundError, ValueError) as e:
         if debug:

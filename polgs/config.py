@@ -124,9 +124,9 @@ def _num(lo=None, hi=None, lo_open=False, none=False):
     return ("float", lo, hi, none, lo_open)
 
 
-# Upper bounds: past them a value is a typo, not a plan (docs/guarantees.md, "Limits"); the sizes that
-# decide memory (n_init, hull_grid, env_resolution, mesh_resolution, the images) are also checked against the
-# machine's memory before the work starts (polgs/limits.py).
+# Upper bounds: past them a value is a typo, not a plan (docs/guarantees.md, "The limits it enforces");
+# the sizes that decide memory (n_init, hull_grid, env_resolution, mesh_resolution, the images) are also
+# checked against the machine's memory before the work starts (polgs/limits.py).
 MAX_ITERATIONS = 10_000_000  # iterations and every schedule in iterations (> a week of a fit at ~15 it/s)
 MAX_SEED = 2**32 - 1  # seeds are 32-bit (numpy and Dr.Jit generators)
 MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices

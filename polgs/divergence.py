@@ -1,4 +1,5 @@
-"""A fit that diverges stops with the likely cause named (docs/guarantees.md, "Limits").
+"""A fit that diverges stops with the likely cause named (docs/guarantees.md, "The limits it
+enforces").
 
 Divergence is a non-finite loss (polgs.fit's step reads the loss every step) or surfels far outside the
 scene: a mean farther than FAR × the scene's extent (views.scene_extent, the camera rig's radius) from its

@@ -1,4 +1,5 @@
-"""The memory a command needs, estimated from its settings before any work (docs/guarantees.md, "Limits").
+"""The memory a command needs, estimated from its settings before any work (docs/guarantees.md,
+"The limits it enforces").
 
 A setting whose estimate exceeds this machine's memory is a UsageError (exit status 2) naming the option,
 the estimate and the memory, before anything is read or written: a typo such as `--hull-grid 1024` ends

@@ -31,13 +31,14 @@ def polgs(*args, env=None):
                           cwd=ROOT, env=e)
 
 
-def one_line_error(r, rc: int, *needles: str) -> None:
-    """rc as expected, nothing on stdout, exactly one line on stderr holding every needle."""
+def one_line_error(r, rc: int, *needles: str) -> str:
+    """rc as expected, exactly one error line on stderr holding every needle (that line), no traceback."""
     assert r.returncode == rc, (r.returncode, r.stderr)
     lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
     assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     for n in needles:
         assert n in lines[0], (n, lines[0])
+    return lines[0]
 
 
 def strict_json(path: Path):

@@ -17,6 +17,7 @@ import pytest
 
 from analytic_scene import make_sphere_dataset
 from polsynth_helpers import DIFFUSE_PPLASTIC, sphere_scene
+from test_cli_io import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8",
@@ -33,16 +34,6 @@ def cmd(prog: str, *args) -> list[str]:
 
 def run(prog: str, *args, timeout=300):
     return subprocess.run(cmd(prog, *args), capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
-
-
-def one_line_error(r, rc: int, *needles: str) -> str:
-    """rc as expected, exactly one error line on stderr holding every needle, no traceback."""
-    assert r.returncode == rc, (r.returncode, r.stderr)
-    lines = [ln for ln in r.stderr.splitlines() if "error" in ln]
-    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
-    for n in needles:
-        assert n in lines[0], (n, lines[0])
-    return lines[0]
 
 
 @pytest.fixture(scope="module")
@@ -237,7 +228,8 @@ def run_mem(prog, *args, env=MEM):
 
 
 @pytest.mark.parametrize("args, needle", [
-    (["--hull-grid", "1024"], "--hull-grid 1024 needs about 150 GiB of memory (estimate), more than this machine's 16 GiB"),
+    (["--hull-grid", "1024"],
+     "--hull-grid 1024 needs about 150 GiB of memory (estimate), more than this machine's 16 GiB"),
     (["--n-init", "1000000000"], "--n-init 1000000000 needs about 2.38e+03 GiB"),
     (["--env-resolution", "4096"], "--env-resolution 4096 needs about 28.1 GiB"),
     (["--mesh", "tsdf", "--mesh-resolution", "1024"], "--mesh-resolution 1024 needs about 48 GiB"),
