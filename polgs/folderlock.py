@@ -163,8 +163,12 @@ def acquire(folder: str | os.PathLike, prog: str, span: tuple[int, int] | None =
                 continue
         except OSError as e:  # a read-only folder, ...
             raise LockError(f"cannot write to {what} {folder}: {e.strerror or e}") from None
-        with os.fdopen(fd, "w") as f:
-            f.write(data)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(data)
+        except BaseException:  # a full disk, a signal: no lock file without its holder
+            path.unlink(missing_ok=True)
+            raise
         break
     else:
         raise LockError(f"could not lock {what} {folder}: its lock file {path} keeps changing")
