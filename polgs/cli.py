@@ -338,8 +338,8 @@ def main(argv=None) -> int:
 
     argv = list(sys.argv[1:] if argv is None else argv)
     prog = "polgs" + (f" {argv[0]}" if argv and argv[0] in COMMANDS else "")
-    return run(prog, _dispatch, argv, debug_env="POLGS_DEBUG", failures=(DatasetError, TrainingError, BackendError, LockError),
-               interrupted=(TrainingInterrupted,))
+    return run(prog, _dispatch, argv, debug_env="POLGS_DEBUG",
+               failures=(DatasetError, TrainingError, BackendError, LockError), interrupted=(TrainingInterrupted,))
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@ into Stokes s0, s1, s2 in the dataset's per-pixel frame; the losses compare them
 
 Robustness: every `checkpoint_every` iterations and on Ctrl-C / SIGTERM a checkpoint is written
 atomically (run/checkpoint.npz); `resume=True` continues from it with the same result as an
-uninterrupted run. A NaN loss stops training with the iteration named; outputs are written only from a
-finite model.
+uninterrupted run. A NaN loss or surfels leaving the scene stop training with the iteration and the likely
+cause named (polgs/divergence.py); outputs are written only from a finite model.
 """
 
 from __future__ import annotations

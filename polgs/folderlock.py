@@ -142,6 +142,7 @@ def acquire(folder: str | os.PathLike, prog: str, span: tuple[int, int] | None =
 
     def log(s: str) -> None:
         print(f"{prog}: {s}", file=sys.stderr)
+
     if folder.exists() and not folder.is_dir():
         raise NotADirectoryError(f"{what} {folder} exists and is not a folder")
     try:

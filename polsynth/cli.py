@@ -31,6 +31,7 @@ CONFIG_FILE = "polsynth.json"
 # settings that must agree between runs writing into one folder (resume, shards)
 _PINNED = ("scene_sha256", "scene_files_sha256", "variant", "width", "height", "spp", "seed", "max_depth", "split",
            "camera", "sensor_model", "mosaic", "n_views", "camera_source", "elevation", "fov", "cameras_sha256")
+MAX_DEPTH = 2**31 - 1  # the path integrator's max_depth is a 32-bit int in Mitsuba
 MAX_VIEWS = 10000  # orbit rig views (a dataset of more views than this is a typo, not a plan)
 
 
@@ -229,6 +230,8 @@ def cmd_render(args) -> int:
     for name, v, lo in (("--spp", args.spp, 1), ("--max-depth", args.max_depth, 1), ("--seed", args.seed, 0)):
         if v < lo:  # every option before anything is written (a bad seed used to fail after view 0)
             raise CliError(f"{name} must be at least {lo}, got {v}")
+    if args.max_depth > MAX_DEPTH:
+        raise CliError(f"--max-depth must be at most {MAX_DEPTH} (Mitsuba's 32-bit integer), got {args.max_depth}")
     why = variant_problem(args.variant)
     if why:
         raise CliError(f"--variant {why}")

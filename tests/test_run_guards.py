@@ -253,6 +253,8 @@ def test_library_limits_and_a_bad_memory_setting(data, tmp_path, scene):
     ds = tmp_path / "ds"
     one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, "--spp", "99999999999"), 2,
                    "--spp 99999999999 at 16x16", "at most 4294967295 (2^32 - 1) per view")
+    one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, "--max-depth", str(2**31)), 2,
+                   "--max-depth must be at most 2147483647")
     one_line_error(run("polsynth", "render", scene, "-o", ds, "--views", "1", "--width", "100000"), 2,
                    "--spp 256 at 100000x256 is 6553600000 samples per view")
     one_line_error(run_mem("polsynth", "render", scene, "-o", ds, "--views", "1", "--width", "100000", "--spp", "1",
