@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import shutil
 import sys
 import time
 from dataclasses import dataclass, field, fields
@@ -263,7 +264,7 @@ def _open(path: str, fmt: str | None, stokes_frame: str | None, verify: bool = T
 
 def cmd_convert(args) -> int:
     from .interop import save_as_polgs, write_nersp, write_pandora
-
+    from .interop.pandora import pandora_downscale
     from .runinfo import prepare_output
 
     if args.exposure <= 0 or not math.isfinite(args.exposure):
@@ -273,14 +274,31 @@ def cmd_convert(args) -> int:
     if args.flavor == "pandora" and args.to != "pandora":
         raise UsageError("--flavor pandora needs --to pandora")
     ds = _open(args.input, args.format, args.stokes_frame, verify=not args.no_verify)
-    prepare_output(args.output, args.force, inputs=(args.input,))
-    if args.to == "polgs":
-        save_as_polgs(ds, args.output)
-    elif args.to == "nersp":
-        write_nersp(ds, args.output, flavor=args.flavor, exposure=args.exposure)
-    else:
-        write_pandora(ds, args.output, flavor=args.flavor, exposure=args.exposure)
+    d = pandora_downscale(ds) if args.flavor == "pandora" else 1  # the size rule, before the folder is made
+    existed = Path(args.output).exists()
+    out = prepare_output(args.output, args.force, inputs=(args.input,))
+    try:  # the views are read while they are written: a bad input file shows up only here
+        if args.to == "polgs":
+            save_as_polgs(ds, args.output)
+        elif args.to == "nersp":
+            write_nersp(ds, args.output, flavor=args.flavor, exposure=args.exposure)
+        else:
+            write_pandora(ds, args.output, flavor=args.flavor, exposure=args.exposure)
+    except BaseException:  # no half-written dataset: the folder was empty (or absent) before
+        if not existed:
+            shutil.rmtree(out, ignore_errors=True)
+        else:
+            for p in out.iterdir():
+                shutil.rmtree(p) if p.is_dir() and not p.is_symlink() else p.unlink()
+        raise
     print(f"polgs convert: wrote {len(ds.views)} views as {args.to} to {args.output}", file=sys.stderr)
+    if args.to == "pandora" and args.flavor in ("both", "polgs"):  # docs/interop.md, NeRSP/PolGS npy layout
+        print("polgs convert: note: for the official PolGS code prefer --to nersp (npy Stokes): its loader reads "
+              "train_images_stokes/*.hdr with imageio, which without the FreeImage plugin returns them as 8-bit "
+              "images, silently", file=sys.stderr)
+    if args.flavor == "pandora":
+        print(f"polgs convert: note: set `downscale: {d}` in PANDORA's config (data: downscale); the files are "
+              f"2448x2048 with each pixel repeated {d}x{d}", file=sys.stderr)
     return 0
 
 

@@ -5,7 +5,8 @@
   render, a full disk, a bug); 130 interrupted (Ctrl-C / SIGTERM).
 - Every failure is ONE line `PROG: error: ...` on stderr, never a traceback (POLGS_DEBUG=1 /
   POLSYNTH_DEBUG=1 show it). Status and progress go to stderr too; stdout holds only results
-  (`polgs eval`'s metrics line).
+  (`polgs eval`'s metrics line). A Python warning raised while a command runs is one status line
+  `PROG: warning: ...` (`warnings_as_status`; no file name or source line).
 - `PROG --version` prints `PROG VERSION`; every `--help` shows each option's default.
 """
 
@@ -18,6 +19,7 @@ import io
 import os
 import re
 import sys
+import warnings
 from typing import Callable
 
 EXIT_OK, EXIT_FAILURE, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
@@ -62,6 +64,19 @@ def handle_signals() -> None:
         signal.signal(s, _on_signal)
 
 
+@contextlib.contextmanager
+def warnings_as_status(prog: str):
+    """Inside: every Python warning shown is the status line `PROG: warning: MESSAGE` on stderr (the filters,
+    e.g. `-W error`, still apply); the previous way of showing warnings comes back on exit."""
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"{prog}: warning: {one_line(message)}", file=sys.stderr)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def run(prog: str, func: Callable, args, *, debug_env: str, failures: tuple = (),
         interrupted: tuple = (), interrupt_note: str = "interrupted") -> int:
     """func(args) with the exit-status rule above: UsageError -> 2; `failures` (expected runtime errors,
@@ -70,7 +85,8 @@ def run(prog: str, func: Callable, args, *, debug_env: str, failures: tuple = ()
     debug = bool(os.environ.get(debug_env))
     try:
         try:
-            return func(args)
+            with warnings_as_status(prog):
+                return func(args)
         except Exception as e:
             if _signalled and not debug and not isinstance(e, interrupted):
                 raise KeyboardInterrupt from None  # the interrupt, wrapped by Dr.Jit/Mitsuba (or what it broke)

@@ -91,33 +91,41 @@ def _float_to_rgbe(rgb: np.ndarray) -> np.ndarray:
 
 def _rgbe_to_float(rgbe: np.ndarray) -> np.ndarray:
     e = rgbe[..., 3].astype(np.int32)
-    f = np.where(e > 0, np.ldexp(1.0, e - 136), 0.0)  # 2**(e-128) / 256
-    return (rgbe[..., :3].astype(np.float64) * f[..., None]).astype(np.float32)
+    m = np.where((e > 0)[..., None], rgbe[..., :3], 0).astype(np.float32)
+    return np.ldexp(m, (e - 136)[..., None])  # m * 2**(e-128) / 256, exact in float32
 
 
 def _rle_encode(channel: np.ndarray) -> bytes:
-    out = bytearray()
-    n, i = len(channel), 0
-    while i < n:
-        run = 1
-        while i + run < n and run < 127 and channel[i + run] == channel[i]:
-            run += 1
-        if run >= 4:
-            out += bytes((128 + run, int(channel[i])))
-            i += run
-            continue
-        j = i  # literal span up to the next run of >= 4
-        while j < n and j - i < 128:
-            if j + 3 < n and channel[j] == channel[j + 1] == channel[j + 2] == channel[j + 3]:
-                break
-            j += 1
-        out += bytes((j - i,)) + bytes(channel[i:j].tolist())
-        i = j
+    """New-style RLE of one channel of a scanline: runs of >= 4 equal bytes as (128 + n, value) packets of up
+    to 127, everything else as literal packets (n, n bytes) of up to 128."""
+    channel = np.asarray(channel, np.uint8)
+    starts = np.flatnonzero(np.r_[True, channel[1:] != channel[:-1]])
+    lengths = np.diff(np.r_[starts, len(channel)])
+    out, literal = bytearray(), bytearray()
+
+    def flush():
+        for k in range(0, len(literal), 128):
+            chunk = literal[k : k + 128]
+            out.append(len(chunk))
+            out.extend(chunk)
+        literal.clear()
+
+    for start, n in zip(starts.tolist(), lengths.tolist()):
+        value = int(channel[start])
+        if n >= 4:
+            flush()
+            while n >= 4:
+                k = min(n, 127)
+                out += bytes((128 + k, value))
+                n -= k
+        literal.extend(bytes((value,)) * n)
+    flush()
     return bytes(out)
 
 
-def write_hdr(path: str | os.PathLike, rgb: np.ndarray) -> None:
-    """Write float [H, W, 3] (negative values clamp to 0) as Radiance RGBE `.hdr`, atomically.
+def write_hdr(path: str | os.PathLike, rgb: np.ndarray, repeat: int = 1) -> None:
+    """Write float [H, W, 3] (negative values clamp to 0) as Radiance RGBE `.hdr`, atomically; with `repeat`
+    r every pixel is written r x r times (an rH x rW file, as PANDORA's loader needs: pandora.py).
 
     RGBE keeps an 8-bit mantissa per channel with a shared exponent, rounded to nearest: absolute error
     <= 2^-8 of the pixel's largest channel (2^-9 from rounding, up to 2x that from the power-of-two range).
@@ -125,20 +133,26 @@ def write_hdr(path: str | os.PathLike, rgb: np.ndarray) -> None:
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[-1] != 3:
         raise ValueError(f"write_hdr takes [H, W, 3], got {rgb.shape}")
-    H, W, _ = rgb.shape
-    rgbe = _float_to_rgbe(rgb)
+    rgbe = _float_to_rgbe(rgb)  # per pixel, so encoding before repeating is the same
+    if repeat > 1:
+        rgbe = np.repeat(np.repeat(rgbe, repeat, 0), repeat, 1)
+    H, W, _ = rgbe.shape
     parts = [b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n" + f"-Y {H} +X {W}\n".encode()]
     if 8 <= W < 32768:
+        row = b""
         for y in range(H):
-            parts.append(bytes((2, 2, W >> 8, W & 0xFF)))
-            parts.extend(_rle_encode(rgbe[y, :, c]) for c in range(4))
+            if not row or not np.array_equal(rgbe[y], rgbe[y - 1]):  # repeated rows (upsampled exports): once
+                row = bytes((2, 2, W >> 8, W & 0xFF)) + b"".join(_rle_encode(rgbe[y, :, c]) for c in range(4))
+            parts.append(row)
     else:
         parts.append(rgbe.tobytes())
     _write_atomic(path, b"".join(parts))
 
 
 def read_hdr(path: str | os.PathLike) -> np.ndarray:
-    """Read a Radiance RGBE `.hdr` (flat or run-length scanlines, `-Y H +X W`) as float32 [H, W, 3]."""
+    """Read a Radiance RGBE `.hdr` (flat or run-length scanlines, `-Y H +X W`) as float32 [H, W, 3].
+
+    A truncated or corrupt file is one ValueError naming the file and the scanline where it breaks."""
     raw = Path(path).read_bytes()
     if not raw.startswith(b"#?"):
         raise ValueError(f"{path} is not a Radiance HDR file")
@@ -148,31 +162,54 @@ def read_hdr(path: str | os.PathLike) -> np.ndarray:
     header = raw[:end].decode("latin-1")
     if "FORMAT=" in header and "32-bit_rle_rgbe" not in header:
         raise ValueError(f"{path}: only RGBE (not XYZE) Radiance files are supported")
-    nl = raw.index(b"\n", end + 2)
+    nl = raw.find(b"\n", end + 2)
+    if nl < 0:
+        raise ValueError(f"{path}: truncated Radiance file (no resolution line)")
     m = re.fullmatch(r"-Y (\d+) \+X (\d+)", raw[end + 2 : nl].decode("latin-1").strip())
     if not m:
         raise ValueError(f"{path}: unsupported Radiance orientation {raw[end + 2 : nl]!r}")
     H, W = int(m.group(1)), int(m.group(2))
     data = np.frombuffer(raw, np.uint8, offset=nl + 1)
+    n_data = len(data)
     out = np.zeros((H, W, 4), np.uint8)
-    pos = 0
+    pos, prev = 0, (0, 0)
+
+    def broken(y: int, what: str) -> ValueError:
+        return ValueError(f"{path}: truncated or corrupt Radiance file ({what} in scanline {y + 1} of {H}, "
+                          f"{n_data} bytes of pixel data)")
+
     for y in range(H):
+        if y and prev[1] > prev[0] and data[pos : pos + prev[1] - prev[0]].tobytes() == data[prev[0] : prev[1]].tobytes():
+            out[y] = out[y - 1]  # the same bytes as the previous scanline (upsampled exports): decode once
+            pos += prev[1] - prev[0]
+            continue
+        start = pos
         # int(): data is uint8, and NumPy 2 keeps uint8 << 8 in uint8 (it overflows to 0 for W >= 256)
-        if 8 <= W < 32768 and data[pos] == 2 and data[pos + 1] == 2 and (int(data[pos + 2]) << 8 | int(data[pos + 3])) == W:
+        if 8 <= W < 32768 and pos + 4 <= n_data and data[pos] == 2 and data[pos + 1] == 2 \
+                and (int(data[pos + 2]) << 8 | int(data[pos + 3])) == W:
             pos += 4
             for c in range(4):
                 x = 0
                 while x < W:
+                    if pos >= n_data:
+                        raise broken(y, "data ends")
                     n = int(data[pos])
                     if n > 128:
                         n -= 128
+                        if x + n > W or pos + 2 > n_data:
+                            raise broken(y, "run past the end" if x + n > W else "data ends")
                         out[y, x : x + n, c] = data[pos + 1]
                         pos += 2
                     else:
+                        if n == 0 or x + n > W or pos + 1 + n > n_data:
+                            raise broken(y, "data ends" if pos + 1 + n > n_data else "bad run length")
                         out[y, x : x + n, c] = data[pos + 1 : pos + 1 + n]
                         pos += 1 + n
                     x += n
         else:  # flat scanline
+            if pos + 4 * W > n_data:
+                raise broken(y, "data ends")
             out[y] = data[pos : pos + 4 * W].reshape(W, 4)
             pos += 4 * W
+        prev = (start, pos)
     return _rgbe_to_float(out)

@@ -19,9 +19,10 @@ Folder names by loader:
 The reader takes any of these. The writer writes the NeRSP and PolGS names (flavor 'both', default), or
 what PANDORA's own loader reads (flavor 'pandora': images/NN.png, mask/NN.png RGBA, 1-based cameras.npz
 keys world_mat_NN / scale_mat_NN, pts3d.npz) — one cameras.npz cannot serve both, since PANDORA takes every
-scale_mat_* key as a view and NeRSP needs world_mat_0... PANDORA's loader hard-codes its 2048x2448
-sensor: it reads an export at the right size only when W x H = 2448/d x 2048/d with `downscale: d`
-(docs/interop.md); the writer warns otherwise.
+scale_mat_* key as a view and NeRSP needs world_mat_0... PANDORA's loader hard-codes its 2448x2048
+sensor and rescales every file by 1/downscale, so flavor 'pandora' takes only views of 2448/d x 2048/d
+(d = 1, 2, 4, 8, 16) and writes 2448x2048 files, each pixel repeated d x d, with K x d; the rule and
+what the loader does with it are in docs/interop.md ("PANDORA").
 The Stokes are in the `world_z` frame the three renderers assume (frames.py); PANDORA's real captures
 come straight from the sensor (polanalyser), i.e. the `camera` frame, which agrees with world_z only for
 level, unrolled cameras in a z-up world — pass frame='camera' to read such data as measured.
@@ -29,6 +30,7 @@ level, unrolled cameras in a z-up world — pass frame='camera' to read such dat
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shutil
@@ -39,12 +41,13 @@ from typing import Literal
 
 import numpy as np
 
+from ..camera import Camera
 from ..dataset import RGB, DatasetError
 from ._common import (export_view_camera, preview_u8, preview_white, save_json, save_npz, start_export, to_rgb3,
                       write_azimuth_maps)
 from .codecs import read_hdr, read_png, write_hdr, write_png
 from .frames import check_frame, Frame, from_frame, to_frame, world_z_axis
-from .idr import read_cameras_npz
+from .idr import read_cameras_npz, world_mat
 from .memory import MemoryDataset, MemoryView, bbox_from_scale_mat
 from .nersp import azimuth_map
 
@@ -64,13 +67,13 @@ def is_pandora(root: Path) -> bool:
     return _stokes_dir(root) is not None
 
 
-def _load_stokes(sdir: Path, nn: str, camera, frame: Frame, z_axis, scale: float) -> np.ndarray:
+def _load_stokes(sdir: Path, nn: str, camera, frame: Frame, z_axis, scale: float, step: int = 1) -> np.ndarray:
     comps = []
     for kind in ("s0", "s0p1", "s0p2"):
         p = sdir / f"{nn}_{kind}.hdr"
         if not p.is_file():
             raise DatasetError(f"missing Stokes image {p}")
-        comps.append(read_hdr(p))
+        comps.append(read_hdr(p)[::step, ::step])
     s0, p1, p2 = comps
     if not (s0.shape == p1.shape == p2.shape):
         raise DatasetError(f"{sdir}: {nn}_s0/s0p1/s0p2 differ in size")
@@ -81,10 +84,10 @@ def _load_stokes(sdir: Path, nn: str, camera, frame: Frame, z_axis, scale: float
     return from_frame(s, camera, frame, z_axis)
 
 
-def _alpha_mask(path: Path, threshold: float) -> np.ndarray:
+def _alpha_mask(path: Path, threshold: float, step: int = 1) -> np.ndarray:
     if not path.is_file():
         raise DatasetError(f"missing mask image {path}")
-    a = read_png(path)
+    a = read_png(path)[::step, ::step]
     m = a[..., -1] if a.shape[-1] in (2, 4) else a[..., 0]
     return m > threshold * np.iinfo(m.dtype).max
 
@@ -109,6 +112,10 @@ def read_pandora(root: str | os.PathLike, frame: Frame = "world_z", scale: float
     nns = sorted((m.group(1) for p in sdir.iterdir() if (m := _S0.match(p.name))), key=int)
     H, W = read_hdr(sdir / f"{nns[0]}_s0.hdr").shape[:2]
     _, cams, scales = read_cameras_npz(root / "cameras.npz", W, H)
+    step = _sensor_repeat(root)  # our flavor-'pandora' export: every pixel repeated step x step
+    if step > 1:
+        H, W = H // step, W // step
+        cams = [Camera(np.diag([1 / step, 1 / step, 1.0]) @ c.K, c.w2c, W, H) for c in cams]
     if len(cams) < len(nns):
         raise DatasetError(f"{root}/cameras.npz has {len(cams)} cameras for {len(nns)} views in {sdir.name}/")
     az_sorted = sorted((root / "train_input_azimuth_maps").glob("*.png")) \
@@ -128,9 +135,9 @@ def read_pandora(root: str | os.PathLike, frame: Frame = "world_z", scale: float
             mask = partial(_full_mask, H, W)
             mask_source = "none (every pixel)"
         else:
-            mask = partial(_alpha_mask, found[0], found[1])
+            mask = partial(_alpha_mask, found[0], found[1], step)
             mask_source = mask_source or found[2]
-        loaders = {"stokes": partial(_load_stokes, sdir, nn, cam, frame, z, scale), "mask": mask}
+        loaders = {"stokes": partial(_load_stokes, sdir, nn, cam, frame, z, scale, step), "mask": mask}
         views.append(MemoryView(name=nn, camera=cam, loaders=loaders))
     meta = {
         "source": {"layout": LAYOUT, "path": str(root), "stokes_dir": sdir.name, "stokes_frame": frame,
@@ -139,7 +146,23 @@ def read_pandora(root: str | os.PathLike, frame: Frame = "world_z", scale: float
         "scale_mat": scales[0].tolist(),
         "bbox": bbox_from_scale_mat(scales[0]),
     }
+    if step > 1:
+        meta["source"]["pandora_downscale"] = step
     return MemoryDataset(views=views, meta=meta, root=root)
+
+
+def _sensor_repeat(root: Path) -> int:
+    """d of a flavor-'pandora' export that polgs wrote (polgs_export.json 'pandora_downscale'), else 1."""
+    p = root / "polgs_export.json"
+    if not p.is_file():
+        return 1
+    try:
+        d = json.loads(p.read_text()).get("pandora_downscale", 1)
+    except (ValueError, AttributeError):
+        raise DatasetError(f"{p} is not a JSON object") from None
+    if d not in PANDORA_DOWNSCALES:
+        raise DatasetError(f"{p}: pandora_downscale must be one of {PANDORA_DOWNSCALES}, got {d!r}")
+    return int(d)
 
 
 def _link_or_copy(src: Path, dst: Path) -> None:
@@ -155,6 +178,26 @@ def _link_or_copy(src: Path, dst: Path) -> None:
 Flavor = Literal["both", "nersp", "polgs", "pandora"]
 FLAVORS = ("both", "nersp", "polgs", "pandora")
 PANDORA_SENSOR = (2448, 2048)  # W, H that PANDORA dataio/Ours.py assumes (raw_H, raw_W = 2048, 2448)
+PANDORA_DOWNSCALES = (1, 2, 4, 8, 16)  # the d for which 2448/d and 2048/d are whole (their gcd is 16)
+
+
+def pandora_downscale(ds) -> int:
+    """The `downscale: d` at which PANDORA's own loader reads `ds` (views of 2448/d x 2048/d), or a ValueError
+    stating the rule. That loader makes rays for 2448//d x 2048//d pixels and rescales every file by 1/d,
+    so it reads only files of (about) the full sensor; flavor 'pandora' writes them, each pixel d x d."""
+    sizes = {(v.camera.width, v.camera.height) for v in ds.views}
+    W, H = next(iter(sizes))
+    d = next((d for d in PANDORA_DOWNSCALES if (W * d, H * d) == PANDORA_SENSOR), None)
+    if len(sizes) > 1 or d is None:
+        got = " and ".join(f"{w}x{h}" for w, h in sorted(sizes))
+        raise ValueError(f"flavor 'pandora': PANDORA's loader reads only 2448x2048 files, which it rescales by "
+                         f"1/downscale, so the views must be 2448/d x 2048/d for d = 1, 2, 4, 8 or 16 (2448x2048, "
+                         f"1224x1024, 612x512, 306x256, 153x128); these are {got}")
+    return d
+
+
+def _repeat(img: np.ndarray, d: int) -> np.ndarray:
+    return np.repeat(np.repeat(img, d, 0), d, 1) if d > 1 else img
 
 
 def _object_points(ds, n_max: int = 20000) -> np.ndarray:
@@ -186,11 +229,8 @@ def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavo
     counted in polgs_export.json. RGBE keeps about 2^-8 of each pixel's largest channel.
     """
     own = flavor == "pandora"  # PANDORA's loader: 1-based names everywhere, its own K per view
+    d = pandora_downscale(ds) if own else 1  # checked before anything is written
     out, S, z = start_export(ds, out, frame, flavor, FLAVORS, bbox, shared_k=not own)
-    W, H = ds.views[0].camera.width, ds.views[0].camera.height
-    if own and (PANDORA_SENSOR[0] * H != PANDORA_SENSOR[1] * W or PANDORA_SENSOR[1] % H):
-        warnings.warn(f"PANDORA's loader assumes {PANDORA_SENSOR[0]}x{PANDORA_SENSOR[1]} / downscale; a "
-                      f"{W}x{H} export is read at the right size only if {W}x{H} is that for an integer downscale")
     sdirs = {"both": STOKES_DIRS, "nersp": ("images_stokes",), "polgs": ("train_images_stokes",),
              "pandora": ("images_stokes",)}[flavor]
     img_dirs = {"both": ("image", "train"), "nersp": ("image",), "polgs": ("train",), "pandora": ("images",)}[flavor]
@@ -204,19 +244,22 @@ def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavo
         planes = {"s0": s[0], "s0p1": s[0] + s[1], "s0p2": s[0] + s[2]}
         for kind, img in planes.items():
             clamped += int((img < 0).sum())
-            write_hdr(out / sdirs[0] / f"{nn}_{kind}.hdr", img)
-            for d in sdirs[1:]:
-                _link_or_copy(out / sdirs[0] / f"{nn}_{kind}.hdr", out / d / f"{nn}_{kind}.hdr")
+            write_hdr(out / sdirs[0] / f"{nn}_{kind}.hdr", img, repeat=d)
+            for sd in sdirs[1:]:
+                _link_or_copy(out / sdirs[0] / f"{nn}_{kind}.hdr", out / sd / f"{nn}_{kind}.hdr")
         mask = np.asarray(ds.mask(i), bool)
         if az_dirs:
             write_azimuth_maps([out / d / f"{stem}.png" for d in az_dirs], azimuth_map(ds, i, s_ours), mask)
         white = preview_white(s[0], mask) if white is None else white
-        for d in img_dirs:
-            write_png(out / d / f"{nn if own else stem}.png", preview_u8(s[0], white))
+        for idir in img_dirs:
+            write_png(out / idir / f"{nn if own else stem}.png", _repeat(preview_u8(s[0], white), d))
         if own:  # PANDORA reads the alpha of mask/NN.png (> 0.5)
-            a8 = np.where(mask, 255, 0).astype(np.uint8)
+            a8 = _repeat(np.where(mask, 255, 0).astype(np.uint8), d)
             write_png(out / "mask" / f"{nn}.png", np.stack([a8, a8, a8, a8], -1))
         degenerate += export_view_camera(arrays, nn if own else str(i), v.camera, S, frame, z, mask)
+        if d > 1:  # PANDORA divides K by d and makes rays at integer pixels (utils/rend_util.py get_rays)
+            arrays[f"world_mat_{nn}"] = world_mat(Camera(np.diag([d, d, 1.0]) @ v.camera.K, v.camera.w2c,
+                                                         PANDORA_SENSOR[0], PANDORA_SENSOR[1]))
     save_npz(out / "cameras.npz", arrays)
     if own:
         save_npz(out / "pts3d.npz", {"pts3d": _object_points(ds)})
@@ -224,6 +267,7 @@ def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavo
         "written_by": "polgs.interop.write_pandora", "layout": LAYOUT, "stokes_frame": frame,
         "flavor": flavor, "world_z_axis": z.tolist(), "exposure": exposure, "views": [v.name for v in ds.views],
         "clamped_negative_values": clamped, "degenerate_frame_pixels": degenerate,
+        **({"pandora_downscale": d} if own else {}),
         "note": "s0p1 = s0 + s1, s0p2 = s0 + s2 (standard Stokes; the loaders halve them)",
     })
     if clamped:
@@ -231,4 +275,4 @@ def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavo
     return out
 
 
-__all__ = ["read_pandora", "write_pandora", "is_pandora"]
+__all__ = ["read_pandora", "write_pandora", "is_pandora", "pandora_downscale"]
