@@ -295,3 +295,40 @@ def test_writers_share_one_argument_check(tmp_path, write, own):
     with warnings.catch_warnings():
         warnings.filterwarnings("error", "views have different intrinsics")
         write(ds, tmp_path / "g")
+
+
+@pytest.mark.parametrize("flavor, polgs_note", [("both", True), ("polgs", True), ("nersp", False)])
+def test_convert_status_lines_warnings_and_the_polgs_hdr_note(tmp_path, flavor, polgs_note):
+    """`polgs convert --to pandora`: a library warning (make_dataset's two principal points) is a
+    `polgs convert: warning: ...` line, not Python's `file:line: UserWarning` with its source line; where the
+    export has PolGS's train_images_stokes/*.hdr, a note sends PolGS users to the npy layout (--to nersp)."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    make_dataset(tmp_path / "ds")
+    r = subprocess.run([sys.executable, "-m", "polgs.cli", "convert", str(tmp_path / "ds"), str(tmp_path / "o"),
+                        "--to", "pandora", "--flavor", flavor], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert all(line.startswith("polgs convert: ") for line in lines), r.stderr
+    assert "polgs convert: warning: views have different intrinsics; NeRSP's loader uses view 0's K for all views" \
+        in lines
+    assert "UserWarning" not in r.stderr and ".py:" not in r.stderr
+    note = [line for line in lines if "prefer --to nersp" in line]
+    assert len(note) == int(polgs_note) and (not note or "imageio" in note[0] and "8-bit" in note[0])
+
+
+def test_warnings_as_status_is_one_line_and_restores_python_s_display(capsys):
+    from polgs.commandline import warnings_as_status
+
+    before = warnings.showwarning
+    with warnings_as_status("polgs convert"):
+        warnings.warn("two\n  lines", UserWarning)
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # the filters still apply
+            with pytest.raises(UserWarning):
+                warnings.warn("now an error")
+    assert capsys.readouterr().err == "polgs convert: warning: two lines\n"
+    assert warnings.showwarning is before
