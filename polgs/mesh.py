@@ -89,3 +89,45 @@ def mesh_from_depth(depths, masks, cameras, normals=None, method: Literal["tsdf"
         nrm = np.concatenate([n[m & (d > 0)] for n, m, d in zip(normals, masks, depths)])
         return poisson(allp, nrm, depth=poisson_depth)
     raise ValueError(f"unknown meshing method {method!r}; expected 'tsdf' or 'poisson'")
+
+
+def orient_outward(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """`faces` wound so that their normals point away from the mesh's centroid on the whole (area-weighted):
+    one flip for the whole mesh, never per face, so a consistently wound mesh stays consistent."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    if not len(f):
+        return f
+    tri = v[f]
+    area_normal = 0.5 * np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    outward = (area_normal * (tri.mean(1) - v.mean(0))).sum()
+    return f[:, ::-1].copy() if outward < 0 else f
+
+
+def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Unit vertex normals [V, 3]: the area-weighted mean of the adjacent faces' normals (right-handed winding);
+    a vertex on no face (or on degenerate faces only) gets +z."""
+    v, f = np.asarray(vertices, np.float64), np.asarray(faces, np.int64)
+    n = np.zeros_like(v)
+    if len(f):
+        tri = v[f]
+        area_normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])  # |.| = twice the area
+        for k in range(3):
+            np.add.at(n, f[:, k], area_normal)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.where(length > 0, n / np.where(length > 0, length, 1.0), [0.0, 0.0, 1.0])
+
+
+def surfel_colors(points: np.ndarray, xyz: np.ndarray, rgb: np.ndarray, opacity: np.ndarray,
+                  k: int = 4) -> np.ndarray:
+    """Colour [P, 3] at each point: the opacity-weighted mean of the fitted colour (the diffuse, linear) of its
+    k nearest surfels, clipped to [0, 1]."""
+    from scipy.spatial import cKDTree
+
+    xyz = np.asarray(xyz, np.float64)
+    if not len(xyz):
+        raise ValueError("no surfels to colour the mesh from")
+    k = min(int(k), len(xyz))
+    _, idx = cKDTree(xyz).query(np.asarray(points, np.float64), k=k)
+    idx = idx.reshape(len(points), k)
+    w = np.maximum(np.asarray(opacity, np.float64).reshape(-1)[idx], 1e-6)[..., None]
+    return np.clip((np.asarray(rgb, np.float64)[idx] * w).sum(1) / w.sum(1), 0.0, 1.0)

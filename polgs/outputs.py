@@ -5,11 +5,13 @@ run/
   run.json               dataset fingerprint and render hashes (polgs.runinfo; docs/dataset-format.md)
   log.jsonl              one JSON line per logged iteration
   checkpoint.npz         resumable state
-  surfels.ply            surfels in the 3DGS attribute layout (opens in 3DGS viewers)
+  surfels.ply            surfels in the 3DGS attribute layout at SH degree 3 (graphdeco, SIBR, SuperSplat)
   envmap.exr             the learned environment, lat-long in polgs.latlong's convention (as the dataset's)
   envmap_mitsuba.exr     the same environment in Mitsuba's lat-long layout (polgs.latlong), for scene.xml
   mesh.ply               triangle mesh (TSDF fusion of the rendered depth, --mesh-depth mean|median; Poisson as an
-                         option); with envmap_mitsuba.exr and scene.xml not written under --mesh none
+                         option), wound outward, with vertex normals (area-weighted face normals) and vertex colours
+                         (the fitted diffuse of the 4 nearest surfels, opacity-weighted, linear, 8-bit; polgs.mesh);
+                         with envmap_mitsuba.exr and scene.xml not written under --mesh none
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z (alpha-weighted
                          mean), median depth ZM (where T first drops below 0.5; 0 elsewhere), the opacity
@@ -96,7 +98,7 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     from .rotation import quat_normals
     from .interop.outputs import (mitsuba_envmap_image, write_envmap_exr, write_mesh, write_mitsuba_scene,
                                   write_surfels_ply)
-    from .mesh import mesh_from_depth
+    from .mesh import mesh_from_depth, orient_outward, surfel_colors, vertex_normals
 
     cfg = trainer.cfg
     renders = render_all(trainer, run_dir / "renders")
@@ -115,7 +117,9 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
             v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
                                    normals=[r["normal"] for r in renders], method=cfg.mesh,
                                    resolution=cfg.mesh_resolution)
-            write_mesh(run_dir / "mesh.ply", v, f)
+            f = orient_outward(v, f)
+            write_mesh(run_dir / "mesh.ply", v, f, normals=vertex_normals(v, f),
+                       colors=surfel_colors(v, h["means"], h["colors"], h["opacities"]))
             info["mesh_faces"] = int(len(f))
             # a Mitsuba scene of the reconstruction: mesh + learned environment + a pplastic approximation
             write_envmap_exr(run_dir / "envmap_mitsuba.exr", mitsuba_envmap_image(env))

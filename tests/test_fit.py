@@ -88,6 +88,23 @@ def test_cli_fit_and_eval(sphere, tmp_path):
               "log.jsonl", "checkpoint.npz",
               "renders/000.exr", "renders/000_normal.png"):
         assert (run / f).is_file(), f
+    from interop_data import viewer_parse_surfels
+    import trimesh
+
+    assert len(viewer_parse_surfels(run / "surfels.ply")) > 0  # as SuperSplat, graphdeco (SH 3) and SIBR read it
+    mesh = trimesh.load(run / "mesh.ply", process=False)  # normals and colours for a mesh viewer
+    head = (run / "mesh.ply").read_bytes().split(b"end_header")[0].decode()
+    assert all(f"property {t} {k}" in head for t, k in [("float", "nx"), ("uchar", "red"), ("uchar", "blue")])
+    np.testing.assert_allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1.0, atol=1e-5)
+    outward = np.sum(mesh.vertex_normals * (mesh.vertices - mesh.vertices.mean(0)), 1) > 0
+    assert outward.mean() > 0.5  # wound outward on the whole (a 3-iteration fit is no sphere yet)
+    from polgs.interop.outputs import read_surfels_ply
+    from polgs.mesh import surfel_colors
+
+    sf = read_surfels_ply(run / "surfels.ply")  # colours: the fitted diffuse of the nearest surfels
+    want = surfel_colors(mesh.vertices, sf["xyz"], sf["rgb"], sf["opacity"]) * 255
+    err = np.abs(mesh.visual.vertex_colors[:, :3] - want)
+    assert err.max() <= 0.51 + 1e-3
     r = subprocess.run([sys.executable, "-m", "polgs.cli", "eval", str(run), "--gt", str(sphere),
                         "--points", "5000"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr

@@ -11,7 +11,7 @@ from polgs.interop.outputs import (
     write_envmap_exr, write_mesh, write_mitsuba_scene, write_surfels_ply,
 )
 
-from interop_data import roll
+from interop_data import roll, viewer_parse_surfels
 
 
 def _surfels(n=50, seed=0):
@@ -23,32 +23,55 @@ def _surfels(n=50, seed=0):
                 scale=np.c_[rng.uniform(1e-3, 0.1, (n, 2)), np.zeros(n)], rotation=q / np.linalg.norm(q, axis=1, keepdims=True))
 
 
-def test_surfels_ply_roundtrip_and_layout(tmp_path):
+def test_surfels_ply_is_what_supersplat_graphdeco_and_sibr_read(tmp_path):
     s = _surfels()
     write_surfels_ply(tmp_path / "p.ply", **s)
-    raw = (tmp_path / "p.ply").read_bytes()
+    rec = viewer_parse_surfels(tmp_path / "p.ply")
+    np.testing.assert_allclose(rec[:, :3], s["xyz"], rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(rec[:, 6:9], (s["rgb"] - 0.5) / SH_C0, rtol=1e-5, atol=1e-6)
+    assert (rec[:, 9:54] == 0).all()  # SH degree 3 of a view-independent colour
+    np.testing.assert_allclose(rec[:, 54], np.log(s["opacity"] / (1 - s["opacity"])), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(rec[:, 55], np.log(s["scale"][:, 0]), rtol=1e-6)
+    np.testing.assert_allclose(rec[:, 58:62], s["rotation"], rtol=1e-6, atol=1e-7)
+    assert surfel_attribute_names() == surfel_attribute_names(45)
+    # the option drops them: 17 floats, no f_rest (graphdeco at SH degree 0)
+    write_surfels_ply(tmp_path / "q.ply", **s, f_rest=0)
+    raw = (tmp_path / "q.ply").read_bytes()
     head = raw[: raw.index(b"end_header\n")].decode()
-    assert "format binary_little_endian 1.0" in head and "element vertex 50" in head
-    vertex = head[head.index("element vertex"):].split("element ")[1]  # the vertex element's properties
-    assert [ln.split()[-1] for ln in vertex.splitlines() if ln.startswith("property")] == surfel_attribute_names()
+    assert "f_rest" not in head and "element face" not in head
     assert len(raw) - len(head) - len("end_header\n") == 50 * 17 * 4
-    back = read_surfels_ply(tmp_path / "p.ply")
-    for k in ("xyz", "normals", "rgb", "opacity", "rotation"):
-        np.testing.assert_allclose(back[k], s[k], rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(back["scale"][:, :2], s["scale"][:, :2], rtol=1e-5)
-    np.testing.assert_allclose(back["scale"][:, 2], 1e-7, rtol=1e-4)  # flat axis stored as log(1e-7)
+    with pytest.raises(ValueError, match="f_rest must be"):
+        write_surfels_ply(tmp_path / "r.ply", **s, f_rest=10)
+
+
+def test_surfels_ply_roundtrip_and_the_old_trimesh_layout(tmp_path):
+    """read_surfels_ply (trimesh) takes the new files and the old ones (17 floats, trimesh's empty face
+    element), which the viewer rules refuse."""
+    import trimesh
+
+    s = _surfels()
+    write_surfels_ply(tmp_path / "p.ply", **s)
+    names = surfel_attribute_names(0)
+    write_surfels_ply(tmp_path / "flat.ply", **s, f_rest=0)
+    data = np.stack([read_ply_vertices(tmp_path / "flat.ply")[k] for k in names], 1)
+    old = trimesh.Trimesh(vertices=data[:, :3], faces=np.zeros((0, 3), np.int64), process=False)
+    for k, name in enumerate(names[6:], start=6):
+        old.vertex_attributes[name] = data[:, k]
+    old.vertex_normals = data[:, 3:6]
+    (tmp_path / "old.ply").write_bytes(trimesh.exchange.ply.export_ply(old, encoding="binary", vertex_normal=True,
+                                                                       include_attributes=True))
+    with pytest.raises(AssertionError, match="list|vertex"):
+        viewer_parse_surfels(tmp_path / "old.ply")
+    for f in ("p.ply", "old.ply"):
+        back = read_surfels_ply(tmp_path / f)
+        for k in ("xyz", "normals", "rgb", "opacity", "rotation"):
+            np.testing.assert_allclose(back[k], s[k], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(back["scale"][:, :2], s["scale"][:, :2], rtol=1e-5)
+        np.testing.assert_allclose(back["scale"][:, 2], 1e-7, rtol=1e-4)  # flat axis stored as log(1e-7)
     v = read_ply_vertices(tmp_path / "p.ply")  # stored pre-activation, as 3DGS viewers expect
+    assert len(v) == 62
     np.testing.assert_allclose(v["f_dc_0"], (s["rgb"][:, 0] - 0.5) / SH_C0, rtol=1e-5, atol=1e-6)
-    np.testing.assert_allclose(v["opacity"], np.log(s["opacity"] / (1 - s["opacity"])), rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(v["scale_0"], np.log(s["scale"][:, 0]), rtol=1e-6)
-
-
-def test_surfels_ply_sibr_layout_and_other_readers(tmp_path):
-    s = _surfels(7)
-    write_surfels_ply(tmp_path / "p.ply", **s, f_rest=45)
-    assert len(read_ply_vertices(tmp_path / "p.ply")) == 62
-    o3d = pytest.importorskip("open3d")  # an independent PLY reader (trimesh writes and reads ours)
-
+    o3d = pytest.importorskip("open3d")  # an independent PLY reader
     pc = o3d.io.read_point_cloud(str(tmp_path / "p.ply"))
     np.testing.assert_allclose(np.asarray(pc.points), s["xyz"], rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(np.asarray(pc.normals), s["normals"], rtol=1e-6, atol=1e-6)

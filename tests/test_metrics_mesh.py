@@ -134,3 +134,39 @@ def test_silhouette_metrics_count_halo_and_filled_holes():
     assert p["silhouette_iou"] == pytest.approx(150 / (150 + ring + 1))
     assert p["hole_fill_frac"] == pytest.approx(1 / 150) and p["halo_frac"] == pytest.approx(ring / 150)
     assert pooled_silhouette([silhouette_stats(alpha, np.zeros((20, 20), bool))])["hole_fill_frac"] is None
+
+
+def test_mesh_normals_and_colours_for_viewers(tmp_path):
+    """mesh.ply's vertex normals and colours (polgs.outputs.write_outputs): an inside-out sphere is turned
+    outward; normals are unit, radial, and agree with every adjacent face's normal; colours are the fitted
+    diffuse of the nearest surfels (red above the equator, blue below), in [0, 1], and survive write_mesh."""
+    from polgs.interop.outputs import write_mesh
+    from polgs.mesh import orient_outward, surfel_colors, vertex_normals
+
+    ico = trimesh.creation.icosphere(subdivisions=3, radius=0.7)
+    v, f = ico.vertices + [0.1, -0.2, 0.3], ico.faces[:, ::-1]  # wound inward
+    f = orient_outward(v, f)
+    n = vertex_normals(v, f)
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0, atol=1e-12)
+    radial = (v - [0.1, -0.2, 0.3]) / 0.7
+    assert (np.sum(n * radial, 1) > 0.99).all()
+    tri = v[f]
+    fn = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    fn /= np.linalg.norm(fn, axis=1, keepdims=True)
+    assert all((np.sum(n[f[:, k]] * fn, 1) > 0.95).all() for k in range(3))
+    assert (orient_outward(v, f) == f).all()  # already outward: unchanged
+
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(4000, 3))
+    xyz = d / np.linalg.norm(d, axis=1, keepdims=True) * 0.7 + [0.1, -0.2, 0.3]
+    diffuse = np.where((xyz[:, 2] > 0.3)[:, None], [0.8, 0.1, 0.05], [0.05, 0.2, 0.9])
+    c = surfel_colors(v, xyz, diffuse, rng.uniform(0.2, 1.0, len(xyz)))
+    assert c.min() >= 0 and c.max() <= 1
+    up, down = radial[:, 2] > 0.2, radial[:, 2] < -0.2
+    np.testing.assert_allclose(c[up], np.broadcast_to([0.8, 0.1, 0.05], c[up].shape), atol=1e-12)
+    np.testing.assert_allclose(c[down], np.broadcast_to([0.05, 0.2, 0.9], c[down].shape), atol=1e-12)
+
+    write_mesh(tmp_path / "m.ply", v, f, normals=n, colors=c)
+    back = trimesh.load(tmp_path / "m.ply", process=False)
+    np.testing.assert_allclose(back.vertex_normals, n, atol=1e-6)
+    np.testing.assert_array_equal(back.visual.vertex_colors[:, :3], np.round(c * 255).astype(np.uint8))

@@ -1,13 +1,15 @@
 """Standard output writers for a reconstruction: 3DGS surfel PLY, mesh PLY/OBJ, lat-long environment EXR,
 and a Mitsuba 3 scene XML that re-renders the reconstruction with polsynth's polarized variants.
 
-Surfels PLY — the attribute layout of the original 3DGS code (and Gaussian Surfels / PolGS), binary
-little-endian float32, in the `vertex` element
-    x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  [f_rest_0 ..]  opacity  scale_0 scale_1 scale_2  rot_0 rot_1 rot_2 rot_3
-(written by trimesh, which adds an empty `face` element after it)
-f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), opacity = logit(alpha), scale = log(s),
-rot = unit quaternion (w, x, y, z). A 2D surfel's flat third axis is stored as log(max(s, 1e-7)).
-The original SIBR viewer wants SH degree 3 (45 f_rest values): pass f_rest=45 to add zeros.
+Surfels PLY — the attribute layout of the original 3DGS code (graphdeco `GaussianModel.save_ply`; Gaussian
+Surfels and PolGS write the same), binary little-endian float32, one `vertex` element and nothing else:
+    x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  f_rest_0 .. f_rest_44  opacity  scale_0 scale_1 scale_2  rot_0 .. rot_3
+f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), f_rest = 0 (SH degree 3 of view-independent
+colour), opacity = logit(alpha), scale = log(s), rot = unit quaternion (w, x, y, z). A 2D surfel's flat third
+axis is stored as log(max(s, 1e-7)). The three readers this is for (docs/interop.md, "Outputs"):
+graphdeco's `load_ply` at its default SH degree 3 asserts 45 f_rest_*; SIBR reads a fixed 62-float record per
+vertex after the header; SuperSplat (PlayCanvas's PLY parser) refuses `list` properties (a `face` element) and
+any header line but format/element/property/comment. `f_rest=0` drops the f_rest_* (graphdeco at SH degree 0).
 
 Lat-long environments: `write_envmap_exr` writes polgs's layout (polgs.latlong: world z up, the
 layout of every envmap.exr a dataset or a run holds). A Mitsuba scene needs Mitsuba's own layout
@@ -37,7 +39,7 @@ ENVMAP_TO_WORLD = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]]
 # ---------------------------------------------------------------------------------------------- surfels
 
 
-def surfel_attribute_names(f_rest: int = 0) -> list[str]:
+def surfel_attribute_names(f_rest: int = 45) -> list[str]:
     return (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2"] + [f"f_rest_{k}" for k in range(f_rest)]
             + ["opacity", "scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"])
 
@@ -50,9 +52,12 @@ def write_surfels_ply(
     opacity: np.ndarray,  # [N] in (0, 1)
     scale: np.ndarray,  # [N, 3] (or [N, 2] for 2D surfels) positive extents
     rotation: np.ndarray,  # [N, 4] quaternions (w, x, y, z), normalised here
-    f_rest: int = 0,
+    f_rest: int = 45,
 ) -> None:
-    """Write surfels in the 3DGS PLY layout (activated values in, stored pre-activation), atomically."""
+    """Write surfels in the 3DGS PLY layout (activated values in, stored pre-activation), atomically.
+    f_rest: how many zero f_rest_* to write (45: SH degree 3, what graphdeco and SIBR read; 0: none)."""
+    if f_rest not in (0, 9, 24, 45):
+        raise ValueError(f"f_rest must be 3 ((d + 1)^2 - 1) for an SH degree d (0, 9, 24 or 45), got {f_rest}")
     xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
     N = len(xyz)
     normals = np.asarray(normals, np.float64).reshape(N, 3)
@@ -69,15 +74,10 @@ def write_surfels_ply(
         raise ValueError("rotation has zero quaternions")
     cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), logit(op)[:, None],
             np.log(np.maximum(sc, 1e-7)), q / qn]
-    data = np.concatenate(cols, 1).astype("<f4")
-    names = surfel_attribute_names(f_rest)
-    import trimesh
-
-    cloud = trimesh.Trimesh(vertices=data[:, :3], faces=np.zeros((0, 3), np.int64), process=False)
-    for k, name in enumerate(names[6:], start=6):  # x y z and nx ny nz are trimesh's own columns
-        cloud.vertex_attributes[name] = data[:, k]
-    cloud.vertex_normals = data[:, 3:6]
-    ply = trimesh.exchange.ply.export_ply(cloud, encoding="binary", vertex_normal=True, include_attributes=True)
+    data = np.ascontiguousarray(np.concatenate(cols, 1).astype("<f4"))
+    header = ["ply", "format binary_little_endian 1.0", f"element vertex {N}"]
+    header += [f"property float {name}" for name in surfel_attribute_names(f_rest)] + ["end_header", ""]
+    ply = "\n".join(header).encode("ascii") + data.tobytes()
     write_atomic(Path(path), lambda tmp: Path(tmp).write_bytes(ply))
 
 
