@@ -22,7 +22,7 @@ keys world_mat_NN / scale_mat_NN, pts3d.npz) — one cameras.npz cannot serve bo
 scale_mat_* key as a view and NeRSP needs world_mat_0... PANDORA's loader hard-codes its 2448x2048
 sensor and rescales every file by 1/downscale, so flavor 'pandora' takes only views of 2448/d x 2048/d
 (d = 1, 2, 4, 8, 16) and writes 2448x2048 files, each pixel repeated d x d, with K x d; the rule and
-what the loader does with it are in docs/interop.md ("PANDORA").
+what the loader does with it are in docs/interop.md, "PANDORA".
 The Stokes are in the `world_z` frame the three renderers assume (frames.py); PANDORA's real captures
 come straight from the sensor (polanalyser), i.e. the `camera` frame, which agrees with world_z only for
 level, unrolled cameras in a z-up world — pass frame='camera' to read such data as measured.
