@@ -226,7 +226,9 @@ def write_pandora(ds, out: str | os.PathLike, *, frame: Frame = "world_z", flavo
     ('polgs') read for PANDORA objects; 'both' (default) writes both (HDRs hard-linked when possible).
 
     s0 ≥ 0 and s0 ± s1, s0 ± s2 ≥ 0 for physical Stokes; negative values (noise) are clamped by RGBE and
-    counted in polgs_export.json. RGBE keeps about 2^-8 of each pixel's largest channel.
+    counted in polgs_export.json. RGBE keeps about 2^-8 of each pixel's largest channel. flavor 'pandora'
+    needs views of 2448/d x 2048/d (`pandora_downscale`, ValueError otherwise, before anything is written)
+    and writes 2448x2048 files, each pixel d x d, K x d; polgs_export.json records `pandora_downscale`.
     """
     own = flavor == "pandora"  # PANDORA's loader: 1-based names everywhere, its own K per view
     d = pandora_downscale(ds) if own else 1  # checked before anything is written
