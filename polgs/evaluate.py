@@ -18,6 +18,7 @@ from .exr import read_exr, stack_channels
 from .dataset import Dataset, DatasetError
 from .outputs import read_render
 from .summary import write_summary
+from .views import data_channels
 
 
 def _heat(err_deg: np.ndarray, mask: np.ndarray, vmax: float = 45.0) -> np.ndarray:
@@ -56,6 +57,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         m = gt.mask(i)
         gn = gt.normal(i)
         s_gt = gt.stokes(i)[:3]
+        r["s"] = data_channels(r["s"], s_gt.shape[-1])  # a mono dataset is compared with the model's grey
         err = M.angular_error_deg(r["normal"], gn)
         preds.append(r["normal"])
         gts.append(gn)

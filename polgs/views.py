@@ -37,6 +37,9 @@ def load_views(dataset, scale: float = 1.0) -> list[TrainView]:
         s = dataset.stokes(i)
         if s.shape[0] < 3:
             raise DatasetError(f"view {v.name}: Stokes image lacks s1/s2 (has {s.shape[0]} components)")
+        if s.shape[-1] not in (1, MODEL_CHANNELS):
+            raise DatasetError(f"view {v.name}: Stokes images have {s.shape[-1]} colour channels; polgs fits "
+                               "1 (mono) or 3 (RGB)")
         if not np.isfinite(s[:3]).all():
             raise DatasetError(f"view {v.name}: Stokes image contains NaN or inf")
         m = dataset.mask(i)
@@ -75,6 +78,28 @@ class DeviceView:
     ssim_target: object  # imageops.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
 
 
+MODEL_CHANNELS = 3  # the model's colours, environment and renders are RGB (docs/method.md, "One-channel data")
+
+
+def model_channels(img: np.ndarray) -> np.ndarray:
+    """A measured image [..., C] as the model's [..., 3]: RGB unchanged, one channel (a mono camera's
+    intensity) replicated to R = G = B, so each model channel is fitted to the same measurement."""
+    if img.shape[-1] == MODEL_CHANNELS:
+        return img
+    if img.shape[-1] == 1:
+        return np.repeat(img, MODEL_CHANNELS, axis=-1)
+    raise DatasetError(f"Stokes images have {img.shape[-1]} colour channels; polgs fits 1 (mono) or 3 (RGB)")
+
+
+def data_channels(img: np.ndarray, channels: int) -> np.ndarray:
+    """A model image [..., 3] in a dataset's `channels` (1: the mean of R, G, B, the model's grey; 3: as is)."""
+    if channels == img.shape[-1]:
+        return img
+    if channels == 1:
+        return img.mean(-1, keepdims=True)
+    raise ValueError(f"cannot compare a {img.shape[-1]}-channel render with {channels}-channel data")
+
+
 def to_device(v: TrainView) -> DeviceView:
     m = backend.ad()
     _, d = v.camera.pixel_rays()
@@ -87,12 +112,13 @@ def to_device(v: TrainView) -> DeviceView:
     outside = 1.0 - maximum_filter(v.mask.astype(np.float32), size=9, mode="nearest")
     crop = loss_crop(v.mask)
     y0, y1, x0, x1 = crop
-    s0c = (v.s[0] * v.mask[..., None])[y0:y1, x0:x1]
+    s = [model_channels(c) for c in v.s]
+    s0c = (s[0] * v.mask[..., None])[y0:y1, x0:x1]
     return DeviceView(
         camera=v.camera,
-        s0=T(np.ascontiguousarray(v.s[0] * v.mask[..., None])),
-        s1=T(np.ascontiguousarray(v.s[1])),
-        s2=T(np.ascontiguousarray(v.s[2])),
+        s0=T(np.ascontiguousarray(s[0] * v.mask[..., None])),
+        s1=T(np.ascontiguousarray(s[1])),
+        s2=T(np.ascontiguousarray(s[2])),
         mask=mask,
         outside=m.Float(outside.reshape(-1)),
         ray_d=ray_d,

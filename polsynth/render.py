@@ -84,6 +84,13 @@ class ViewRenderer:
                                       seed=seed, spp=self.spp), dtype=np.float32)
         C = len(self.colors)
         H, W = self.height, self.width
+        if C == 1 and img.shape == (H, W, 13):
+            # mono variants: a luminance film, but the stokes integrator still names its AOVs S0.R S0.G S0.B ...
+            # (three copies of the one mono value); keep one
+            rgb = img[..., 1:].reshape(H, W, 4, 3)
+            if not np.array_equal(rgb[..., 0], rgb[..., 1]) or not np.array_equal(rgb[..., 0], rgb[..., 2]):
+                raise RuntimeError("mono film: the stokes integrator's R, G, B copies differ")
+            return rgb[..., :1].transpose(2, 0, 1, 3)
         if img.shape != (H, W, 5 * C):
             raise RuntimeError(f"unexpected film layout {img.shape}; expected {H}x{W}x{5 * C} (colour + 4 Stokes)")
         return img[..., C:].reshape(H, W, 4, C).transpose(2, 0, 1, 3)

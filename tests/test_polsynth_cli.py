@@ -152,3 +152,32 @@ def test_layout_nersp_export_reads_back(tmp_path):
         m = ds.mask(i)
         np.testing.assert_allclose(back.stokes(i)[:3][:, m], ds.stokes(i)[:3][:, m], atol=1e-4)
         np.testing.assert_allclose(back.views[i].camera.w2c, ds.views[i].camera.w2c, atol=1e-6)
+
+
+def test_mono_variant_renders_one_channel_and_a_mono_mosaic(tmp_path, capsys):
+    """`--variant llvm_ad_mono_polarized` (issue 22): one-channel Stokes (S0.Y .. S3.Y) that agree with the
+    spectral render of the same grey scene, and with `--camera sensor --mosaic` the 12-bit mono mosaic
+    whose 2x2 cells hold the polarizer images at 90, 45 / 135, 0 (Sony IMX250MZR)."""
+    xml = sphere_scene(tmp_path / "s.xml", DIFFUSE_PPLASTIC)
+    common = ("--views", 2, *SMALL, "--spp", 16)
+    assert run_cli("render", xml, "-o", tmp_path / "rgb", *common) == 0
+    assert run_cli("render", xml, "-o", tmp_path / "mono", *common, "--variant", "llvm_ad_mono_polarized") == 0
+    assert run_cli("render", xml, "-o", tmp_path / "cam", *common, "--variant", "llvm_ad_mono_polarized",
+                   "--camera", "sensor", "--mosaic") == 0
+    capsys.readouterr()
+    rgb, mono, cam = (load_dataset(tmp_path / n) for n in ("rgb", "mono", "cam"))
+    assert mono.colors == ("Y",) and cam.colors == ("Y",) and rgb.colors == ("R", "G", "B")
+    s_mono, s_rgb = mono.stokes(0), rgb.stokes(0)
+    assert s_mono.shape == (4, 24, 32, 1) and s_rgb.shape == (4, 24, 32, 3)
+    m = mono.mask(0)
+    assert m.sum() > 100 and s_mono[0][m].mean() > 0.1
+    # a grey BSDF under a white constant emitter: the mono intensity is the spectral render's grey
+    assert abs(s_mono[0][m].mean() - s_rgb[0][m].mean()) < 0.03 * s_rgb[0][m].mean()
+    from polgs.exr import read_exr
+
+    raw, pol = cam.png(0, "mosaic"), read_exr(tmp_path / "cam" / "polarizer" / "0000.exr")
+    assert raw.shape == (24, 32) and raw.dtype == np.uint16 and raw.max() <= 4095 and raw.max() > 100
+    assert sorted(pol) == ["I0.Y", "I135.Y", "I45.Y", "I90.Y"]
+    for (dy, dx), a in (((0, 0), 90), ((0, 1), 45), ((1, 0), 135), ((1, 1), 0)):
+        np.testing.assert_array_equal(raw[dy::2, dx::2], pol[f"I{a}.Y"][dy::2, dx::2])
+    assert cam.stokes(0).shape == (4, 24, 32, 1) and (cam.stokes(0)[3] == 0).all()
