@@ -3,7 +3,7 @@
 'polgs'   our dataset format v1 (dataset.json; also an interrupted render's views/ markers)
 'nersp'   NeRSP SMVP3D/RMVP3D: s0/ s1/ s2/ *.npy (NeRSP's or the official PolGS code's file names)
 'pandora' PANDORA: images_stokes/ or train_images_stokes/ NN_s0.hdr (PANDORA's, NeRSP's or PolGS's names)
-'raw'     raw polarization-mosaic frames: raw/*.png|npy + cameras.npz
+'raw'     raw polarization-mosaic frames: raw/ or images_raw/ *.png|npy|raw + cameras.npz
 Checked in that order; a folder matching none gets a DatasetError that says what each layout needs.
 """
 
@@ -25,7 +25,7 @@ _NEEDS = {
     "polgs": "dataset.json (polgs format v1)",
     "nersp": "s0/, s1/, s2/ with NNNN.npy (or RMVP3D's images_stokes/NNNN.npz) and cameras.npz",
     "pandora": "images_stokes/ or train_images_stokes/ with NN_s0.hdr, NN_s0p1.hdr, NN_s0p2.hdr and cameras.npz",
-    "raw": "raw/ with mosaic .png/.npy frames and cameras.npz",
+    "raw": "raw/ or images_raw/ with mosaic .png/.npy/.raw frames and cameras.npz",
 }
 
 

@@ -31,11 +31,13 @@ the four analysers are not exactly 45° apart in any per-pixel frame; the altern
 (image x projected ⊥ d) differs from ours by up to ~3° of AoP in the corners of a 40° field of view.
 
 Folder layout read by `read_raw` (ours; there is no standard one):
-    raw/0000.png|.npy   mosaic frames (8/16-bit grey PNG or .npy)
+    raw/0000.png|.npy|.raw   mosaic frames (8/16-bit grey PNG, .npy, or PANDORA's 12-bit packed .raw:
+                         polgs.interop.pandora_raw; the folder may be PANDORA's name images_raw/ instead)
     cameras.npz          IDR world_mat_k (K in sensor pixels), scale_mat_k optional
     mask/0000.png        optional, at the output resolution (grey or alpha, > 50%)
     raw.json             optional: {"pattern": [[90, 45], [135, 0]], "demosaic": "bilinear", "color": "mono",
-                          "black_level": 0, "white_level": 4095, "handedness": "ccw"}
+                          "black_level": 0, "white_level": 4095, "handedness": "ccw",
+                          "width": 2448, "height": 2048 (the size of .raw frames; default PANDORA's)}
 """
 
 from __future__ import annotations
@@ -60,7 +62,8 @@ from .memory import MemoryDataset, MemoryView
 
 LAYOUT = "raw"
 DEFAULT_PATTERN = ((90.0, 45.0), (135.0, 0.0))
-RAW_EXTS = (".png", ".npy")
+RAW_EXTS = (".png", ".npy", ".raw")
+RAW_DIRS = ("raw", "images_raw")  # ours, PANDORA's
 _TENT = np.array([[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]])
 
 Demosaic = Literal["bilinear", "bin"]
@@ -184,7 +187,12 @@ def output_camera(camera: Camera, method: Demosaic = "bilinear", color: Color = 
     return Camera(K, camera.w2c, camera.width // f, camera.height // f)
 
 
-def _load_raw(path: Path) -> np.ndarray:
+def _load_raw(path: Path, cfg: dict | None = None) -> np.ndarray:
+    if path.suffix == ".raw":
+        from .pandora_raw import read_pandora_raw
+
+        size = (cfg["width"], cfg["height"]) if cfg and cfg.get("width") and cfg.get("height") else None
+        return read_pandora_raw(path, size)
     if path.suffix == ".npy":
         a = load_npy(path, "raw mosaic")
         if a.ndim != 2:
@@ -204,7 +212,10 @@ def _normalise(a: np.ndarray, black: float, white: float | None) -> np.ndarray:
 
 
 def _load_stokes(path, cfg, camera, frame: Frame) -> np.ndarray:
-    raw = _normalise(_load_raw(path), cfg["black_level"], cfg["white_level"])
+    from .pandora_raw import RAW12_WHITE
+
+    white = cfg["white_level"] if cfg["white_level"] is not None or path.suffix != ".raw" else RAW12_WHITE
+    raw = _normalise(_load_raw(path, cfg), cfg["black_level"], white)
     s = raw_to_stokes(raw, cfg["pattern"], cfg["demosaic"], cfg["color"], cfg["handedness"])
     if s.shape[1:3] != (camera.height, camera.width):
         raise DatasetError(f"{path} gives {s.shape[2]}x{s.shape[1]} Stokes, the camera says "
@@ -222,9 +233,17 @@ def _mask(path: Path | None, H: int, W: int) -> np.ndarray:
     return m > np.iinfo(m.dtype).max // 2
 
 
+def raw_dir(root: Path) -> Path | None:
+    """The folder of mosaic frames: raw/ (ours) or images_raw/ (PANDORA's), the first holding any."""
+    for name in RAW_DIRS:
+        d = root / name
+        if d.is_dir() and any(p.suffix in RAW_EXTS for p in d.iterdir()):
+            return d
+    return None
+
+
 def is_raw(root: Path) -> bool:
-    d = root / "raw"
-    return d.is_dir() and any(p.suffix in RAW_EXTS for p in d.iterdir()) and (root / "cameras.npz").is_file()
+    return raw_dir(root) is not None and (root / "cameras.npz").is_file()
 
 
 def read_raw(
@@ -241,9 +260,10 @@ def read_raw(
     root = Path(root)
     check_frame(frame)
     if not is_raw(root):
-        raise DatasetError(f"{root} is not a raw layout (needs raw/ with .png/.npy mosaics and cameras.npz)")
+        raise DatasetError(f"{root} is not a raw layout (needs raw/ or images_raw/ with .png/.npy/.raw mosaics "
+                           "and cameras.npz)")
     cfg = {"pattern": DEFAULT_PATTERN, "demosaic": "bilinear", "color": "mono", "black_level": 0.0,
-           "white_level": None, "handedness": "ccw"}
+           "white_level": None, "handedness": "ccw", "width": None, "height": None}
     if (root / "raw.json").is_file():
         try:
             given = json.loads((root / "raw.json").read_text())
@@ -257,11 +277,11 @@ def read_raw(
             cfg[k] = v
     _check_pattern(cfg["pattern"])
     files = {}
-    for p in sorted((root / "raw").iterdir()):
+    for p in sorted(raw_dir(root).iterdir()):
         if p.suffix in RAW_EXTS:
             files.setdefault(view_stem(p, p.suffix), p)
     stems = sorted(files, key=lambda s: (not s.isdigit(), int(s) if s.isdigit() else 0, s))
-    h0, w0 = _load_raw(files[stems[0]]).shape
+    h0, w0 = _load_raw(files[stems[0]], cfg).shape
     _, cams, scales = read_cameras_npz(root / "cameras.npz", w0, h0)
     if len(cams) < len(stems):
         raise DatasetError(f"{root}/cameras.npz has {len(cams)} cameras for {len(stems)} raw frames")
