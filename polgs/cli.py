@@ -30,6 +30,7 @@ from .densify import DensifyConfig
 
 Layout = Optional[Literal["polgs", "nersp", "pandora", "raw"]]
 StokesFrame = Optional[Literal["world_z", "camera", "ours"]]
+DemosaicOpt = Optional[Literal["bilinear", "guided", "bin"]]  # polgs.interop.raw.DEMOSAIC_METHODS
 Preset = Literal[tuple(PRESETS)]
 Switch = Annotated[bool, FlagCreatePairsOff]  # a flag that turns something on (--force), no --no-force
 
@@ -72,6 +73,7 @@ class Fit:
     output: Annotated[str, arg(aliases=("-o",), metavar="RUN")]  # run folder for the outputs
     format: Layout = None  # dataset layout (None: detected)
     stokes_frame: StokesFrame = None  # frame of a NeRSP/PANDORA dataset's Stokes (None: world_z, as their code assumes)
+    demosaic: DemosaicOpt = None  # raw mosaics: bilinear, guided (less AoP noise; docs/interop.md) or bin (half size); None: raw.json's, else bilinear
     preset: Preset = "default"  # the config the other flags change: default (256² on 2 cores), fast (the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS code's model and 15k schedule); --resume: the checkpoint's config instead
     force: Switch = False  # empty a non-empty run folder first (else refuse it)
     quiet: Switch = False  # no progress bar
@@ -88,6 +90,7 @@ class Convert:
     to: Literal["polgs", "nersp", "pandora"]  # layout to write
     format: Layout = None  # input layout (None: detected)
     stokes_frame: StokesFrame = None  # frame of a NeRSP/PANDORA input's Stokes (None: world_z)
+    demosaic: DemosaicOpt = None  # raw mosaics: bilinear, guided (less AoP noise; docs/interop.md) or bin (half size); None: raw.json's, else bilinear
     flavor: Literal["both", "nersp", "polgs", "pandora"] = "both"  # folder names: NeRSP's, the official PolGS loader's, or both; pandora (with --to pandora): what PANDORA's own loader reads
     exposure: float = 1.0  # multiply the written Stokes (keep s0 <~ 1 for PolGS)
     force: Switch = False  # empty a non-empty output folder first (else refuse it)
@@ -203,7 +206,7 @@ def cmd_fit(args: Fit) -> int:
     _refuse_contradictions(args)
     _check_optional_dependencies(cfg)
     limits.check(limits.fit_needs(cfg))
-    ds = _open(args.dataset, args.format, args.stokes_frame, verify=not args.no_verify)
+    ds = _open(args.dataset, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
     with held(out, "polgs fit", what="run folder"):
         try:
             return _fit_locked(args, ds, out, cfg)
@@ -249,9 +252,9 @@ def _fit_locked(args: Fit, ds, out: Path, cfg: FitConfig) -> int:
 FRAMED_LAYOUTS = ("nersp", "pandora")  # the layouts whose Stokes frame --stokes-frame names
 
 
-def _open(path: str, fmt: str | None, stokes_frame: str | None, verify: bool = True):
-    """Any known layout; --stokes-frame only for the foreign layouts that store a frame (a UsageError
-    for the others, whose Stokes are in a known frame: it would be ignored)."""
+def _open(path: str, fmt: str | None, stokes_frame: str | None, demosaic: str | None = None, verify: bool = True):
+    """Any known layout; --stokes-frame only for the foreign layouts that store a frame, --demosaic for raw
+    mosaics only (a UsageError for any other layout, where the option would be ignored)."""
     from .interop.detect import detect_layout, open_any
 
     layout = fmt or detect_layout(path)
@@ -259,6 +262,10 @@ def _open(path: str, fmt: str | None, stokes_frame: str | None, verify: bool = T
         raise UsageError(f"--stokes-frame {stokes_frame}: {path} is a {layout} dataset, whose Stokes are in a "
                          f"known frame; the option applies to {' and '.join(FRAMED_LAYOUTS)} datasets only")
     kw = {"frame": stokes_frame} if stokes_frame else {}
+    if demosaic is not None:
+        if layout != "raw":
+            raise UsageError(f"--demosaic applies to raw polarization mosaics; {path} is a {layout} dataset")
+        kw["demosaic_method"] = demosaic
     return open_any(path, format=layout, verify=verify, **kw)
 
 
@@ -273,7 +280,7 @@ def cmd_convert(args) -> int:
         raise UsageError(f"the output folder {args.output} is the input folder; convert into a new folder")
     if args.flavor == "pandora" and args.to != "pandora":
         raise UsageError("--flavor pandora needs --to pandora")
-    ds = _open(args.input, args.format, args.stokes_frame, verify=not args.no_verify)
+    ds = _open(args.input, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
     d = pandora_downscale(ds) if args.flavor == "pandora" else 1  # the size rule, before the folder is made
     existed = Path(args.output).exists()
     out = prepare_output(args.output, args.force, inputs=(args.input,))

@@ -104,3 +104,71 @@ def test_rggb_blocks_by_hand():
     np.testing.assert_allclose(s[:3, 0, 0].T, [[1.0, 0.6, 0.4], [1.0, 0.2, 0.0], [0.3, 0.0, -0.2]], atol=1e-6)
     with pytest.raises(ValueError, match="binned"):
         raw_to_stokes(raw, method="bilinear", color="rggb")
+
+
+def test_guided_demosaic_is_exact_on_uniform_fields_and_keeps_bilinear_s0():
+    rng = np.random.default_rng(5)
+    H, W = 12, 16
+    s0, s1, s2 = 0.6, 0.05, -0.03
+    imgs = {a: np.full((H, W), polarizer_intensity(s0, s1, s2, np.radians(a))) for a in (0.0, 45.0, 90.0, 135.0)}
+    g = raw_to_stokes(mosaic(imgs), method="guided")[..., 0]
+    np.testing.assert_allclose(g[:3], np.broadcast_to(np.array([s0, s1, s2])[:, None, None], (3, H, W)), atol=1e-6)
+    noisy = mosaic(imgs) + rng.normal(0, 0.01, (H, W))
+    np.testing.assert_array_equal(raw_to_stokes(noisy, method="guided")[0], raw_to_stokes(noisy, method="bilinear")[0])
+    cam = Camera(intrinsics_from_fov(W, H, 40.0), look_at([0, -3.0, 0], [0, 0, 0]), W, H)
+    assert output_camera(cam, "guided") is cam
+    with pytest.raises(ValueError, match="demosaic method must be one of"):
+        demosaic(np.zeros((4, 4)), method="nearest")
+
+
+def test_guided_demosaic_lowers_the_aop_error_of_a_noisy_low_dop_scene():
+    """bench/demosaic.py's analytic sphere (fixed seed) through the sensor model: 'guided' must beat
+    bilinear's per-pixel AoP error against the ideal Stokes, with texture edges and without
+    (measured at 128²: checker 10.4° -> 5.5° median, uniform 4.4° -> 1.8°; docs/interop.md)."""
+    from bench_scripts import load
+
+    bench = load("demosaic")
+    for checker in (True, False):
+        e = bench.aop_errors(size=96, seed=0, checker=checker)
+        assert set(e) == {"bilinear", "guided", "bin"} and e["guided"]["pixels"] > 2000
+        assert e["guided"]["median_deg"] < 0.7 * e["bilinear"]["median_deg"], e
+        assert e["guided"]["mean_deg"] < 0.7 * e["bilinear"]["mean_deg"], e
+
+
+def test_demosaic_option_on_the_command_line(tmp_path):
+    """`polgs convert --demosaic guided` reads a raw folder with that method; --demosaic on another layout is
+    a bad option (exit 2); a bad method in raw.json is a bad input (exit 1); each one line."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from polgs.dataset import load_dataset
+    from polgs.interop.raw import guided_stokes
+
+    root = tmp_path / "r"
+    (root / "raw").mkdir(parents=True)
+    H, W = 16, 20
+    rng = np.random.default_rng(2)
+    raw = np.round(np.clip(0.4 + 0.05 * rng.standard_normal((H, W)), 0, 1) * 4095).astype(np.uint16)
+    write_png(root / "raw" / "0000.png", raw)
+    (root / "raw.json").write_text(json.dumps({"white_level": 4095}))
+    K4 = np.eye(4)
+    cam = Camera(intrinsics_from_fov(W, H, 40.0), look_at([0, -3.0, 0], [0, 0, 0]), W, H)
+    K4[:3, :3] = cam.K
+    np.savez(root / "cameras.npz", world_mat_0=K4 @ cam.w2c)
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+
+    def polgs(*args):
+        return subprocess.run([sys.executable, "-m", "polgs.cli", *map(str, args)], capture_output=True, text=True,
+                              env=env)
+
+    r = polgs("convert", root, tmp_path / "g", "--to", "polgs", "--demosaic", "guided")
+    assert r.returncode == 0, r.stderr
+    want = guided_stokes(raw_to_stokes(raw / 4095.0, method="bilinear")[..., 0])
+    np.testing.assert_allclose(load_dataset(tmp_path / "g").stokes(0)[:3, ..., 0], want[:3], atol=1e-6)
+    r = polgs("convert", tmp_path / "g", tmp_path / "x", "--to", "polgs", "--demosaic", "guided")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--demosaic applies to raw" in r.stderr
+    (root / "raw.json").write_text(json.dumps({"white_level": 4095, "demosaic": "nearest"}))
+    r = polgs("convert", root, tmp_path / "y", "--to", "polgs")
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and "demosaic 'nearest'" in r.stderr

@@ -16,6 +16,16 @@ Demosaicing (per angle, each angle sampled on a stride-2 lattice):
 - 'bilinear' (default, mono): full resolution; each angle image is the normalised convolution of its
   samples with the bilinear tent [[¼,½,¼],[½,1,½],[¼,½,¼]] (exact for intensity fields linear in x, y
   away from the border; at the border the missing neighbours are left out of the average). K unchanged.
+- 'guided' (mono): bilinear, then the polarization smoothed in the Stokes domain, guided by s0: at each
+  pixel p, s_k(p) = s0(p) · Σ_q w(p, q) s_k(q) / Σ_q w(p, q) s0(q) for k = 1, 2 over a 7x7 window, with
+  w = exp(-|p - q|² / 2σ²) · exp(-½ ((s0(q) - s0(p)) / (τ s0(p)))²) · 1 / (1 + (|∇s0(q)| / (κ s0(q)))²),
+  σ = 2 px, τ = 0.3, κ = 0.1 (GUIDED; κ trades texture edges against shading gradients, measured in
+  docs/interop.md). s0 is the bilinear one. The normalised Stokes s1/s0, s2/s0 (DoP,
+  AoP) are averaged over pixels of similar intensity, and pixels on an intensity edge, where the four
+  angles' samples straddle it and bilinear's s1, s2 are false, are trusted little (the last factor): noise
+  falls and edges (silhouettes, texture) neither mix nor spread their false polarization. Exact for
+  uniform fields; it trades polarization resolution (~σ) for noise (docs/interop.md has the AoP errors).
+  K unchanged.
 - 'bin': one output pixel per 2x2 cell (half resolution, no interpolation, angles 1/2 pixel apart).
   K' = K scaled by ½ with cx' = (cx - ½)/2 (the cell's centre is at 2u' + ½ in sensor pixels).
 - colour sensors (color='rggb', IMX250MYR: 2x2 polarizer blocks tiled in an RGGB Bayer of blocks): 'bin'
@@ -66,7 +76,10 @@ RAW_EXTS = (".png", ".npy", ".raw")
 RAW_DIRS = ("raw", "images_raw")  # ours, PANDORA's
 _TENT = np.array([[0.25, 0.5, 0.25], [0.5, 1.0, 0.5], [0.25, 0.5, 0.25]])
 
-Demosaic = Literal["bilinear", "bin"]
+Demosaic = Literal["bilinear", "guided", "bin"]
+DEMOSAIC_METHODS = ("bilinear", "guided", "bin")
+GUIDED = {"radius": 3, "sigma": 2.0, "tau": 0.3, "kappa": 0.1}  # 'guided': 7x7 window, spatial sigma (px),
+# relative intensity range, relative gradient at which a pixel's weight halves
 Color = Literal["mono", "rggb"]
 
 
@@ -122,15 +135,44 @@ def demosaic(raw: np.ndarray, pattern=DEFAULT_PATTERN, method: Demosaic = "bilin
         for j in range(2):
             if method == "bin":
                 out.append(raw[i::2, j::2])
-            elif method == "bilinear":
+            elif method in ("bilinear", "guided"):
                 sel = np.zeros((H, W))
                 sel[i::2, j::2] = 1.0
                 num = convolve(raw * sel, _TENT, mode="constant")
                 den = convolve(sel, _TENT, mode="constant")
                 out.append(num / den)
             else:
-                raise ValueError(f"demosaic method must be 'bilinear' or 'bin', got {method!r}")
+                raise ValueError(f"demosaic method must be one of {DEMOSAIC_METHODS}, got {method!r}")
     return np.stack(out), [float(a) for a in p.ravel()]
+
+
+def guided_stokes(s: np.ndarray, radius: int = GUIDED["radius"], sigma: float = GUIDED["sigma"],
+                  tau: float = GUIDED["tau"], kappa: float = GUIDED["kappa"]) -> np.ndarray:
+    """The 'guided' smoothing of full-resolution Stokes [4, H, W] (module docstring): s0 kept, s1 and s2
+    replaced by s0 times the s0-weighted local mean of s1/s0, s2/s0 over pixels of similar s0, off edges."""
+    s = np.asarray(s, np.float64)
+    s0 = s[0]
+    H, W = s0.shape
+    r = int(radius)
+    gy, gx = np.gradient(s0)
+    trust = 1.0 / (1.0 + (np.hypot(gx, gy) / np.maximum(kappa * np.abs(s0), 1e-12)) ** 2)
+    pad = lambda a: np.pad(a, r)  # noqa: E731  (zeros outside: out-of-image pixels get no weight)
+    P0, P1, P2, inside = pad(s0), pad(s[1]), pad(s[2]), pad(trust)
+    scale = np.maximum(tau * np.abs(s0), 1e-12)
+    num1, num2, den = np.zeros((H, W)), np.zeros((H, W)), np.zeros((H, W))
+    for dy in range(-r, r + 1):
+        for dx in range(-r, r + 1):
+            win = (slice(r + dy, r + dy + H), slice(r + dx, r + dx + W))
+            q0 = P0[win]
+            w = inside[win] * np.exp(-0.5 * (dy * dy + dx * dx) / sigma ** 2 - 0.5 * ((q0 - s0) / scale) ** 2)
+            num1 += w * P1[win]
+            num2 += w * P2[win]
+            den += w * q0
+    ok = np.abs(den) > 1e-12
+    ratio = np.where(ok, s0 / np.where(ok, den, 1.0), 0.0)
+    out = s.copy()
+    out[1], out[2] = num1 * ratio, num2 * ratio
+    return out.astype(np.float32)
 
 
 def images_to_stokes(images: np.ndarray, angles_deg, handedness: Literal["ccw", "cw"] = "ccw") -> np.ndarray:
@@ -153,7 +195,8 @@ def raw_to_stokes(
     """A normalised raw frame [H, W] -> Stokes [4, H', W', C] in the sensor frame (C = 1 mono, 3 rggb)."""
     if color == "mono":
         imgs, angles = demosaic(raw, pattern, method)
-        return images_to_stokes(imgs, angles, handedness)[..., None]
+        s = images_to_stokes(imgs, angles, handedness)
+        return (guided_stokes(s) if method == "guided" else s)[..., None]
     if color != "rggb":
         raise ValueError(f"color must be 'mono' or 'rggb', got {color!r}")
     if method != "bin":
@@ -177,7 +220,7 @@ def raw_to_stokes(
 
 def output_camera(camera: Camera, method: Demosaic = "bilinear", color: Color = "mono") -> Camera:
     """The camera of the demosaiced images (K in sensor pixels -> output pixels)."""
-    f = 1 if (color == "mono" and method == "bilinear") else (2 if color == "mono" else 4)
+    f = 1 if (color == "mono" and method != "bin") else (2 if color == "mono" else 4)
     if f == 1:
         return camera
     K = camera.K.copy()
@@ -276,6 +319,13 @@ def read_raw(
         if v is not None:
             cfg[k] = v
     _check_pattern(cfg["pattern"])
+    if cfg["demosaic"] not in DEMOSAIC_METHODS:
+        raise DatasetError(f"{root}: demosaic {cfg['demosaic']!r} is not one of {', '.join(DEMOSAIC_METHODS)}")
+    if cfg["color"] not in ("mono", "rggb"):
+        raise DatasetError(f"{root}: color {cfg['color']!r} is not 'mono' or 'rggb'")
+    if cfg["color"] == "rggb" and cfg["demosaic"] != "bin":
+        raise DatasetError(f"{root}: colour (rggb) polarization mosaics are only binned here (demosaic 'bin', "
+                           f"not {cfg['demosaic']!r})")
     files = {}
     for p in sorted(raw_dir(root).iterdir()):
         if p.suffix in RAW_EXTS:
