@@ -1,5 +1,5 @@
 """AoP error of each demosaicing method of polgs.interop.raw against the ideal Stokes of a known scene
-(docs/interop.md, "Demosaicing: measured"). Deterministic (fixed seed); no timing.
+(docs/interop.md, "Raw polarization-camera frames"). Deterministic (fixed seed); no timing.
 
 Scene (analytic, no renderer): a diffuse dielectric sphere (radius 0.4 of the image, normal from the
 sphere; s0 = albedo (0.2 + 0.6 n_z) with an 8-pixel checker albedo 0.35 / 0.65, so intensity edges cross

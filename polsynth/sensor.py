@@ -6,7 +6,8 @@ Per pixel, colour channel and angle a:  ideal I_a = (s0 + s1 cos 2a + s2 sin 2a)
 electrons  e ~ Poisson(exposure * I_a) + Normal(0, read_noise), clipped to [0, full_well];
 digital number DN = clip(round(gain * e), 0, 2^bits - 1), gain = (2^bits - 1) / full_well unless set.
 Radiance back: I_a' = DN / (gain * exposure). s3 is not measurable with linear polarizers: 0.
-Colour is simulated as three independent channels (no Bayer filter, no demosaicking).
+Colour is simulated as three independent channels (no Bayer filter, no demosaicking); a mono variant's one
+channel gives the mono 90/45/135/0 mosaic (IMX250MZR), colour the RGGB-of-blocks one (IMX250MYR).
 """
 
 from __future__ import annotations
