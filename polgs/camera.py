@@ -50,6 +50,12 @@ class Camera:
         return -R.T @ t
 
     @property
+    def focal_px(self) -> float:
+        """sqrt(fx fy): pixels per unit of x/z; a pixel at camera depth z is z / focal_px wide (the pixel
+        footprint the depth-bias metrics and the distortion loss measure in)."""
+        return float(np.sqrt(self.K[0, 0] * self.K[1, 1]))
+
+    @property
     def up_world(self) -> np.ndarray:
         """The camera's up vector in world coordinates (-y of the OpenCV camera) [3]."""
         return -self.w2c[1, :3]

@@ -199,10 +199,9 @@ def pooled_silhouette(stats: list[dict]) -> dict:
 def depth_bias_px(depth: np.ndarray, gt_depth: np.ndarray, valid: np.ndarray, camera: Camera) -> np.ndarray:
     """Signed depth error (rendered - GT camera z) in pixel footprints at the GT depth, one value per
     pixel of `valid` that has GT depth (the protocol in the module docstring)."""
-    fp = 1.0 / np.sqrt(camera.K[0, 0] * camera.K[1, 1])
     gz = np.asarray(gt_depth, np.float64)
     ok = np.asarray(valid, bool) & (gz > 0) & np.isfinite(depth)
-    return (np.asarray(depth, np.float64)[ok] - gz[ok]) / (gz[ok] * fp)
+    return (np.asarray(depth, np.float64)[ok] - gz[ok]) * (camera.focal_px / gz[ok])
 
 
 def pooled_quantiles(values: list[np.ndarray], prefix: str, quantiles=(10, 50, 90), mean: bool = True) -> dict:
@@ -223,14 +222,11 @@ def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, 
     cov = [np.asarray(a) > 0.5 for a in alphas]
     bias = [depth_bias_px(d, g, c & m, cam) for d, g, c, m, cam in zip(depths, gt_depths, cov, masks, cameras)]
     out = pooled_quantiles(bias, "depth_bias_px")
-    have_md = all(md is not None for md in median_depths)
-    mbias = [depth_bias_px(md, g, m & (md > 0), cam) for md, g, m, cam in
-             zip(median_depths, gt_depths, masks, cameras)] if have_md else []
-    out.update(pooled_quantiles(mbias, "median_depth_bias_px"))
-    have_d1 = all(d1 is not None for d1 in first_depths)
-    fbias = [depth_bias_px(d1, g, m & (d1 > 0), cam) for d1, g, m, cam in
-             zip(first_depths, gt_depths, masks, cameras)] if have_d1 else []
-    out.update(pooled_quantiles(fbias, "first_hit_depth_bias_px"))
+    for probe, prefix in ((median_depths, "median_depth_bias_px"), (first_depths, "first_hit_depth_bias_px")):
+        # the probes are 0 where the ray never crosses / meets nothing
+        b = [depth_bias_px(d, g, m & (d > 0), cam) for d, g, m, cam in zip(probe, gt_depths, masks, cameras)] \
+            if all(d is not None for d in probe) else []
+        out.update(pooled_quantiles(b, prefix))
     have_o = all(o is not None for o in first_opacities)
     o1 = [np.asarray(o)[m & (np.asarray(o) > 0)] for o, m in zip(first_opacities, masks)] if have_o else []
     out.update(pooled_quantiles(o1, "first_hit_opacity", mean=False))

@@ -6,8 +6,6 @@ windowed terms.
 
 from __future__ import annotations
 
-import numpy as np
-
 from .imageops import SSIMTarget, array_module, ssim_fused
 from .losses import (alpha_bce, curvature_loss, depth_distortion_loss, depth_normal_loss, l1, normalized_stokes_loss,
                      opacity_entropy_loss, opacity_loss, stokes_loss, visibility_mask)
@@ -87,7 +85,7 @@ def objective(cfg, it: int, r, dv, aop_target=None):
     if cfg.lambda_opacity > 0:
         terms["opacity"] = cfg.lambda_opacity * opacity_loss(r.act.opacities)
     if cfg.lambda_distortion > 0:
-        f = dr.opaque(type(out.alpha.array), float(np.sqrt(dv.camera.K[0, 0] * dv.camera.K[1, 1])))
+        f = dr.opaque(type(out.alpha.array), dv.camera.focal_px)
         terms["distortion"] = cfg.lambda_distortion * depth_distortion_loss(out.alpha.array, out.depth.array,
                                                                             out.depth2.array, f)
     if cfg.lambda_opacity_entropy > 0:

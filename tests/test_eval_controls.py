@@ -30,7 +30,7 @@ def _write_run(ds, run, flip_s2=False, spec_share=0.25, depth_shift_px=0.0, firs
         ch.update({f"L.{c}": spec_share * s[0][..., j] for j, c in enumerate("RGB")})
         ch.update({f"N.{c}": n[..., j] for j, c in enumerate("XYZ")})
         z = ds.depth(i)
-        z = np.where(z > 0, z * (1 + depth_shift_px / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1])), 0)
+        z = np.where(z > 0, z * (1 + depth_shift_px / v.camera.focal_px), 0)
         ch.update({"Z": z, "A": m.astype(np.float32)})
         if first_opacity is not None:
             ch.update({"ZM": z, "Z1": z, "O1": np.where(m, first_opacity, 0.0).astype(np.float32)})
