@@ -93,19 +93,19 @@ def real_step(tr, it: int):
 
 def make_trainer(dataset_dir, n: int, out_dir, seed: int = 0, **cfg_kw):
     """A Trainer on `dataset_dir` with n surfels and density control off (the count stays n)."""
-    from polgs.config import FitConfig
+    from polgs.config import FitConfig, replace
     from polgs.dataset import load_dataset
     from polgs.densify import DensifyConfig
     from polgs.fit import Trainer
 
-    cfg = FitConfig(n_init=n, seed=seed, densify=DensifyConfig(stop=0), **cfg_kw)
+    cfg = replace(FitConfig(seed=seed), n_init=n, densify=DensifyConfig(stop=0), **cfg_kw)
     return Trainer(load_dataset(dataset_dir), out_dir, cfg, progress=False)
 
 
 def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
     """The first iteration to run: past the warm-up (every loss term on); with a checkpoint, its trained
     state (surfels, environment, optimizer) is loaded and the warm-up and timed steps end at its iteration."""
-    it0 = tr.cfg.warmup + 1
+    it0 = tr.cfg.objective.warmup + 1
     if checkpoint is not None:
         it0 = max(tr.load_checkpoint(checkpoint) - steps - warmup_steps, it0)
     return it0

@@ -11,6 +11,7 @@ summary.html; bench.json pins the fit options, and a rerun with other options is
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import csv
 import html
 import io
@@ -65,10 +66,10 @@ def _peak_rss_mb() -> float:
 
 
 def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict:
-    """`polgs fit dataset -o run` with the config `fit_options` (FitConfig.to_json; resumed from a
-    checkpoint), then the evaluation; writes and returns the run's record."""
+    """`polgs fit dataset -o run` with `fit_options` ({"config": FitConfig.to_json(), "run": the RunSettings
+    but resume}; resumed from a checkpoint), then the evaluation; writes and returns the run's record."""
     from .cli import Fit, cmd_fit
-    from .config import FitConfig
+    from .config import FitConfig, RunSettings
     from .dataset import load_dataset
     from .evaluate import evaluate
 
@@ -77,7 +78,8 @@ def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict
     resume = (run_dir / "checkpoint.npz").is_file()
     # the bench owns its run folders: one without a checkpoint (a failed attempt) is emptied and refitted
     ns = Fit(dataset=dataset, output=run, quiet=True, force=not resume,
-             config=FitConfig.from_json({**fit_options, "resume": resume}))
+             run=RunSettings(**fit_options["run"], resume=resume),
+             config=FitConfig.from_json(fit_options["config"]))
     log = io.StringIO()
     t0 = time.perf_counter()
     with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
@@ -172,14 +174,13 @@ def run_bench(args) -> int:
     check(fit_needs(args.config))  # every fit's sizes, before the bench folder is made
     root = Path(args.root)
     out = Path(args.output) if args.output else root / "bench"
-    from .config import FitConfig
+    from .config import changes
 
-    # the config of every fit (`polgs fit`'s flags), pinned in bench.json; threads: each fit's share
-    fit_options = {k: v for k, v in args.config.to_json().items() if k != "resume"}
-    if args.threads:
-        fit_options["threads"] = args.threads
-    default = FitConfig().to_json()
-    changed = {k: v for k, v in fit_options.items() if v != default.get(k)}
+    # the config and run settings of every fit (`polgs fit`'s flags), pinned in bench.json; threads: each
+    # fit's share (0: the executor's pinning decides)
+    run = {k: v for k, v in dataclasses.asdict(args.run).items() if k != "resume"}
+    fit_options = {"config": args.config.to_json(), "run": {**run, "threads": args.threads or 0}}
+    changed = changes(args.config)
     datasets = find_datasets(root)
     from .folderlock import held
 
@@ -204,7 +205,10 @@ def _bench_locked(args, root: Path, out: Path, datasets, fit_options: dict, chan
             raise BenchError(f"{pin}: key 'fit_options' must be an object, got {old!r:.40}; remove the file "
                              "to start the bench over")
         if old != json.loads(json.dumps(fit_options)):
-            diff = sorted(k for k in set(old or {}) | set(fit_options) if (old or {}).get(k) != fit_options.get(k))
+            from .summary import flat_items
+
+            a, b = dict(flat_items(old)), dict(flat_items(json.loads(json.dumps(fit_options))))
+            diff = sorted(k.split(".", 1)[-1] for k in set(a) | set(b) if a.get(k) != b.get(k))
             raise BenchError(f"{out} holds results made with other fit options ({', '.join(diff)}); use the same "
                              "options or another -o folder")
     else:

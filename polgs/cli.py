@@ -1,15 +1,15 @@
 """The `polgs` command: reconstruct (`fit`), evaluate (`eval`), convert and benchmark polarimetric datasets.
 
-Each subcommand is a dataclass below that tyro turns into flags; `polgs fit` embeds the FitConfig
-(polgs/config.py): one flag per field, DensifyConfig's under --densify.*, the help from the field comments,
-defaults shown. `--preset NAME` picks the config the other flags change; `--resume` starts from the config
-the checkpoint was trained with instead. Exit status and error lines: polgs/commandline.py.
+Each subcommand is a dataclass below that tyro turns into flags; `polgs fit` embeds the RunSettings and
+the FitConfig (polgs/config.py): one flag per field that is not hidden, DensifyConfig's under --densify.*,
+the help from the field comments, defaults shown, each value checked by its field (polgs/checks.py).
+`--preset NAME` picks the config the other flags change; `--resume` starts from the config the checkpoint
+was trained with instead. Exit status and error lines: polgs/commandline.py.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import shutil
 import sys
@@ -24,9 +24,8 @@ from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
 from . import __version__, limits
 from .atomic import clean_stale_parts, write_json_atomic
 from .commandline import UsageError, handle_signals, run, tyro_cli
-from .config import FLAG_NAMES, PRESETS, FitConfig, preset_config, validate
+from .config import PRESETS, FitConfig, RunSettings, preset_config, validate
 from .dataset import DatasetError
-from .densify import DensifyConfig
 
 Layout = Optional[Literal["polgs", "nersp", "pandora", "raw"]]
 StokesFrame = Optional[Literal["world_z", "camera", "ours"]]
@@ -36,31 +35,18 @@ Switch = Annotated[bool, FlagCreatePairsOff]  # a flag that turns something on (
 
 
 @dataclass
-class FitFlags(FitConfig):
-    """FitConfig as tyro parses it: the fields whose flag config.FLAG_NAMES renames."""
-
-    use_pol: Annotated[bool, arg(name=FLAG_NAMES["use_pol"])] = True  # supervise with s1, s2 (L_pol, AoP loss); --no-pol: the "w/o pol" ablation
-
-
-@dataclass
-class BenchFitFlags(FitFlags):
-    """FitFlags of `polgs bench`: the fit's --threads is the bench's own (each fit's share of the CPUs)."""
+class BenchRun(RunSettings):
+    """RunSettings of `polgs bench`: the fit's --threads is the bench's own (each fit's share of the CPUs)."""
 
     threads: Suppress[int] = 0
     resume: Suppress[bool] = False  # the bench resumes every unfinished fit that has a checkpoint
 
 
-def as_flags(cfg: FitConfig, cls: type = FitFlags) -> FitFlags:
-    """`cfg` as the dataclass tyro parses, to be the default that flags change."""
-    return cls(**{f.name: getattr(cfg, f.name) for f in fields(FitConfig)})
-
-
-def as_config(flags: FitConfig) -> FitConfig:
-    """Parsed flags as the FitConfig they stand for; a bad value is a UsageError naming its flag."""
-    d = {f.name: getattr(flags, f.name) for f in fields(FitConfig)}
-    d["densify"] = DensifyConfig(**dataclasses.asdict(d["densify"]))
+def as_config(cfg):
+    """Parsed flags (a FitConfig or RunSettings) when every value passes its check; else a UsageError naming
+    the flag."""
     try:
-        return validate(FitConfig(**d))
+        return validate(cfg)
     except ValueError as e:
         raise UsageError(str(e)) from None
 
@@ -69,16 +55,17 @@ def as_config(flags: FitConfig) -> FitConfig:
 class Fit:
     """reconstruct a dataset with PolGS (run options, then the config: polgs/config.py, docs/method.md)"""
 
-    dataset: Annotated[Positional[str], arg(metavar="DATASET")]  # dataset folder (polgs format, or a foreign layout: --format)
+    dataset: Annotated[Positional[str], arg(metavar="DATASET")]  # dataset folder (any layout: --format)
     output: Annotated[str, arg(aliases=("-o",), metavar="RUN")]  # run folder for the outputs
-    format: Layout = None  # dataset layout (None: detected)
-    stokes_frame: StokesFrame = None  # frame of a NeRSP/PANDORA dataset's Stokes (None: world_z, as their code assumes)
-    demosaic: DemosaicOpt = None  # raw mosaics: bilinear, guided (less AoP noise; docs/interop.md) or bin (half size); None: raw.json's, else bilinear
-    preset: Preset = "default"  # the config the other flags change: default (256² on 2 cores), fast (the 128²/24-view ablation loop: 3000 iterations), official (the official PolGS code's model and 15k schedule); --resume: the checkpoint's config instead
-    force: Switch = False  # empty a non-empty run folder first (else refuse it)
+    format: Annotated[Layout, arg(metavar="LAYOUT")] = None  # polgs|nersp|pandora|raw (None: detected)
+    stokes_frame: Annotated[StokesFrame, arg(metavar="FRAME")] = None  # NeRSP/PANDORA: world_z|camera|ours
+    demosaic: Annotated[DemosaicOpt, arg(metavar="METHOD")] = None  # raw: bilinear|guided|bin
+    preset: Annotated[Preset, arg(metavar="NAME")] = "default"  # default|fast|official
+    force: Switch = False  # empty a non-empty run folder first
     quiet: Switch = False  # no progress bar
-    no_verify: Switch = False  # skip checking a polgs dataset's files against the SHA-256s its views/*.json recorded (huge sets)
-    config: Annotated[FitFlags, arg(name="")] = field(default_factory=FitFlags)
+    no_verify: Switch = False  # skip the SHA-256 check of the data
+    run: Annotated[RunSettings, arg(name="")] = field(default_factory=RunSettings)
+    config: Annotated[FitConfig, arg(name="")] = field(default_factory=FitConfig)
 
 
 @dataclass
@@ -121,35 +108,28 @@ class Bench:
     retries: int = 1  # retries of a failed fit before it is reported
     points: int = 100_000  # surface samples per mesh for Chamfer
     preset: Preset = "default"  # the config the other flags change (as `polgs fit --preset`)
-    config: Annotated[BenchFitFlags, arg(name="")] = field(default_factory=BenchFitFlags)
+    run: Annotated[BenchRun, arg(name="")] = field(default_factory=BenchRun)
+    config: Annotated[FitConfig, arg(name="")] = field(default_factory=FitConfig)
 
 
 COMMANDS = {"fit": Fit, "convert": Convert, "eval": Eval, "bench": Bench}
 
 
-def _resume_config(out: Path) -> FitConfig | None:
-    """The config the checkpoint in `out` was trained with (config.json when the checkpoint predates storing
-    it; None when neither has one)."""
+def _resume_config(out: Path) -> FitConfig:
+    """The config the checkpoint in `out` was trained with (stored in the checkpoint itself)."""
     from .runinfo import checkpoint_meta
 
     ck = out / "checkpoint.npz"
     if not ck.is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {ck}")
-    meta = checkpoint_meta(ck)
-    src, d = (ck, meta.get("config")) if isinstance(meta.get("config"), dict) else (out / "config.json", None)
-    if d is None and src.is_file():
-        try:
-            d = json.loads(src.read_text())
-        except json.JSONDecodeError as e:
-            raise DatasetError(f"{src} is not valid JSON: {e}") from None
-    if d is None:
-        return None
+    d = checkpoint_meta(ck).get("config")
     if not isinstance(d, dict):
-        raise DatasetError(f"{src}: the config must be a JSON object")
+        raise DatasetError(f"{ck} holds no config (an older polgs wrote it): fit into a new folder, or "
+                           "start over with --force")
     try:
         return FitConfig.from_json(d)
     except (TypeError, ValueError) as e:
-        raise DatasetError(f"{src}: {e}") from None
+        raise DatasetError(f"{ck}: {e}") from None
 
 
 def _parse(name: str, argv: list[str]):
@@ -160,22 +140,20 @@ def _parse(name: str, argv: list[str]):
     args = tyro_cli(cls, argv, prog, description=cls.__doc__)
     if not hasattr(args, "config"):
         return args
-    flags_cls = type(args.config)
     base = None
-    if name == "fit" and args.config.resume:
+    if name == "fit" and args.run.resume:
         _refuse_contradictions(args)  # before reading the checkpoint
         base = _resume_config(Path(args.output))
-    if base is None and args.preset != "default":
+    elif args.preset != "default":
         base = preset_config(args.preset)
     if base is not None:  # the same flags again, on top of that config
-        default = cls(**{f.name: tyro.MISSING for f in fields(cls) if _required(f)},
-                      config=as_flags(base, flags_cls))
+        default = cls(**{f.name: tyro.MISSING for f in fields(cls) if _required(f)}, config=base)
         args = tyro_cli(cls, argv, prog, default=default, description=cls.__doc__)
-    return dataclasses.replace(args, config=as_config(args.config))
+    return dataclasses.replace(args, run=as_config(args.run), config=as_config(args.config))
 
 
 def _refuse_contradictions(args: Fit) -> None:
-    if args.config.resume and args.force:
+    if args.run.resume and args.force:
         raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
 
 
@@ -185,17 +163,17 @@ def _required(f) -> bool:
 
 def _check_optional_dependencies(cfg: FitConfig) -> None:
     """Fail at the start, not after the whole schedule, when an output needs a missing package."""
-    if cfg.mesh != "none":
+    if cfg.outputs.mesh != "none":
         from .mesh import _o3d
 
         try:
             _o3d()
         except RuntimeError as e:
-            raise UsageError(f"--mesh {cfg.mesh}: {e}; or pass --mesh none") from None
+            raise UsageError(f"--mesh {cfg.outputs.mesh}: {e}; or pass --mesh none") from None
 
 
 def cmd_fit(args: Fit) -> int:
-    """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too). Every input is
+    """`polgs fit` with args.config the FitConfig to train with, args.run how (polgs.bench calls it too). Every input is
     opened and checked before the run folder is locked (polgs/folderlock.py) and prepared (emptied by
     --force): a mistyped dataset never costs the old run (docs/guarantees.md)."""
     from .fit import TrainingInterrupted
@@ -222,19 +200,20 @@ def _fit_locked(args: Fit, ds, out: Path, cfg: FitConfig) -> int:
     from .fit import Trainer
     from .outputs import write_outputs
 
-    if not cfg.resume:
+    resume = args.run.resume
+    if not resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
         runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
     t0 = time.perf_counter()
-    trainer = Trainer(ds, out, cfg, progress=not args.quiet)
-    if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
+    trainer = Trainer(ds, out, cfg, args.run, progress=not args.quiet)
+    if resume:  # the Trainer refused another dataset's checkpoint before anything here changed
         runinfo.trim_log(out / "log.jsonl", int(trainer.start_it))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
     runinfo.write_run_record(out, trainer.dataset_fp)
     write_json_atomic(out / "config.json", cfg.to_json())
     print(f"polgs fit: {len(trainer.views)} views {trainer.views[0].camera.width}x"
           f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
-          f"{f'from the checkpoint (iteration {trainer.start_it})' if cfg.resume else 'from the visual hull'}, "
+          f"{f'from the checkpoint (iteration {trainer.start_it})' if resume else 'from the visual hull'}, "
           f"Dr.Jit backend {trainer.backend}", file=sys.stderr)
     trainer.run()
     t_train = time.perf_counter() - t0

@@ -1,8 +1,17 @@
-"""Configuration of `polgs fit` as a dataclass: one documented field per knob, turned into CLI flags by tyro.
+"""Configuration of `polgs fit`: the model config, one dataclass per component, and the run settings apart.
+
+`FitConfig` is what a fit learns with (the schedule, the objective, the surfel model, the environment, the
+optimizer, the density control, the outputs); it is saved as run/config.json and in every checkpoint, and
+`--resume` continues with the checkpoint's. `RunSettings` is how this process runs it (backend, threads,
+resume, logging and checkpoint intervals): given on every command line, never stored. tyro turns both into
+flags, one per field, named as the field with '-' for '_' (the components add no prefix, except
+DensifyConfig's --densify.*), the help from the comment after the field; each field's check is part of its
+type (polgs/checks.py). Hidden fields (`Hidden[...]`) have no flag: knobs nobody moves from their default
+and experiments measured worse, listed in docs/method.md ("Hidden settings").
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
-published numbers) and the paper's value is named in the field's comment. The polarimetric model departs
-from both where it measured better (lobe, roughness, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
+published numbers) and the paper's value is named in docs/method.md. The polarimetric model departs from
+both where it measured better (lobe, roughness, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
 docs/roundtrip.md); `PRESETS["official"]` restores the official code's choices.
 """
 
@@ -10,76 +19,177 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import typing
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
+from tyro.conf import FlagCreatePairsOff, arg
+
+from . import checks
+from .checks import MAX_COUNT, MAX_ITERATIONS, MAX_LAMBDA, MAX_LR, MAX_SEED, MAX_TSDF, Hidden, Range
 from .densify import DensifyConfig
+
+Iterations = Annotated[int, Range(0, MAX_ITERATIONS)]
+Weight = Annotated[float, Range(0, MAX_LAMBDA)]
+Rate = Annotated[float, Range(0, MAX_LR)]
+ETA = Range(1, 10, lo_open=True)  # refractive indices (--eta, and a dataset's material.ior: polgs/dataset.py)
+Flat = arg(name="")  # a component whose flags carry no prefix (--lambda-pol, not --objective.lambda-pol)
+
+
+@dataclass
+class ObjectiveConfig:
+    """The loss terms and their schedule (docs/method.md, "Losses and schedule")."""
+
+    use_pol: Annotated[bool, arg(name="pol")] = True  # supervise s1, s2 (--no-pol: the ablation)
+    lambda_pol: Weight = 0.1  # L_pol weight (paper 1.0)
+    pol_loss: Annotated[Literal["l1", "normalized"], arg(metavar="NAME")] = "normalized"  # l1 (official) or /GT s0
+    lambda_aop: Weight = 0.5  # AoP azimuth loss weight (0: off)
+    lambda_dssim: Annotated[float, Range(0, 1)] = 0.2  # L_rgb = (1-λ) L1 + λ DSSIM
+    lambda_mask: Weight = 0.1  # alpha outside the dilated mask
+    lambda_mask_bce: Weight = 0.0  # BCE of alpha vs the mask
+    lambda_dn: Weight = 5.0  # depth-normal term, × (0.01 + 0.1 t/T)
+    warmup: Iterations = 1000  # iterations before L_pol and the lobe
+    lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
+    lambda_opacity: Hidden[Weight] = 0.01  # opacities pushed to 0 or 1 (official 0.01)
+    aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces
+    aop_dop_min: Hidden[Annotated[float, Range(0, 1)]] = 0.02  # GT DoP below this: no AoP supervision
+    lambda_distortion: Hidden[Weight] = 0.0  # 2DGS depth distortion (px²): measured worse
+    lambda_opacity_entropy: Hidden[Weight] = 0.0  # entropy of the surfel opacities: measured worse
+
+
+@dataclass
+class ModelConfig:
+    """The surfels: their seeding on the visual hull, rasterization and pBRDF shading (docs/method.md)."""
+
+    n_init: Annotated[int, Range(16, MAX_COUNT)] = 20000  # surfels seeded on the visual hull
+    init_opacity: Annotated[float, Range(0, 1, lo_open=True)] = 0.1  # their opacity (~1: an opaque hull)
+    hull_grid: Annotated[int, Range(8, 1024)] = 96  # visual-hull voxels per side
+    lobe: Annotated[Literal["official", "fresnel", "diffuse"], arg(metavar="NAME")] = "fresnel"  # fresnel|official|diffuse
+    eta: Annotated[float | None, ETA, arg(metavar="FLOAT")] = None  # pBRDF index (None: the dataset's or 1.5)
+    detach_pol_colors: bool = False  # L_pol moves geometry only (official)
+    roughness: bool = True  # learned GGX roughness per surfel
+    raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.3  # px² added to each projected covariance
+
+
+@dataclass
+class EnvironmentConfig:
+    """The cube-map environment (polgs/envmap.py)."""
+
+    env_resolution: Annotated[int, Range(2, 4096)] = 64  # cube-map face size (official 128)
+    env_activation: Hidden[Literal["auto", "sigmoid", "exp"]] = "auto"  # auto: exp for fresnel, else sigmoid
+
+
+@dataclass
+class OptimConfig:
+    """Adam's learning rates per parameter group (polgs/optim.py)."""
+
+    lr_means: Annotated[float, Range(0, MAX_LR, lo_open=True)] = 1.6e-4  # × scene extent, decays to 1/100
+    lr_quats: Hidden[Rate] = 0.001
+    lr_scales: Hidden[Rate] = 0.005
+    lr_opacity: Hidden[Rate] = 0.05
+    lr_color: Hidden[Rate] = 0.0025
+    lr_env: Hidden[Rate] = 0.05  # official cube-map learning rate
+    lr_roughness: Hidden[Rate] = 0.01  # roughness logits (with --roughness)
+
+
+@dataclass
+class OutputsConfig:
+    """What is written after training besides the surfels and the environment (polgs/outputs.py)."""
+
+    mesh: Annotated[Literal["tsdf", "poisson", "none"], arg(metavar="NAME")] = "tsdf"  # mesh.ply: tsdf|poisson|none
+    mesh_resolution: Annotated[int, Range(8, MAX_TSDF)] = 256  # TSDF voxels along the longest side
+    mesh_depth: Hidden[Literal["mean", "median"]] = "mean"  # depth fused: alpha-weighted mean, or median (worse)
 
 
 @dataclass
 class FitConfig:
-    """Everything `polgs fit` can be told; saved as run/config.json next to the outputs."""
+    """What a fit learns with; saved as run/config.json next to the outputs and in every checkpoint."""
 
-    iterations: int = 8000  # training iterations (official: 15000 at 512²; ours is sized for 256² on 2 cores)
-    seed: int = 0  # seeds the initialization, view order and densification: same seed, same run
-    backend: Literal["auto", "llvm", "cuda"] = "auto"  # Dr.Jit backend
-    use_pol: bool = True  # supervise with s1, s2: L_pol and the AoP azimuth loss (False: the "w/o pol" ablation)
-    lambda_pol: float = 0.1  # weight of L_pol (official run script 0.1 for the plain L1; paper 1.0)
-    lambda_dssim: float = 0.2  # L_rgb = (1 - λ) L1 + λ DSSIM on s0
-    lambda_mask: float = 0.1  # mask loss weight (official 0.1)
-    lambda_dn: float = 5.0  # depth-normal consistency weight factor; schedule (0.01 + 0.1 t/T) × this
-    lambda_curv: float = 0.005  # normal smoothness (curvature) weight (official 0.005)
-    lambda_opacity: float = 0.01  # per-surfel opacity regularizer pushing opacities to 0 or 1 (official 0.01)
-    raster_lowpass: float = 0.3  # px² added to each surfel's projected covariance (3DGS's dilation; it widens silhouettes by ~1 px, docs/roundtrip.md "Depth bias")
-    lambda_distortion: float = 0.0  # 2DGS depth distortion (squared, in px²): pulls each ray's weights onto one depth (docs/roundtrip.md "Depth bias")
-    lambda_opacity_entropy: float = 0.0  # mean binary entropy of the surfel opacities: translucent layers become opaque or vanish (docs/roundtrip.md "Depth bias")
-    warmup: int = 1000  # iterations before L_pol and the specular lobe switch on (official 1000)
-    eta: float | None = None  # refractive index of the pBRDF (None: the dataset's, else 1.5)
-    detach_pol_colors: bool = False  # s1/s2 use detached C and L_r, so L_pol moves geometry only (official: True)
-    lobe: Literal["official", "fresnel", "diffuse"] = "fresnel"  # s0 = C T+ + R+ E (Fresnel-weighted, HDR E), C + L_r (official), or C alone (diffuse only: a baseline)
-    env_activation: Literal["auto", "sigmoid", "exp"] = "auto"  # cube-map activation (auto: exp for fresnel, else sigmoid)
-    pol_loss: Literal["l1", "normalized"] = "normalized"  # L1(s1)+L1(s2) divided by GT s0 (DoP scale), or "l1" (official)
-    lambda_aop: float = 0.5  # weight of the AoP azimuth loss (normal vs GT AoP, 90°-ambiguity aware; 0: off)
-    aop_branch: Literal["min", "pbrdf", "specular"] = "min"  # which AoP branch the azimuth loss enforces
-    aop_dop_min: float = 0.02  # pixels with GT DoP below this carry no AoP (azimuth loss weight 0)
-    roughness: bool = True  # learned per-surfel GGX roughness picks a pre-filtered cube-map level (mip chain; official: off)
-    lr_roughness: float = 0.01  # learning rate of the roughness logits (with --roughness)
-    lambda_mask_bce: float = 0.0  # BCE of alpha against the undilated mask (keeps holes between thin parts)
-    threads: int = 0  # Dr.Jit CPU threads (0: all cores); 1 makes LLVM runs bit-reproducible (no atomics races)
-    n_init: int = 20000  # surfels seeded on the visual hull
-    init_opacity: float = 0.1  # opacity of the seeded surfels (official 0.1; ~1: an opaque visual hull)
-    hull_grid: int = 96  # voxels per side when carving the visual hull
-    env_resolution: int = 64  # cube-map face size (official 128)
-    lr_means: float = 1.6e-4  # × scene extent, decays exponentially to 1/100 of it (3DGS)
-    lr_quats: float = 0.001
-    lr_scales: float = 0.005
-    lr_opacity: float = 0.05
-    lr_color: float = 0.0025
-    lr_env: float = 0.05  # official cube-map learning rate
-    densify: DensifyConfig = field(default_factory=DensifyConfig)
-    mesh: Literal["tsdf", "poisson", "none"] = "tsdf"  # meshing of the rendered depth into run/mesh.ply
-    mesh_resolution: int = 256  # TSDF voxels along the object's longest side
-    mesh_depth: Literal["mean", "median"] = "mean"  # depth fused into the mesh: alpha-weighted mean, or where T first drops below 0.5 (2DGS; measured worse at 128², docs/roundtrip.md)
-    checkpoint_every: int = 500  # iterations between checkpoints (also written on Ctrl-C / SIGTERM)
-    log_every: int = 50  # iterations between progress/log lines
-    resume: bool = False  # continue from run/checkpoint.npz
+    iterations: Iterations = 8000  # training iterations (official 15000)
+    seed: Annotated[int, Range(0, MAX_SEED)] = 0  # seeds init, view order, densification
+    objective: Annotated[ObjectiveConfig, Flat] = field(default_factory=ObjectiveConfig)
+    model: Annotated[ModelConfig, Flat] = field(default_factory=ModelConfig)
+    environment: Annotated[EnvironmentConfig, Flat] = field(default_factory=EnvironmentConfig)
+    optim: Annotated[OptimConfig, Flat] = field(default_factory=OptimConfig)
+    densify: Annotated[DensifyConfig, arg(help="")] = field(default_factory=DensifyConfig)
+    outputs: Annotated[OutputsConfig, Flat] = field(default_factory=OutputsConfig)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
     @staticmethod
     def from_json(d: dict) -> "FitConfig":
-        d = dict(d)
-        dens = DensifyConfig(**d.pop("densify", {}))
-        known = {f.name for f in fields(FitConfig)}
-        unknown = set(d) - known
-        if unknown:
-            raise ValueError(f"unknown config keys: {sorted(unknown)}")
-        return validate(FitConfig(**d, densify=dens))
+        """The config of a config.json / checkpoint record; ValueError naming the key that is wrong."""
+        return validate(_from_dict(FitConfig, d, ""))
 
     def save(self, path: Path) -> None:
         path.write_text(json.dumps(self.to_json(), indent=1))
+
+
+@dataclass
+class RunSettings:
+    """How this process runs a fit: given on each command line, never saved with the config."""
+
+    backend: Annotated[Literal["auto", "llvm", "cuda"], arg(metavar="NAME")] = "auto"  # Dr.Jit: auto|llvm|cuda
+    threads: Annotated[int, Range(0, 1024)] = 0  # CPU threads (0: all; 1: reproducible)
+    resume: Annotated[bool, FlagCreatePairsOff] = False  # continue the checkpoint
+    log_every: Annotated[int, Range(1, MAX_ITERATIONS)] = 50  # iterations between log lines
+    checkpoint_every: Annotated[int, Range(1, MAX_ITERATIONS), arg(metavar="ITERATIONS")] = 500  # iterations between checkpoints
+
+
+def _component_types(cls) -> dict[str, type]:
+    hints = typing.get_type_hints(cls)
+    return {f.name: hints[f.name] for f in fields(cls) if dataclasses.is_dataclass(hints[f.name])}
+
+
+def _from_dict(cls, d, where: str):
+    if not isinstance(d, dict):
+        raise ValueError(f"{where.rstrip('.') or 'the config'} must be an object, got {d!r:.40}")
+    comps = _component_types(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown and cls is FitConfig and any(k in FLAT_NAMES for k in unknown):
+        raise ValueError(f"the config has the flat layout of an older polgs (key {unknown[0]!r} at the top); "
+                         "this polgs reads the nested layout it writes: fit the dataset again")
+    if unknown:
+        raise ValueError(f"unknown config keys: {[where + k for k in unknown]}")
+    kw = {k: (_from_dict(comps[k], v, f"{where}{k}.") if k in comps else v) for k, v in d.items()}
+    return cls(**kw)
+
+
+def validate(cfg):
+    """`cfg` (a FitConfig or RunSettings) when every field passes its check (polgs/checks.py); else a
+    ValueError naming the flag and the key."""
+    return checks.validate(cfg)
+
+
+# The flat names: every field of FitConfig's components addressed by its own name (the flags' names, unique
+# across the components; DensifyConfig's fields only through `densify=`), for the presets and `replace`.
+FLAT_NAMES: dict[str, str] = {f.name: comp for comp, t in _component_types(FitConfig).items()
+                              if comp != "densify" for f in fields(t)}
+
+
+def replace(cfg: FitConfig, **changes) -> FitConfig:
+    """`cfg` with fields changed by their flat names (`replace(cfg, lambda_aop=0.3, n_init=500)`: the names of
+    the flags) or whole components (`densify=DensifyConfig(...)`); TypeError for an unknown name."""
+    top = {k: v for k, v in changes.items() if k not in FLAT_NAMES}
+    for comp in set(FLAT_NAMES.values()):
+        sub = {k: v for k, v in changes.items() if FLAT_NAMES.get(k) == comp}
+        if sub:
+            top[comp] = dataclasses.replace(top.get(comp, getattr(cfg, comp)), **sub)
+    return dataclasses.replace(cfg, **top)
+
+
+def changes(cfg: FitConfig, base: FitConfig | None = None) -> dict[str, object]:
+    """The fields where `cfg` differs from `base` (default: the defaults), by flat name ('densify.' before
+    DensifyConfig's): {"use_pol": False, "densify.start": 10}."""
+    base = base or FitConfig()
+    out = {}
+    for leaf in checks.leaves(FitConfig):
+        if (v := checks.get(cfg, leaf.key)) != checks.get(base, leaf.key):
+            out[leaf.key.split(".", 1)[-1] if leaf.key.split(".")[0] in FLAT_NAMES.values() else leaf.key] = v
+    return out
 
 
 PRESETS: dict[str, dict] = {
@@ -93,115 +203,18 @@ PRESETS: dict[str, dict] = {
 }
 
 
-def preset_config(name: str) -> "FitConfig":
-    """FitConfig of a named preset (PRESETS); user flags are applied on top of it."""
+def preset_config(name: str) -> FitConfig:
+    """FitConfig of a named preset (PRESETS, in flat names); user flags are applied on top of it."""
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r} (choose from {', '.join(PRESETS)})")
-    return FitConfig(**PRESETS[name])
+    return replace(FitConfig(), **PRESETS[name])
 
 
-# ------------------------------------------------------------------------------------ command line
-# polgs.cli has tyro turn the dataclasses into flags: one per field, named as the field with '-' for '_',
-# DensifyConfig's under --densify.*, the help from the field's comment, the default shown. FLAG_NAMES renames
-# a field's flag (polgs.cli.FitFlags applies it); `flag` spells a field's flag for the messages.
-FLAG_NAMES = {"use_pol": "pol"}  # --pol / --no-pol
+_FLAGS = {leaf.key: leaf.flag for cls in (FitConfig, RunSettings) for leaf in checks.leaves(cls)}
 
 
 def flag(name: str, group: str = "") -> str:
-    """The command-line flag of field `name` (of DensifyConfig with group="densify")."""
-    name = name if group else FLAG_NAMES.get(name, name)
-    return "--" + (group + "." if group else "") + name.replace("_", "-")
-
-
-# ------------------------------------------------------------------------------------ validation
-# One rule per field of FitConfig and DensifyConfig, checked when a config is built (polgs.cli's
-# parse, FitConfig.from_json); tests/test_config.py checks that every field has one.
-def _int(lo=None, hi=None, none=False):
-    return ("int", lo, hi, none)
-
-
-def _num(lo=None, hi=None, lo_open=False, none=False):
-    return ("float", lo, hi, none, lo_open)
-
-
-# Upper bounds: past them a value is a typo, not a plan (docs/guarantees.md, "The limits it enforces");
-# the sizes that decide memory (n_init, hull_grid, env_resolution, mesh_resolution, the images) are also
-# checked against the machine's memory before the work starts (polgs/limits.py).
-MAX_ITERATIONS = 10_000_000  # iterations and every schedule in iterations (> a week of a fit at ~15 it/s)
-MAX_SEED = 2**32 - 1  # seeds are 32-bit (numpy and Dr.Jit generators)
-MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices
-MAX_LAMBDA = 1e3  # loss weights (the defaults are <= 5)
-MAX_TSDF = 1290  # mesh_resolution: open3d's UniformTSDFVolume counts its resolution³ voxels in a 32-bit int
-MAX_LR = 1.0  # Adam learning rates (lr_means × the scene's extent): a step of 1 moves a value by ~1
-_IT = _int(0, MAX_ITERATIONS)
-_W = _num(0, MAX_LAMBDA)
-_LR = _num(0, MAX_LR)
-
-RULES: dict[str, tuple] = {
-    # iterations 0: no training, the outputs of the initialization (tests/test_roundtrip.py uses it)
-    "iterations": _IT, "seed": _int(0, MAX_SEED), "backend": ("choice",), "use_pol": ("bool",),
-    "lambda_pol": _W, "lambda_dssim": _num(0, 1), "lambda_mask": _W, "lambda_dn": _W,
-    "lambda_curv": _W, "lambda_opacity": _W, "lambda_opacity_entropy": _W, "lambda_distortion": _W,
-    "raster_lowpass": _num(0, 10, lo_open=True), "warmup": _IT, "eta": _num(1, 10, lo_open=True, none=True),
-    "detach_pol_colors": ("bool",), "n_init": _int(16, MAX_COUNT), "hull_grid": _int(8, 1024),
-    "env_resolution": _int(2, 4096), "lr_means": _num(0, MAX_LR, lo_open=True), "lr_quats": _LR, "lr_scales": _LR,
-    "lr_opacity": _LR, "lr_color": _LR, "lr_env": _LR, "densify": ("densify",), "mesh": ("choice",),
-    "mesh_resolution": _int(8, MAX_TSDF), "checkpoint_every": _int(1, MAX_ITERATIONS),
-    "log_every": _int(1, MAX_ITERATIONS), "resume": ("bool",), "lobe": ("choice",), "env_activation": ("choice",),
-    "pol_loss": ("choice",), "lambda_aop": _W, "aop_branch": ("choice",), "aop_dop_min": _num(0, 1),
-    "lambda_mask_bce": _W, "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True),
-    "mesh_depth": ("choice",), "lr_roughness": _LR,
-}
-DENSIFY_RULES: dict[str, tuple] = {
-    "start": _IT, "stop": _int(0, MAX_ITERATIONS, none=True), "interval": _int(1, MAX_ITERATIONS),
-    "grad_threshold": _num(0), "percent_dense": _num(0, lo_open=True), "min_opacity": _num(0, 1),
-    "max_screen_radius": _num(0, lo_open=True), "max_world_scale": _num(0, lo_open=True),
-    "opacity_reset_every": _int(1, MAX_ITERATIONS), "opacity_reset_factor": _num(0, 1, lo_open=True),
-    "max_surfels": _int(1, MAX_COUNT), "budget_per_pixel": _num(0), "grad_threshold_res": _num(0),
-    "mask_prune": ("bool",), "mask_prune_px": _num(0),
-}
-
-
-def _check(obj, name: str, rule: tuple, flag: str) -> None:
-    import math
-    import typing
-
-    v = getattr(obj, name)
-    where = f"{flag} ({name})"
-    kind = rule[0]
-    if kind == "choice":
-        choices = typing.get_args(typing.get_type_hints(type(obj))[name])
-        if v not in choices:
-            raise ValueError(f"{where} must be one of {', '.join(map(str, choices))}, got {v!r}")
-        return
-    if kind == "bool":
-        if not isinstance(v, bool):
-            raise ValueError(f"{where} must be true or false, got {v!r}")
-        return
-    if kind == "densify":
-        if not isinstance(v, DensifyConfig):
-            raise ValueError(f"{where} must be a DensifyConfig")
-        return
-    lo, hi, none = rule[1], rule[2], rule[3]
-    if v is None:
-        if none:
-            return
-        raise ValueError(f"{where} must be set")
-    if kind == "int" and (isinstance(v, bool) or not isinstance(v, int)):
-        raise ValueError(f"{where} must be an integer, got {v!r}")
-    if kind == "float" and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
-        raise ValueError(f"{where} must be a finite number, got {v!r}")
-    lo_open = kind == "float" and rule[4]
-    if lo is not None and (v <= lo if lo_open else v < lo):
-        raise ValueError(f"{where} must be {'greater than' if lo_open else 'at least'} {lo}, got {v}")
-    if hi is not None and v > hi:
-        raise ValueError(f"{where} must be at most {hi}, got {v}")
-
-
-def validate(cfg: FitConfig) -> FitConfig:
-    """Check every field of `cfg` (and cfg.densify); ValueError naming the flag and the key otherwise."""
-    for f in fields(FitConfig):
-        _check(cfg, f.name, RULES[f.name], flag(f.name))
-    for f in fields(DensifyConfig):
-        _check(cfg.densify, f.name, DENSIFY_RULES[f.name], flag(f.name, "densify"))
-    return cfg
+    """The command-line flag of field `name` (a flat name, a RunSettings field, or a DensifyConfig field
+    with group="densify"): '--n-init', '--densify.start'; a hidden field's config key ('optim.lr_quats')."""
+    key = f"{group}.{name}" if group else (f"{FLAT_NAMES[name]}.{name}" if name in FLAT_NAMES else name)
+    return _FLAGS[key] or key

@@ -308,9 +308,9 @@ def _check_meta(meta: dict, meta_path: Path, views: list[View]) -> None:
     if not isinstance(material, dict):
         raise DatasetError(f"{meta_path}: key 'material' must be an object (with 'ior'), got {material!r:.60}")
     if "ior" in material:
-        from .config import RULES
+        from .config import ETA
 
-        lo, hi = RULES["eta"][1:3]  # the range of `polgs fit --eta`, which overrides it
+        lo, hi = ETA.lo, ETA.hi  # the range of `polgs fit --eta`, which overrides it
         ior = material["ior"]
         if isinstance(ior, bool) or not isinstance(ior, (int, float)) or not (lo < ior <= hi):
             raise DatasetError(f"{meta_path}: key 'material.ior' must be a number in ({lo}, {hi}], got {ior!r:.60}")

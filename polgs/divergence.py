@@ -12,6 +12,7 @@ flag), else the learning rates in general.
 from __future__ import annotations
 
 import math
+from dataclasses import fields
 
 import numpy as np
 
@@ -21,7 +22,6 @@ FAR = 10.0  # surfels this many scene extents from the centre have left every vi
 S0_USUAL = 1e3  # |Stokes| above this in the masks: the data's scale is off (PolGS expects s0 of order 1)
 S0_TINY = 1e-6  # a masked s0 whose largest value is below this carries no signal
 LR_FACTOR = 10.0  # a learning rate this many times its default is named as the cause
-LR_FIELDS = ("lr_means", "lr_quats", "lr_scales", "lr_opacity", "lr_color", "lr_env", "lr_roughness")
 
 
 def data_scale(views) -> float:
@@ -43,14 +43,14 @@ def likely_cause(cfg: FitConfig, views) -> str:
     if top < S0_TINY:
         return (f"the dataset's Stokes values are at most {top:.3g} inside the masks (PolGS expects s0 of order "
                 "1): rescale the dataset's Stokes")
-    default = FitConfig()
-    high = [(getattr(cfg, f) / getattr(default, f), f) for f in LR_FIELDS
-            if getattr(default, f) > 0 and getattr(cfg, f) > LR_FACTOR * getattr(default, f)]
+    default, lrs = FitConfig().optim, cfg.optim
+    high = [(getattr(lrs, f) / getattr(default, f), f) for f in (f.name for f in fields(lrs))
+            if getattr(default, f) > 0 and getattr(lrs, f) > LR_FACTOR * getattr(default, f)]
     if high:
         ratio, f = max(high)
-        return (f"{flag(f)} {getattr(cfg, f):g} is {ratio:.3g}x its default {getattr(default, f):g}: "
+        return (f"{flag(f)} {getattr(lrs, f):g} is {ratio:.3g}x its default {getattr(default, f):g}: "
                 "the learning rate is the likely cause; lower it")
-    return "the data looks in range (s0 of order 1): try lower learning rates (--lr-*)"
+    return "the data looks in range (s0 of order 1): try a lower --lr-means"
 
 
 def diverged(cfg: FitConfig, views, what: str, it: int) -> str:

@@ -25,7 +25,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend, divergence, llvm_target, runinfo
-from .config import FitConfig
+from .config import FitConfig, RunSettings
 from .dataset import DatasetError
 from .densify import Densifier
 from .atomic import save_npz_atomic
@@ -73,7 +73,7 @@ class ViewRender:
     act: object
     normal: object  # Array3f [H*W], rendered (blended) world normal
     polarized: object  # Array3f [H*W], signed polarized radiance of the pBRDF (pbrdf.Shading.polarized)
-    roughness: object = None  # Float [H*W], blended GGX roughness (with cfg.roughness), else None
+    roughness: object = None  # Float [H*W], blended GGX roughness (with cfg.model.roughness), else None
 
     @property
     def specular_dominant(self):
@@ -112,20 +112,20 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
     from .pbrdf import safe_normalize, shade
 
     m = backend.ad()
-    C, roughness = pixel_features(features, alpha, cfg.roughness)
+    C, roughness = pixel_features(features, alpha, cfg.model.roughness)
     if spec_on:
         L = env.specular(dv.ray_d, safe_normalize(normal), roughness) * alpha
     else:
         L = dr.zeros(m.Array3f, dr.width(alpha))
-    sh = shade(normal, dv.ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.detach_pol_colors,
-               fresnel_weights=cfg.lobe == "fresnel")
+    sh = shade(normal, dv.ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.model.detach_pol_colors,
+               fresnel_weights=cfg.model.lobe == "fresnel")
     return sh, roughness
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     """3DGS's exponential decay of the position learning rate, from lr×extent to lr×extent/100."""
     t = min(max(it / max(cfg.iterations, 1), 0.0), 1.0)
-    lr0, lr1 = cfg.lr_means * extent, cfg.lr_means * extent * 0.01
+    lr0, lr1 = cfg.optim.lr_means * extent, cfg.optim.lr_means * extent * 0.01
     return float(math.exp(math.log(lr0) * (1 - t) + math.log(lr1) * t))
 
 
@@ -142,44 +142,48 @@ class Trainer:
     bench/step.py): with it set each stage's results are evaluated and the device synchronized at its end,
     so the stages no longer fuse; without it (training) nothing is forced."""
 
-    def __init__(self, dataset, out_dir: str | os.PathLike, cfg: FitConfig, progress: bool = True,
-                 timing=None):
+    def __init__(self, dataset, out_dir: str | os.PathLike, cfg: FitConfig, run: RunSettings | None = None,
+                 progress: bool = True, timing=None):
         self.timing = timing
         from .envmap import EnvironmentCubemap
 
         self.cfg = cfg
+        self.run_settings = run = run or RunSettings()
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
-        self.backend = backend.set_backend(cfg.backend)
-        if cfg.threads > 0:
-            dr.set_thread_count(cfg.threads)
+        self.backend = backend.set_backend(run.backend)
+        if run.threads > 0:
+            dr.set_thread_count(run.threads)
         self.views = load_views(dataset)  # validates everything before training starts
         self.dataset_fp = runinfo.fingerprint_views(self.views, dataset)  # stored in checkpoints
-        self.eta = cfg.eta if cfg.eta is not None else float(getattr(dataset, "ior", 1.5))
+        self.eta = cfg.model.eta if cfg.model.eta is not None else float(getattr(dataset, "ior", 1.5))
         self.dev: list[DeviceView] = [to_device(v) for v in self.views]
         cams = [v.camera for v in self.views]
         self.centre, self.extent = scene_extent(cams)
         self.progress = progress
         self.sampler = ViewSampler(len(self.dev), seed=cfg.seed)
         self.start_it, states = 0, None
-        if cfg.resume:  # the checkpoint replaces the hull carving and every initial state
+        if run.resume:  # the checkpoint replaces the hull carving and every initial state
             self.start_it, states = self._read_checkpoint(self.out / "checkpoint.npz")
             self.model = self._from_checkpoint(lambda: SurfelModel(states["model"]))
         else:
             pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
-                                            HullInit(grid=cfg.hull_grid, n_points=cfg.n_init, seed=cfg.seed))
+                                            HullInit(grid=cfg.model.hull_grid, n_points=cfg.model.n_init,
+                                                     seed=cfg.seed))
             colors = self._initial_colors(pts)
             self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed,
-                                                 opacity=cfg.init_opacity)
-        self.env = EnvironmentCubemap(cfg.env_resolution, activation=self.env_activation, seed=cfg.seed)
+                                                 opacity=cfg.model.init_opacity)
+        self.env = EnvironmentCubemap(cfg.environment.env_resolution, activation=self.env_activation,
+                                      seed=cfg.seed)
         self.aop_targets = None
-        if cfg.lambda_aop > 0:
+        if cfg.objective.lambda_aop > 0:
             from .azimuth import make_target
 
-            self.aop_targets = [make_target(v, cfg.aop_dop_min) for v in self.views]
-        lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": cfg.lr_quats, "log_scales": cfg.lr_scales,
-               "opacity_logit": cfg.lr_opacity, "color_dc": cfg.lr_color, "envmap": cfg.lr_env,
-               "roughness_logit": cfg.lr_roughness}
+            self.aop_targets = [make_target(v, cfg.objective.aop_dop_min) for v in self.views]
+        o = cfg.optim
+        lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": o.lr_quats, "log_scales": o.lr_scales,
+               "opacity_logit": o.lr_opacity, "color_dc": o.lr_color, "envmap": o.lr_env,
+               "roughness_logit": o.lr_roughness}
         self.opt = Adam(self.params, lrs, {**GROUPS, "envmap": 3})
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
         if states is not None:
@@ -190,8 +194,8 @@ class Trainer:
     # ----------------------------------------------------------------------------------- set-up
     @property
     def env_activation(self) -> str:
-        a = self.cfg.env_activation
-        return ("exp" if self.cfg.lobe == "fresnel" else "sigmoid") if a == "auto" else a
+        a = self.cfg.environment.env_activation
+        return ("exp" if self.cfg.model.lobe == "fresnel" else "sigmoid") if a == "auto" else a
 
     def _initial_colors(self, pts: np.ndarray) -> np.ndarray:
         """Mean s0 of the views that see each seed point (inside their masks), else grey."""
@@ -217,9 +221,10 @@ class Trainer:
         from .raster import render
 
         act = self.model.activated()
-        feats = surfel_features(act, self.cfg.roughness)
+        feats = surfel_features(act, self.cfg.model.roughness)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
-                           lowpass=self.cfg.raster_lowpass, depth2=self.cfg.lambda_distortion > 0)
+                           lowpass=self.cfg.model.raster_lowpass,
+                           depth2=self.cfg.objective.lambda_distortion > 0)
 
     def shade_view(self, dv: DeviceView, act, out, it: int | None = None) -> ViewRender:
         """Stage "shade": the pBRDF's Stokes images of view dv from its raster output (it: the iteration,
@@ -227,7 +232,7 @@ class Trainer:
         m = backend.ad()
         H, W = dv.camera.height, dv.camera.width
         nrm = dr.unravel(m.Array3f, out.normal.array)
-        spec_on = (it is None or it >= self.cfg.warmup) and self.cfg.lobe != "diffuse"
+        spec_on = (it is None or it >= self.cfg.objective.warmup) and self.cfg.model.lobe != "diffuse"
         sh, roughness = shade_pixels(self.cfg, self.env, self.eta, dv, out.features.array, out.alpha.array, nrm,
                                      spec_on)
         T = m.TensorXf
@@ -373,9 +378,9 @@ class Trainer:
 
     def run(self, until: int | None = None) -> "Trainer":
         """Train up to iteration `until` (default: cfg.iterations) from start_it (0, or the iteration of
-        the checkpoint cfg.resume loaded), checkpointing on the way; Ctrl-C / SIGTERM stop after the step
+        the checkpoint run.resume loaded), checkpointing on the way; Ctrl-C / SIGTERM stop after the step
         in progress with one checkpoint written (TrainingInterrupted)."""
-        cfg = self.cfg
+        cfg, run = self.cfg, self.run_settings
         until = cfg.iterations if until is None else min(until, cfg.iterations)
         it = self.start_it
         saved = None  # the iteration of the last checkpoint written
@@ -403,7 +408,7 @@ class Trainer:
                         dens["opacity_resets"] += int(bool(stats.densify.get("opacity_reset")))
                     if bar is not None:
                         bar.update(1)
-                    if it % cfg.log_every == 0 or it == cfg.iterations:
+                    if it % run.log_every == 0 or it == cfg.iterations:
                         if (why := divergence.check(self, it)) is not None:  # where the loss is read anyway
                             raise TrainingError(why)
                         rate = (it - it0) / max(time.perf_counter() - t0, 1e-9)
@@ -414,7 +419,7 @@ class Trainer:
                         log.flush()
                         if bar is not None:
                             bar.set_postfix(loss=f"{stats.loss:.4f}", surfels=stats.n)
-                    if it % cfg.checkpoint_every == 0:
+                    if it % run.checkpoint_every == 0:
                         self.save_checkpoint(it)
                         saved = it
             if saved != it:

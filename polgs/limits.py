@@ -67,12 +67,12 @@ def fit_needs(cfg) -> list[tuple[str, float]]:
     """What each memory-deciding setting of a FitConfig needs, as (option text, bytes)."""
     from .config import flag
 
-    needs = [(f"{flag('hull_grid')} {cfg.hull_grid}", HULL_BYTES_PER_VOXEL * cfg.hull_grid**3),
-             (f"{flag('n_init')} {cfg.n_init}", SURFEL_BYTES * cfg.n_init),
-             (f"{flag('env_resolution')} {cfg.env_resolution}", ENV_BYTES_PER_TEXEL * 6 * cfg.env_resolution**2)]
-    if cfg.mesh == "tsdf":
-        needs.append((f"{flag('mesh_resolution')} {cfg.mesh_resolution}",
-                      TSDF_BYTES_PER_VOXEL * cfg.mesh_resolution**3))
+    m, env, res = cfg.model, cfg.environment.env_resolution, cfg.outputs.mesh_resolution
+    needs = [(f"{flag('hull_grid')} {m.hull_grid}", HULL_BYTES_PER_VOXEL * m.hull_grid**3),
+             (f"{flag('n_init')} {m.n_init}", SURFEL_BYTES * m.n_init),
+             (f"{flag('env_resolution')} {env}", ENV_BYTES_PER_TEXEL * 6 * env**2)]
+    if cfg.outputs.mesh == "tsdf":
+        needs.append((f"{flag('mesh_resolution')} {res}", TSDF_BYTES_PER_VOXEL * res**3))
     return needs
 
 

@@ -29,26 +29,26 @@ def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, s
     y0, y1, x0, x1 = crop
     h, w = y1 - y0, x1 - x0
     area = h * w / float(H * W)
-    l_rgb = (1 - cfg.lambda_dssim) * l1(s0, gt0)
-    if cfg.lambda_dssim > 0:
+    l_rgb = (1 - cfg.objective.lambda_dssim) * l1(s0, gt0)
+    if cfg.objective.lambda_dssim > 0:
         tgt = SSIMTarget(gt0[y0:y1, x0:x1]) if ssim_target is None else ssim_target
-        l_rgb = l_rgb + cfg.lambda_dssim * area * (1.0 - ssim_fused(s0[y0:y1, x0:x1], tgt))
+        l_rgb = l_rgb + cfg.objective.lambda_dssim * area * (1.0 - ssim_fused(s0[y0:y1, x0:x1], tgt))
     terms = {"rgb": l_rgb}
-    if cfg.lambda_dn > 0 or cfg.lambda_curv > 0:
+    if cfg.objective.lambda_dn > 0 or cfg.objective.lambda_curv > 0:
         a_c = alpha[y0:y1, x0:x1]
         vis = visibility_mask(T(a_c.array, shape=(h, w, 1)))
         n_c = normal[y0:y1, x0:x1]
-    if cfg.lambda_dn > 0:
+    if cfg.objective.lambda_dn > 0:
         # opaque: a weight that changes every step must not be compiled into the kernel
-        wdn = dr.opaque(m.Float, (0.01 + 0.1 * it / max(cfg.iterations, 1)) * cfg.lambda_dn * area)
+        wdn = dr.opaque(m.Float, (0.01 + 0.1 * it / max(cfg.iterations, 1)) * cfg.objective.lambda_dn * area)
         d_c = depth[y0:y1, x0:x1].array / dr.maximum(a_c.array, 1e-6)
         Kc = camera.K.copy()
         Kc[0, 2] -= x0
         Kc[1, 2] -= y0
         terms["depth_normal"] = wdn * depth_normal_loss(T(d_c, shape=(h, w, 1)), n_c, Kc, vis,
                                                         world_to_camera=camera.w2c)
-    if cfg.lambda_curv > 0:
-        terms["curvature"] = cfg.lambda_curv * area * curvature_loss(n_c, vis)
+    if cfg.objective.lambda_curv > 0:
+        terms["curvature"] = cfg.objective.lambda_curv * area * curvature_loss(n_c, vis)
     return terms
 
 def objective(cfg, it: int, r, dv, aop_target=None):
@@ -66,30 +66,30 @@ def objective(cfg, it: int, r, dv, aop_target=None):
     out = r.raster
     terms = windowed_losses(cfg, it, r.s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
                             dv.ssim_target)
-    pol_on = cfg.use_pol and it >= cfg.warmup
+    pol_on = cfg.objective.use_pol and it >= cfg.objective.warmup
     if pol_on:
-        if cfg.pol_loss == "normalized":
+        if cfg.objective.pol_loss == "normalized":
             l_pol = normalized_stokes_loss(r.s1, r.s2, dv.s1, dv.s2, dv.s0, dv.mask)
         else:
             l_pol = stokes_loss(r.s1, r.s2, dv.s1, dv.s2, dv.mask)
-        terms["pol"] = cfg.lambda_pol * l_pol
-    if pol_on and aop_target is not None and cfg.lambda_aop > 0:
+        terms["pol"] = cfg.objective.lambda_pol * l_pol
+    if pol_on and aop_target is not None and cfg.objective.lambda_aop > 0:
         from .azimuth import azimuth_loss
 
-        terms["aop"] = cfg.lambda_aop * azimuth_loss(r.normal, aop_target, cfg.aop_branch,
-                                                     r.specular_dominant if cfg.aop_branch == "pbrdf" else None)
-    if cfg.lambda_mask_bce > 0:
-        terms["mask_bce"] = cfg.lambda_mask_bce * alpha_bce(out.alpha.array, dv.mask.array)
-    if cfg.lambda_mask > 0:  # opacity rendered outside the 9x9-dilated GT mask (official)
-        terms["mask"] = cfg.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
-    if cfg.lambda_opacity > 0:
-        terms["opacity"] = cfg.lambda_opacity * opacity_loss(r.act.opacities)
-    if cfg.lambda_distortion > 0:
+        terms["aop"] = cfg.objective.lambda_aop * azimuth_loss(r.normal, aop_target, cfg.objective.aop_branch,
+                                                     r.specular_dominant if cfg.objective.aop_branch == "pbrdf" else None)
+    if cfg.objective.lambda_mask_bce > 0:
+        terms["mask_bce"] = cfg.objective.lambda_mask_bce * alpha_bce(out.alpha.array, dv.mask.array)
+    if cfg.objective.lambda_mask > 0:  # opacity rendered outside the 9x9-dilated GT mask (official)
+        terms["mask"] = cfg.objective.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
+    if cfg.objective.lambda_opacity > 0:
+        terms["opacity"] = cfg.objective.lambda_opacity * opacity_loss(r.act.opacities)
+    if cfg.objective.lambda_distortion > 0:
         f = dr.opaque(type(out.alpha.array), dv.camera.focal_px)
-        terms["distortion"] = cfg.lambda_distortion * depth_distortion_loss(out.alpha.array, out.depth.array,
+        terms["distortion"] = cfg.objective.lambda_distortion * depth_distortion_loss(out.alpha.array, out.depth.array,
                                                                             out.depth2.array, f)
-    if cfg.lambda_opacity_entropy > 0:
-        terms["opacity_entropy"] = cfg.lambda_opacity_entropy * opacity_entropy_loss(r.act.opacities)
+    if cfg.objective.lambda_opacity_entropy > 0:
+        terms["opacity_entropy"] = cfg.objective.lambda_opacity_entropy * opacity_entropy_loss(r.act.opacities)
     total = None
     for v in terms.values():
         total = v if total is None else total + v

@@ -109,14 +109,14 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     write_surfels_ply(run_dir / "surfels.ply", h["means"], normals, h["colors"], h["opacities"], h["scales"],
                       h["quats"])
     info = {"views": len(renders), "surfels": trainer.model.n}
-    if cfg.mesh != "none":
-        median = cfg.mesh_depth == "median"
+    if cfg.outputs.mesh != "none":
+        median = cfg.outputs.mesh_depth == "median"
         key = "median_depth" if median else "depth"
         masks = [(r["alpha"] > 0.5) & ((r["median_depth"] > 0) if median else True) for r in renders]
         try:
             v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
-                                   normals=[r["normal"] for r in renders], method=cfg.mesh,
-                                   resolution=cfg.mesh_resolution)
+                                   normals=[r["normal"] for r in renders], method=cfg.outputs.mesh,
+                                   resolution=cfg.outputs.mesh_resolution)
             f = orient_outward(v, f)
             write_mesh(run_dir / "mesh.ply", v, f, normals=vertex_normals(v, f),
                        colors=surfel_colors(v, h["means"], h["colors"], h["opacities"]))
@@ -127,7 +127,7 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
             diffuse = (h["colors"] * w).sum(0) / max(float(w.sum()), 1e-9)
             cams = [r["camera"] for r in renders]
             extra = {}
-            if cfg.roughness:  # the learned roughness, opacity-weighted mean (pplastic has one alpha)
+            if cfg.model.roughness:  # the learned roughness, opacity-weighted mean (pplastic has one alpha)
                 extra["roughness"] = float((h["roughness"] * w[:, 0]).sum() / max(float(w.sum()), 1e-9))
             try:
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,

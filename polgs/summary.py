@@ -94,11 +94,12 @@ def loss_curve_svg(series: dict[str, list[tuple[float, float]]], width: int = 64
     return "".join(parts)
 
 
-def _flat(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+def flat_items(d: dict, prefix: str = "") -> list[tuple[str, object]]:
+    """A nested JSON object's leaves as (dotted key, value)."""
     rows = []
     for k, v in d.items():
         if isinstance(v, dict):
-            rows += _flat(v, f"{prefix}{k}.")
+            rows += flat_items(v, f"{prefix}{k}.")
         else:
             rows.append((f"{prefix}{k}", v))
     return rows
@@ -158,7 +159,7 @@ def write_summary(path: Path, metrics: dict, run_dir: Path, eval_seconds: float 
         curve = "<p>the run has no log.jsonl</p>"
     cfg, why_cfg = _json_file(run_dir / "config.json")
     fit, why_fit = _json_file(run_dir / "fit_summary.json")
-    config = _table(_flat(cfg), ("option", "value")) if cfg is not None else f"<p>{_e(why_cfg)}</p>"
+    config = _table(flat_items(cfg), ("option", "value")) if cfg is not None else f"<p>{_e(why_cfg)}</p>"
     trows = timing_rows(fit, records, eval_seconds)
     timing = (_table(trows) if trows else "") + (f"<p>{_e(why_fit)}</p>" if why_fit else "")
 

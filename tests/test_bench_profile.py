@@ -25,12 +25,12 @@ def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
     """--checkpoint: the profiled trainer holds the checkpoint's surfels (not the seeds), past the warm-up;
     every stage is timed once per timed step, and the hook is unset afterwards; a missing checkpoint file
     is one line."""
-    from polgs.config import FitConfig
+    from polgs.config import FitConfig, replace
     from polgs.dataset import load_dataset
     from polgs.fit import STAGES, Trainer
 
     bs = load("step")
-    fit = Trainer(load_dataset(sphere), tmp_path / "fit", FitConfig(n_init=300, hull_grid=32, iterations=3),
+    fit = Trainer(load_dataset(sphere), tmp_path / "fit", replace(FitConfig(iterations=3), n_init=300, hull_grid=32),
                   progress=False).run()
     tr, S, real = bs.profile(sphere, 1000, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
                              checkpoint=tmp_path / "fit" / "checkpoint.npz")

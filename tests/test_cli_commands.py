@@ -118,7 +118,7 @@ def test_help_shows_defaults_on_both(capsys, monkeypatch):
 def test_bench_has_no_fit_threads_or_resume_of_its_own(capsys):
     """`polgs bench --threads` is each fit's share; the fit's --resume is the bench's business."""
     b = polgs_cli._parse("bench", ["root", "--threads", "3", "--no-pol"])
-    assert b.threads == 3 and b.config.threads == 0 and b.config.use_pol is False
+    assert b.threads == 3 and b.run.threads == 0 and b.config.objective.use_pol is False
     assert _status(polgs_cli.main, ["bench", "root", "--resume"]) == 2
     _one_error_line(capsys.readouterr().err, "polgs bench", "--resume")
 

@@ -17,6 +17,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dataclasses import fields
+
+from polgs.config import FitConfig
+
 from analytic_scene import make_sphere_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -125,7 +129,9 @@ def test_resume_uses_the_checkpoint_config_and_log_has_no_repeats(data, run_a, t
     assert r.returncode == 0, r.stderr
     assert not debris.exists()
     cfg = strict_json(run / "config.json")
-    assert cfg["lambda_pol"] == 0.3 and cfg["n_init"] == 500 and cfg["mesh"] == "none" and cfg["iterations"] == 4
+    assert cfg["objective"]["lambda_pol"] == 0.3 and cfg["model"]["n_init"] == 500
+    assert cfg["outputs"]["mesh"] == "none" and cfg["iterations"] == 4
+    assert set(cfg) == {f.name for f in fields(FitConfig)}  # the model config only: no run settings
     its = [json.loads(ln)["iteration"] for ln in (run / "log.jsonl").read_text().splitlines()]
     assert its == [1, 2, 3, 4]
 
@@ -136,6 +142,28 @@ def test_truncated_checkpoint_is_one_line(data, run_a, tmp_path):
     ck.write_bytes(ck.read_bytes()[: ck.stat().st_size // 2])
     one_line_error(polgs("fit", data / "A", "-o", run, "--resume", "--quiet"), 1, str(ck), "truncated or corrupt")
     one_line_error(polgs("fit", data / "A", "-o", tmp_path / "new", "--resume"), 1, "no checkpoint")
+
+
+@pytest.mark.parametrize("case", ["no_config", "flat_layout"])
+def test_resume_reads_the_checkpoint_config_only(data, run_a, tmp_path, case):
+    """--resume takes the config from the checkpoint, never from config.json: a checkpoint of an older polgs
+    (no config in it, or the flat config layout) is one error line, even with a good config.json beside it."""
+    from polgs.atomic import save_npz_atomic
+    from polgs.runinfo import open_checkpoint
+
+    run = copy_run(run_a, tmp_path)
+    ck = run / "checkpoint.npz"
+    arrays, meta = open_checkpoint(ck)
+    if case == "no_config":
+        meta.pop("config")
+    else:
+        meta["config"] = {"iterations": 4, "lambda_pol": 0.3, "n_init": 500}
+    arrays = dict(arrays)
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    save_npz_atomic(ck, arrays)
+    assert (run / "config.json").is_file()
+    needle = "holds no config" if case == "no_config" else "flat layout of an older polgs"
+    one_line_error(polgs("fit", data / "A", "-o", run, "--resume", "--quiet"), 1, str(ck), needle)
 
 
 # ---------------------------------------------------------------------------------- eval (item 3, 9)
@@ -266,10 +294,13 @@ def test_convert_pandora_round_trip_at_width_256(tmp_path):
 
 # ------------------------------------------------------------------------------- options (item 6, 7)
 @pytest.mark.parametrize("flag, value, needle", [
-    ("--n-init", "0", "--n-init (n_init) must be at least"),
+    ("--n-init", "0", "--n-init (model.n_init) must be at least"),
+    ("--lambda-dssim", "2", "--lambda-dssim (objective.lambda_dssim) must be at most 1"),
+    ("--threads", "-1", "--threads (threads) must be at least 0"),
+    ("--densify.stop", "-3", "--densify.stop (densify.stop) must be at least 0"),
     ("--checkpoint-every", "0", "--checkpoint-every"),
     ("--iterations", "-5", "--iterations (iterations) must be at least 0"),
-    ("--lr-means", "-1", "--lr-means (lr_means) must be greater than 0"),
+    ("--lr-means", "-1", "--lr-means (optim.lr_means) must be greater than 0"),
     ("--eta", "nan", "--eta"),
     ("--densify.interval", "0", "--densify.interval"),
 ])

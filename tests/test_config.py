@@ -1,12 +1,12 @@
-"""FitConfig <-> CLI flags (tyro, polgs/cli.py) <-> config.json."""
+"""FitConfig and RunSettings <-> CLI flags (tyro, polgs/cli.py) <-> config.json; the checks on the fields."""
 
 import json
 from dataclasses import fields
 
 import pytest
 
-from polgs.cli import FitFlags, _parse
-from polgs.config import FitConfig
+from polgs.cli import _parse
+from polgs.config import FitConfig, RunSettings, replace
 from polgs.densify import DensifyConfig
 
 
@@ -18,29 +18,64 @@ def test_flags_parse_to_typed_fields_and_round_trip(tmp_path):
     cfg = fit_config("--iterations", "7", "--eta", "1.6", "--densify.stop", "300", "--detach-pol-colors",
                      "--mesh", "poisson", "--no-pol", "--lambda-aop", "0.25", "--threads", "1", "--seed", "3")
     assert type(cfg) is FitConfig and type(cfg.densify) is DensifyConfig
-    assert cfg.iterations == 7 and cfg.eta == 1.6 and cfg.densify.stop == 300
-    assert cfg.detach_pol_colors is True and cfg.mesh == "poisson" and cfg.use_pol is False
-    assert cfg.lambda_aop == 0.25 and cfg.threads == 1 and cfg.seed == 3
-    assert FitConfig().detach_pol_colors is False and FitConfig().densify.stop is None
+    assert cfg.iterations == 7 and cfg.model.eta == 1.6 and cfg.densify.stop == 300
+    assert cfg.model.detach_pol_colors is True and cfg.outputs.mesh == "poisson" and cfg.objective.use_pol is False
+    assert cfg.objective.lambda_aop == 0.25 and cfg.seed == 3
+    assert _parse("fit", ["ds", "-o", "run", "--threads", "1"]).run == RunSettings(threads=1)
+    assert FitConfig().model.detach_pol_colors is False and FitConfig().densify.stop is None
     assert fit_config() == FitConfig()  # no flags: the defaults
     cfg.save(tmp_path / "c.json")
     back = FitConfig.from_json(json.loads((tmp_path / "c.json").read_text()))
     assert back == cfg
 
 
-def test_every_field_is_a_flag_with_its_default_and_help():
-    """FitFlags keeps FitConfig's defaults; every FitConfig / DensifyConfig field has a flag in --help."""
-    from polgs.config import flag
+def test_every_field_but_the_hidden_is_a_flag_with_its_default_and_help():
+    """Every field of FitConfig's components and of RunSettings has a flag in --help, except the hidden ones
+    (polgs/checks.py Hidden), which have none and are listed in docs/method.md."""
+    from pathlib import Path
 
-    flags = FitFlags()
-    assert all(getattr(flags, f.name) == getattr(FitConfig(), f.name) for f in fields(FitConfig))
+    from polgs.checks import leaves
+
     text = _help("fit")
-    for f in fields(FitConfig):
-        if f.name != "densify":
-            assert flag(f.name) in text, f.name
-    for f in fields(DensifyConfig):
-        assert flag(f.name, "densify") in text, f.name
+    method = (Path(__file__).resolve().parents[1] / "docs" / "method.md").read_text()
+    shown = [leaf for cls in (FitConfig, RunSettings) for leaf in leaves(cls) if leaf.flag]
+    hidden = [leaf for leaf in leaves(FitConfig) if not leaf.flag]
+    assert len(shown) > 30 and len(hidden) >= 14
+    for leaf in shown:
+        assert f"{leaf.flag} " in text or f"{leaf.flag}," in text or text.rstrip().endswith(leaf.flag), leaf.key
+    for leaf in hidden:
+        assert "--" + leaf.key.split(".")[-1].replace("_", "-") + " " not in text, leaf.key
+        assert f"`{leaf.key}`" in method, f"{leaf.key} is not listed in docs/method.md"
     assert "--no-pol" in text and "(default: 8000)" in text and "training iterations" in text
+
+
+def test_fit_help_is_short():
+    """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~75 lines
+    (168 before the config was split per component)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", "--help"], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1], env={**os.environ, "COLUMNS": "80"})
+    assert r.returncode == 0, r.stderr
+    assert len(r.stdout.splitlines()) <= 75, len(r.stdout.splitlines())
+
+
+def test_flat_names_are_unique_and_replace_reaches_every_component():
+    from polgs.config import FLAT_NAMES, changes
+
+    comps = [f.name for f in fields(FitConfig) if f.name not in ("iterations", "seed", "densify")]
+    assert sum(len(fields(type(getattr(FitConfig(), c)))) for c in comps) == len(FLAT_NAMES)
+    cfg = replace(FitConfig(), lambda_aop=0.3, n_init=500, env_resolution=8, lr_env=0.1, mesh="none",
+                  densify=DensifyConfig(start=3))
+    assert (cfg.objective.lambda_aop, cfg.model.n_init, cfg.environment.env_resolution) == (0.3, 500, 8)
+    assert cfg.optim.lr_env == 0.1 and cfg.outputs.mesh == "none" and cfg.densify.start == 3
+    assert changes(cfg) == {"lambda_aop": 0.3, "n_init": 500, "env_resolution": 8, "lr_env": 0.1, "mesh": "none",
+                            "densify.start": 3}
+    with pytest.raises(TypeError):
+        replace(FitConfig(), bogus=1)
 
 
 def _help(command: str, env=None) -> str:
@@ -72,7 +107,7 @@ def test_help_without_source_code_still_lists_every_flag(tmp_path):
 def test_bad_flag_values_name_the_flag():
     from polgs.commandline import UsageError
 
-    with pytest.raises(UsageError, match=r"--densify.interval \(interval\) must be at least 1"):
+    with pytest.raises(UsageError, match=r"--densify.interval \(densify.interval\) must be at least 1"):
         fit_config("--densify.interval", "0")
     with pytest.raises(UsageError, match="--iterations"):
         fit_config("--iterations", "many")
@@ -81,10 +116,12 @@ def test_bad_flag_values_name_the_flag():
 
 
 def test_unknown_config_keys_are_refused():
-    import pytest
-
     with pytest.raises(ValueError, match="unknown config keys"):
         FitConfig.from_json({"iterations": 3, "bogus": 1})
+    with pytest.raises(ValueError, match=r"objective\.bogus"):
+        FitConfig.from_json({"objective": {"bogus": 1}})
+    with pytest.raises(ValueError, match="flat layout of an older polgs"):  # a 0.1 config.json: refused
+        FitConfig.from_json({"iterations": 3, "lambda_pol": 0.1, "threads": 1})
 
 
 def test_presets_are_configs_and_flags_apply_on_top():
@@ -93,34 +130,65 @@ def test_presets_are_configs_and_flags_apply_on_top():
     for name in PRESETS:
         preset_config(name)  # every field of every preset is a FitConfig field
     off = preset_config("official")
-    assert off.lobe == "official" and off.detach_pol_colors and off.lambda_aop == 0 and off.iterations == 15000
-    assert preset_config("fast").iterations == 3000 and preset_config("fast").lobe == "fresnel"
+    assert off.model.lobe == "official" and off.model.detach_pol_colors and off.objective.lambda_aop == 0
+    assert off.iterations == 15000 and off.environment.env_resolution == 128 and off.objective.pol_loss == "l1"
+    assert off.model.roughness is False
+    assert preset_config("fast") == FitConfig(iterations=3000) and preset_config("default") == FitConfig()
     import pytest
 
     with pytest.raises(ValueError, match="preset"):
         preset_config("nope")
     off = fit_config("--preset", "official", "--lambda-aop", "0.3", "--no-detach-pol-colors")
-    assert off.lobe == "official" and off.iterations == 15000  # the preset ...
-    assert off.lambda_aop == 0.3 and off.detach_pol_colors is False  # ... with the flags on top
+    assert off.model.lobe == "official" and off.iterations == 15000  # the preset ...
+    assert off.objective.lambda_aop == 0.3 and off.model.detach_pol_colors is False  # ... with the flags on top
     assert fit_config("--preset", "fast", "--iterations", "10").iterations == 10
-    assert _parse("bench", ["root", "--preset", "official", "--threads", "2"]).config.lobe == "official"
-def test_every_field_has_a_validation_rule_and_defaults_pass():
-    from dataclasses import fields
+    assert _parse("bench", ["root", "--preset", "official", "--threads", "2"]).config.model.lobe == "official"
+def test_every_field_carries_its_check_and_defaults_pass():
+    """The checks are in the field types (polgs/checks.py): every number has a Range, the defaults pass."""
+    from polgs.checks import leaves
+    from polgs.config import validate
 
-    from polgs.config import DENSIFY_RULES, RULES, validate
-    from polgs.densify import DensifyConfig
-
-    assert {f.name for f in fields(FitConfig)} == set(RULES)
-    assert {f.name for f in fields(DensifyConfig)} == set(DENSIFY_RULES)
+    for leaf in leaves(FitConfig) + leaves(RunSettings):
+        assert leaf.range is not None or leaf.kind not in (int, float), leaf.key
     validate(FitConfig())
+    validate(RunSettings())
 
 
 def test_config_json_values_are_validated_naming_the_key():
     import pytest
 
-    for d, needle in (({"iterations": -1}, "iterations"), ({"mesh": "voxels"}, "mesh"),
-                      ({"use_pol": "yes"}, "use_pol"), ({"lambda_dssim": 2.0}, "lambda_dssim"),
-                      ({"densify": {"opacity_reset_factor": 0}}, "opacity_reset_factor"),
-                      ({"n_init": 3.5}, "n_init")):
+    for d, needle in (({"iterations": -1}, "--iterations"), ({"outputs": {"mesh": "voxels"}}, "outputs.mesh"),
+                      ({"objective": {"use_pol": "yes"}}, "--pol .objective.use_pol. must be true or false"),
+                      ({"objective": {"lambda_dssim": 2.0}}, "objective.lambda_dssim"),
+                      ({"densify": {"opacity_reset_factor": 0}}, "^densify.opacity_reset_factor must be greater"),
+                      ({"optim": {"lr_env": -1}}, "^optim.lr_env must be at least 0"),  # hidden: the key alone
+                      ({"model": {"n_init": 3.5}}, r"--n-init \(model.n_init\) must be an integer"),
+                      ({"model": 3}, "model must be an object")):
         with pytest.raises(ValueError, match=needle):
             FitConfig.from_json(d)
+
+
+def test_run_settings_never_reach_config_json_or_the_checkpoint(tmp_path):
+    """--threads, --log-every, --checkpoint-every, --backend and --resume are run settings: parsed apart from
+    the model config, which alone is saved."""
+    args = _parse("fit", ["ds", "-o", "run", "--threads", "1", "--log-every", "7", "--checkpoint-every", "9",
+                          "--backend", "llvm", "--lambda-aop", "0.2"])
+    assert args.run == RunSettings(backend="llvm", threads=1, log_every=7, checkpoint_every=9)
+    text = json.dumps(args.config.to_json())
+    for key in ("threads", "log_every", "checkpoint_every", "backend", "resume"):
+        assert f'"{key}"' not in text, key
+    assert args.config.objective.lambda_aop == 0.2
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--lambda-dssim", "1.5"], "--lambda-dssim (objective.lambda_dssim) must be at most 1, got 1.5"),
+    (["--log-every", "0"], "--log-every (log_every) must be at least 1, got 0"),
+    (["--densify.max-surfels", "0"], "--densify.max-surfels (densify.max_surfels) must be at least 1, got 0"),
+    (["--raster-lowpass", "0"], "--raster-lowpass (model.raster_lowpass) must be greater than 0, got 0.0"),
+])
+def test_a_bad_value_is_one_line_naming_the_option_exit_2(argv, needle, capsys):
+    from polgs import cli
+
+    assert cli.main(["fit", "ds", "-o", "run", *argv]) == 2
+    err = capsys.readouterr().err
+    assert err == f"polgs fit: error: {needle}\n"

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from analytic_scene import make_sphere_dataset
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.dataset import load_dataset
 from polgs.densify import DensifyConfig, Densifier, scaled_grad_threshold, surfel_budget
 from polgs.fit import Trainer
@@ -20,9 +20,9 @@ def _greedy(**kw):
 
 
 def _fit(ds_dir, out, dens, iterations=60):
-    cfg = FitConfig(iterations=iterations, n_init=100, hull_grid=32, env_resolution=8, warmup=1000,
-                    lambda_dssim=0.0, lambda_dn=0.0, lambda_curv=0.0, densify=dens, checkpoint_every=10**6)
-    tr = Trainer(load_dataset(ds_dir), out, cfg, progress=False)
+    cfg, run = settings(iterations=iterations, n_init=100, hull_grid=32, env_resolution=8, warmup=1000,
+                        lambda_dssim=0.0, lambda_dn=0.0, lambda_curv=0.0, densify=dens, checkpoint_every=10**6)
+    tr = Trainer(load_dataset(ds_dir), out, cfg, run, progress=False)
     # the data-aware strategy, as the trainer builds it when it passes its views
     tr.densifier = Densifier(cfg.densify, tr.extent, tr.model.n, seed=cfg.seed, views=tr.views)
     counts = [tr.model.n]

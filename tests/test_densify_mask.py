@@ -9,7 +9,7 @@ import pytest
 
 from analytic_scene import RADIUS, make_sphere_dataset, ray_sphere
 from polgs.camera import Camera, intrinsics_from_fov, look_at
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.dataset import load_dataset
 from polgs.densify import DensifyConfig, Densifier, grow_mask
 from polgs.fit import Trainer
@@ -105,9 +105,9 @@ def sphere_ds(tmp_path_factory):
 
 def test_trainer_with_mask_prune_keeps_every_centre_on_the_masks(sphere_ds, tmp_path):
     dens = DensifyConfig(start=10, interval=10, stop=1000, mask_prune=True, opacity_reset_every=0)
-    cfg = FitConfig(iterations=30, n_init=200, hull_grid=32, env_resolution=8, warmup=1000, densify=dens,
-                    checkpoint_every=10**6, log_every=10)
-    tr = Trainer(load_dataset(sphere_ds), tmp_path / "run", cfg, progress=False)
+    cfg = settings(iterations=30, n_init=200, hull_grid=32, env_resolution=8, warmup=1000, densify=dens,
+                   checkpoint_every=10**6, log_every=10)
+    tr = Trainer(load_dataset(sphere_ds), tmp_path / "run", *cfg, progress=False)
     # a floater, as a badly placed split child would be: added far above the sphere
     h = tr.model.to_host()
     h["means"][0] = [0.0, 0.0, 1.35 * RADIUS]

@@ -34,13 +34,13 @@ def test_lowpass_is_the_covariance_dilation():
 
 
 def test_fit_config_carries_the_lowpass_and_the_entropy_term():
-    from polgs.config import FitConfig, validate
+    from polgs.config import FitConfig, replace, validate
 
     with pytest.raises(ValueError, match="raster_lowpass|raster-lowpass"):
-        validate(FitConfig(raster_lowpass=0.0))
+        validate(replace(FitConfig(), raster_lowpass=0.0))
     with pytest.raises(ValueError, match="opacity_entropy|opacity-entropy"):
-        validate(FitConfig(lambda_opacity_entropy=-1.0))
-    validate(FitConfig(raster_lowpass=0.05, lambda_opacity_entropy=0.01))
+        validate(replace(FitConfig(), lambda_opacity_entropy=-1.0))
+    validate(replace(FitConfig(), raster_lowpass=0.05, lambda_opacity_entropy=0.01))
 
 
 def test_the_trainer_renders_with_the_configured_lowpass(sphere, tmp_path):
@@ -48,12 +48,12 @@ def test_the_trainer_renders_with_the_configured_lowpass(sphere, tmp_path):
     cover less of the image with a smaller dilation."""
     import drjit as dr
 
-    from polgs.config import FitConfig
+    from polgs.config import FitConfig, replace
     from polgs.fit import Trainer
 
     cover = []
     for lp in (0.3, 0.05):
-        cfg = FitConfig(iterations=1, n_init=300, hull_grid=32, env_resolution=8, raster_lowpass=lp)
+        cfg = replace(FitConfig(iterations=1), n_init=300, hull_grid=32, env_resolution=8, raster_lowpass=lp)
         tr = Trainer(sphere, tmp_path / f"run{lp}", cfg, progress=False)
         with dr.suspend_grad():
             cover.append(float(np.asarray(tr.render_view(tr.dev[0], 0).raster.alpha.array).sum()))
@@ -127,11 +127,12 @@ def test_depth_distortion_is_the_pairwise_spread_in_footprints():
 
 
 def test_the_trainer_steps_with_the_distortion_term(sphere, tmp_path):
-    """--lambda-distortion > 0: the step renders depth2 and logs the term (> 0 on the seeded hull)."""
-    from polgs.config import FitConfig
+    """lambda_distortion > 0: the step renders depth2 and logs the term (> 0 on the seeded hull)."""
+    from polgs.config import FitConfig, replace
     from polgs.fit import Trainer
 
-    cfg = FitConfig(iterations=2, n_init=300, hull_grid=32, env_resolution=8, warmup=1, lambda_distortion=0.01)
+    cfg = replace(FitConfig(iterations=2), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
+                  lambda_distortion=0.01)
     tr = Trainer(sphere, tmp_path / "run", cfg, progress=False)
     st = tr.step(0)
     d = float(st.terms["distortion"].array[0]) if hasattr(st.terms["distortion"], "array") else float(st.terms["distortion"][0])

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from analytic_scene import make_sphere_dataset
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.dataset import DatasetError, load_dataset
 from polgs.fit import Trainer, TrainingError
 
@@ -20,7 +20,7 @@ def tiny(**kw):
     base = dict(iterations=4, n_init=500, hull_grid=32, warmup=2, env_resolution=8, log_every=1,
                 checkpoint_every=2, mesh_resolution=64)
     base.update(kw)
-    return FitConfig(**base)
+    return settings(**base)
 
 
 @pytest.fixture
@@ -29,7 +29,7 @@ def sphere(sphere_dir):  # this module's tests take the dataset folder
 
 
 def test_smoke_two_iterations_with_pol_and_specular(sphere, tmp_path):
-    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=3, warmup=1), progress=False).run()
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=3, warmup=1), progress=False).run()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in log] == [1, 2, 3]
     assert log[-1]["l_pol"] > 0 and all(np.isfinite(r["loss"]) for r in log)
@@ -37,7 +37,7 @@ def test_smoke_two_iterations_with_pol_and_specular(sphere, tmp_path):
 
 
 def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):
-    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=5), progress=False)
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=5), progress=False)
     h = tr.model.to_host()
     h["color_dc"][:] = 1e30  # overflows to inf in the colours -> inf/NaN loss
     tr.model.load_host(h)  # the model owns its arrays: the next step renders and optimizes these
@@ -74,7 +74,7 @@ class _Broken:
 ])
 def test_bad_input_is_refused_before_training(sphere, tmp_path, kw, match):
     with pytest.raises(DatasetError, match=match):
-        Trainer(_Broken(load_dataset(sphere), **kw), tmp_path / "run", tiny(), progress=False)
+        Trainer(_Broken(load_dataset(sphere), **kw), tmp_path / "run", *tiny(), progress=False)
 
 
 def test_cli_fit_and_eval(sphere, tmp_path):
@@ -161,7 +161,7 @@ def test_step_gradients_are_reproducible(sphere, tmp_path):
     gradients of one full training step, recomputed on the same state, must agree every time."""
     import drjit as dr
 
-    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=10, warmup=0), progress=False)
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=10, warmup=0), progress=False)
     tr.optimize = lambda it: None  # keep the state fixed
     tr.densifier.step = lambda *a, **k: None
     grads = []
@@ -201,7 +201,7 @@ def test_windowed_losses_on_the_crop_equal_the_full_image():
     cam = Camera(intrinsics_from_fov(W, H, 40), look_at([3, 0, 1], [0, 0, 0]), W, H)
     crop = loss_crop(mask)
     assert crop != (0, H, 0, W)
-    cfg = tiny(iterations=100)
+    cfg, _ = tiny(iterations=100)
     out = []
     for c in (crop, (0, H, 0, W)):
         xs = [m.TensorXf(a) for a in (s0, nrm, depth)]
@@ -230,7 +230,7 @@ def test_same_seed_same_run_with_one_thread(tmp_path):
         cfg = dict(iterations=40, warmup=5, threads=1, lobe="fresnel", lambda_aop=0.5, pol_loss="normalized",
                    lambda_mask_bce=0.05, densify=__import__("polgs.densify", fromlist=["x"]).DensifyConfig(
                        start=10, interval=10, grad_threshold=1e-6))
-        runs = [Trainer(ds, tmp_path / f"r{k}", tiny(**cfg, seed=s), progress=False).run()
+        runs = [Trainer(ds, tmp_path / f"r{k}", *tiny(**cfg, seed=s), progress=False).run()
                 for k, s in enumerate((0, 0, 1))]
     finally:
         dr.set_thread_count(old)
@@ -252,7 +252,7 @@ def test_same_seed_same_run_with_one_thread(tmp_path):
                                 dict(lambda_mask_bce=0.1)])
 def test_polarimetric_options_train(sphere, tmp_path, kw):
     """Each option of the physically based model runs a few steps with finite losses and logs l_aop."""
-    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=4, warmup=1, **kw), progress=False).run()
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=4, warmup=1, **kw), progress=False).run()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert all(np.isfinite(r["loss"]) for r in log)
     if kw.get("lambda_aop"):
@@ -269,7 +269,7 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
     from polgs.azimuth import azimuth_loss
 
     old = dr.thread_count()  # before the Trainer sets 1 (a process left at 1 thread hangs Mitsuba's loader)
-    tr = Trainer(load_dataset(sphere), tmp_path / "run", tiny(iterations=10, warmup=0, threads=1), progress=False)
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=10, warmup=0, threads=1), progress=False)
     dv = tr.dev[0]
 
     def loss():
@@ -309,8 +309,8 @@ def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_p
     cfg = tiny(iterations=6, warmup=1)
     ds = load_dataset(sphere)
     seen = []
-    timed = Trainer(ds, tmp_path / "a", cfg, progress=False, timing=lambda n, s: seen.append((n, s)))
-    plain = Trainer(ds, tmp_path / "b", cfg, progress=False)
+    timed = Trainer(ds, tmp_path / "a", *cfg, progress=False, timing=lambda n, s: seen.append((n, s)))
+    plain = Trainer(ds, tmp_path / "b", *cfg, progress=False)
     with llvm_target.gathers():  # its one-time probe (the first step of a process) waits for the device
         pass
     syncs = []

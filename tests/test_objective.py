@@ -9,7 +9,7 @@ import pytest
 
 import loss_reference as ref_losses
 from polgs import objective as Lo
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer
 
@@ -20,7 +20,7 @@ def _cfg(**kw):
                 densify=DensifyConfig(start=2, stop=8, interval=1, grad_threshold=0.0, opacity_reset_every=6,
                                          budget_per_pixel=0.0))
     base.update(kw)
-    return FitConfig(**base)
+    return settings(**base)
 
 
 def _f(x):
@@ -28,7 +28,7 @@ def _f(x):
 
 
 def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restore_threads):
-    tr = Trainer(sphere, tmp_path / "run", _cfg(), progress=False)
+    tr = Trainer(sphere, tmp_path / "run", *_cfg(), progress=False)
     dv = tr.dev[0]
     with dr.suspend_grad():
         before, t0 = Lo.objective(tr.cfg, 0, tr.render_view(dv, 0), dv, tr.aop_targets[0])
@@ -41,9 +41,9 @@ def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restor
     m = type(r.raster.alpha)
     H, W = r.raster.alpha.shape
     ref = ref_losses.mask_loss(m(r.raster.alpha.array, shape=(H, W, 1)), m(dv.mask.array, shape=(H, W, 1)))
-    assert _f(terms["mask"]) == pytest.approx(tr.cfg.lambda_mask * _f(ref), rel=1e-5, abs=1e-9)
+    assert _f(terms["mask"]) == pytest.approx(tr.cfg.objective.lambda_mask * _f(ref), rel=1e-5, abs=1e-9)
     # weights: a term scales with its weight, and weight 0 leaves it out
-    cfg2 = _cfg(lambda_pol=0.2, lambda_curv=0.0)
+    cfg2, _ = _cfg(lambda_pol=0.2, lambda_curv=0.0)
     with dr.suspend_grad():
         _, t2 = Lo.objective(cfg2, 5, r, dv, tr.aop_targets[0])
     assert "curvature" not in t2
@@ -51,7 +51,7 @@ def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restor
 
 
 def test_the_log_has_every_term_and_the_density_counts(sphere, tmp_path, restore_threads):
-    Trainer(sphere, tmp_path / "run", _cfg(), progress=False).run()
+    Trainer(sphere, tmp_path / "run", *_cfg(), progress=False).run()
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert len(log) == 8
     last = log[-1]

@@ -11,7 +11,7 @@ import pytest
 
 from polgs import fit as fit_mod
 from polgs.atomic import save_npz_atomic
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.dataset import DatasetError
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer, TrainingInterrupted
@@ -26,7 +26,7 @@ def cfg(**kw):
                 densify=DensifyConfig(start=2, interval=4, stop=10, grad_threshold=1e-6, opacity_reset_every=6,
                                       budget_per_pixel=4.0))
     base.update(kw)
-    return FitConfig(**base)
+    return settings(**base)
 
 
 def assert_same_state(a: dict, b: dict, where: str) -> None:
@@ -44,7 +44,7 @@ def assert_same_state(a: dict, b: dict, where: str) -> None:
 
 def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path, restore_threads, monkeypatch):
     # the uninterrupted run, its states taken where the other run is interrupted
-    a = Trainer(sphere, tmp_path / "a", cfg(), progress=False)
+    a = Trainer(sphere, tmp_path / "a", *cfg(), progress=False)
     want = {}
     for stop in (5, 7, 10):
         a.run(until=stop)
@@ -56,11 +56,11 @@ def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path
     assert np.any(want[5]["dens"]["count"] > 0)  # interrupted with the accumulators half full
     assert want[5]["dens"]["rng"] != want[10]["dens"]["rng"]  # the splits drew from it
 
-    b = Trainer(sphere, tmp_path / "b", cfg(), progress=False).run(until=5)
+    b = Trainer(sphere, tmp_path / "b", *cfg(), progress=False).run(until=5)
     carved = []
     monkeypatch.setattr(fit_mod, "hull_points", lambda *a, **k: carved.append(1) or 1 / 0)
     for stop in (7, 10):  # two resumes from the checkpoint, each in a new trainer
-        r = Trainer(sphere, tmp_path / "b", cfg(resume=True), progress=False)
+        r = Trainer(sphere, tmp_path / "b", *cfg(resume=True), progress=False)
         assert r.start_it == (5 if stop == 7 else 7)
         assert_same_state(r.state_dict(), want[r.start_it], f"loaded at {r.start_it}")
         r.run(until=stop)
@@ -72,7 +72,7 @@ def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path
 
 def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, restore_threads):
     for every in (1000, 2):
-        tr = Trainer(sphere, tmp_path / f"run{every}", cfg(checkpoint_every=every, densify=DensifyConfig()),
+        tr = Trainer(sphere, tmp_path / f"run{every}", *cfg(checkpoint_every=every, densify=DensifyConfig()),
                      progress=False)
         written = []
         save, step = tr.save_checkpoint, tr.step
@@ -112,12 +112,12 @@ def _write_version1(tr: Trainer, it: int) -> None:
 def test_a_version1_checkpoint_resumes(sphere, tmp_path, restore_threads):
     from polgs.model import DEFAULTS
 
-    tr = Trainer(sphere, tmp_path / "run", cfg(), progress=False).run(until=5)
+    tr = Trainer(sphere, tmp_path / "run", *cfg(), progress=False).run(until=5)
     want = tr.state_dict()
     for k in [k for k in want["opt"] if k.startswith("lr.")]:  # version 1 kept no learning rates
         del want["opt"][k]
     _write_version1(tr, 5)
-    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
+    r = Trainer(sphere, tmp_path / "run", *cfg(resume=True), progress=False)
     got = r.state_dict()
     assert r.start_it == 5
     assert_same_state({**got, "opt": {k: v for k, v in got["opt"].items() if k in want["opt"]}}, want, "version 1")
@@ -126,7 +126,7 @@ def test_a_version1_checkpoint_resumes(sphere, tmp_path, restore_threads):
     old = {k: v for k, v in data.items() if "roughness_logit" not in k}
     assert len(old) == len(data) - 4  # model + m, v, t
     save_npz_atomic(tr.out / "checkpoint.npz", old)
-    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
+    r = Trainer(sphere, tmp_path / "run", *cfg(resume=True), progress=False)
     got = r.state_dict()
     np.testing.assert_array_equal(got["model"]["roughness_logit"], np.float32(DEFAULTS["roughness_logit"]))
     assert not got["opt"]["m.roughness_logit"].any() and int(got["opt"]["t.roughness_logit"]) == 0
@@ -134,15 +134,15 @@ def test_a_version1_checkpoint_resumes(sphere, tmp_path, restore_threads):
 
 
 def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, restore_threads):
-    Trainer(sphere, tmp_path / "run", cfg(iterations=2), progress=False).run()
+    Trainer(sphere, tmp_path / "run", *cfg(iterations=2), progress=False).run()
     ck = tmp_path / "run" / "checkpoint.npz"
     with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*resolution 8"):
-        Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True, env_resolution=4), progress=False)
+        Trainer(sphere, tmp_path / "run", *cfg(iterations=2, resume=True, env_resolution=4), progress=False)
     data = dict(np.load(ck))
     del data["dens.count"]
     save_npz_atomic(ck, data)
     with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*lacks count"):
-        Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True), progress=False)
+        Trainer(sphere, tmp_path / "run", *cfg(iterations=2, resume=True), progress=False)
 
 
 def test_view_sampler_epochs_and_state():

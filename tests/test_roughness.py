@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from polgs.config import FitConfig
+from fit_settings import settings
 from polgs.fit import Trainer
 from polgs.model import ROUGHNESS_INIT, SurfelModel
 
@@ -13,7 +13,7 @@ def _cfg(**kw):
     base = dict(iterations=6, n_init=500, hull_grid=32, warmup=1, env_resolution=8, log_every=1,
                 checkpoint_every=3, mesh="none", roughness=True, threads=1)
     base.update(kw)
-    return FitConfig(**base)
+    return settings(**base)
 
 
 def _rough(tr):
@@ -21,7 +21,7 @@ def _rough(tr):
 
 
 def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, restore_threads):
-    tr = Trainer(sphere, tmp_path / "run", _cfg(), progress=False)
+    tr = Trainer(sphere, tmp_path / "run", *_cfg(), progress=False)
     np.testing.assert_allclose(_rough(tr), ROUGHNESS_INIT, rtol=1e-5)
     # one shared roughness r: the blended roughness is r wherever the surface covers the pixel, and the
     # specular lobe changes with it
@@ -41,13 +41,13 @@ def test_roughness_is_learned_and_steers_the_specular_level(sphere, tmp_path, re
     moved = np.abs(_rough(tr) - 0.3)
     assert moved.max() > 1e-4  # the roughness logits get gradients and move
     # the checkpoint carries the roughness
-    tr2 = Trainer(sphere, tmp_path / "run", _cfg(resume=True), progress=False)
+    tr2 = Trainer(sphere, tmp_path / "run", *_cfg(resume=True), progress=False)
     tr2.load_checkpoint()
     np.testing.assert_array_equal(_rough(tr2), _rough(tr))
 
 
 def test_without_the_flag_roughness_has_no_effect(sphere, tmp_path, restore_threads):
-    tr = Trainer(sphere, tmp_path / "run", _cfg(roughness=False, iterations=3), progress=False).run()
+    tr = Trainer(sphere, tmp_path / "run", *_cfg(roughness=False, iterations=3), progress=False).run()
     np.testing.assert_allclose(_rough(tr), ROUGHNESS_INIT, rtol=1e-5)  # no gradient reached it
 
 

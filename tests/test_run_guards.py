@@ -161,7 +161,7 @@ def test_force_with_a_mistyped_dataset_keeps_the_old_run(data, tmp_path):
 
 # ---------------------------------------------------------------------------- bad option values (item 5)
 @pytest.mark.parametrize("args, needle", [
-    (["--lr-means", "1e30"], "--lr-means (lr_means) must be at most 1.0"),
+    (["--lr-means", "1e30"], "--lr-means (optim.lr_means) must be at most 1.0"),
     (["--iterations", "100000000000000000000000"], "--iterations (iterations) must be at most 10000000"),
     (["--seed", str(2**40)], "--seed (seed) must be at most"),
     (["--lambda-dn", "1e30"], "--lambda-dn (lambda_dn) must be at most"),

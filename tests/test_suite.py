@@ -296,8 +296,9 @@ def test_bench_local_tables_rerun_skips_and_pins_options(local_suite, tmp_path, 
     for r in rows:
         assert 0 <= float(r["normal_mae_deg"]) <= 180 and float(r["fit_seconds"]) > 0
         assert float(r["peak_rss_mb"]) > 50 and r["iterations"] == "3"
-    assert json.loads((bench / "bench.json").read_text())["fit_options"]["use_pol"] is False
-    assert json.loads((bench / "runs" / NAMES[0] / "config.json").read_text())["use_pol"] is False
+    assert json.loads((bench / "bench.json").read_text())["fit_options"]["config"]["objective"]["use_pol"] is False
+    config = json.loads((bench / "runs" / NAMES[0] / "config.json").read_text())
+    assert config["objective"]["use_pol"] is False and "threads" not in json.dumps(config)  # run settings apart
     md = (bench / "results.md").read_text()
     assert md.startswith("| name | status |") and NAMES[1] in md
     assert "runs/blob-s0__plastic__sky/eval/summary.png" in (bench / "summary.html").read_text()

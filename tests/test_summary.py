@@ -4,7 +4,7 @@ import json
 import re
 import xml.etree.ElementTree as ET
 
-from polgs.config import FitConfig
+from polgs.config import FitConfig, replace
 from polgs.summary import loss_series, write_summary
 
 EVIL = '<script>alert("x")</script>'
@@ -25,7 +25,7 @@ def _run(tmp_path, log=True, config=True, fit=True):
         text = "".join(json.dumps(r) + "\n" for r in recs) + '{"iteration": 7, "lo'  # killed mid-line
         (run / "log.jsonl").write_text(text)
     if config:
-        cfg = FitConfig(iterations=6, lr_means=0.00042).to_json()
+        cfg = replace(FitConfig(iterations=6), lr_means=0.00042).to_json()
         (run / "config.json").write_text(json.dumps(cfg))
     if fit:
         (run / "fit_summary.json").write_text(json.dumps({"views": 2, "surfels": 106, "train_seconds": 12.34,
@@ -49,7 +49,7 @@ def test_page_has_the_curve_config_timing_and_escapes_view_names(tmp_path):
     assert all(a[1] < b[1] for a, b in zip(xy, xy[1:]))  # a falling loss goes down (SVG y grows downwards)
     assert "1 line(s) that are not a log record" in page  # the partial last line is named, not drawn
     # config (nested groups flattened), timing
-    assert "<td>lr_means</td><td>0.00042</td>" in page and re.search(r"<td>densify\.\w+</td>", page)
+    assert "<td>optim.lr_means</td><td>0.00042</td>" in page and re.search(r"<td>densify\.\w+</td>", page)
     assert "<td>training (s)</td><td>12.3</td>" in page and "<td>peak memory (MB)</td><td>321</td>" in page
     assert "<td>it/s (last logged)</td><td>8</td>" in page and "<td>evaluation (s)</td><td>1.5</td>" in page
     assert not list(page_path.parent.glob("*.part"))
