@@ -59,7 +59,7 @@ def test_version_on_both(capsys):
 def test_usage_errors_exit_2_on_both(capsys, tmp_path):
     for argv, needles in ((["fit", "ds", "-o", "r", "--iterations", "x"], ("--iterations", "'x'")),
                           (["fit", "ds", "-o", "r", "--iteration", "3"], ("--iteration", "perhaps --iterations")),
-                          (["fit", "ds", "-o", "r", "--lambda-aop", "-1"], ("--lambda-aop (lambda_aop) must be",)),
+                          (["fit", "ds", "-o", "r", "--lambda-aop", "-1"], ("--lambda-aop (objective.lambda_aop) must be",)),
                           (["fit", "ds", "-o", "r", "--densify.max-surfels", "0"], ("--densify.max-surfels",)),
                           (["fit", "ds"], ("--output", "required")),
                           (["fit", "ds", "-o", "r", "--preset", "slow"], ("--preset", "slow")),

@@ -125,7 +125,8 @@ def test_resume_uses_the_checkpoint_config_and_log_has_no_repeats(data, run_a, t
         f.write(json.dumps({"iteration": 3, "loss": 1.0}) + "\n" + '{"iteration": 4, "lo')
     debris = run / ".checkpoint.x1y2.npz.part"  # a checkpoint write the kill cut short
     debris.write_bytes(b"PK")
-    r = polgs("fit", data / "A", "-o", run, "--iterations", "4", "--quiet", "--resume")
+    # the run settings are not in the checkpoint: --log-every is given again (the default would log at 4 only)
+    r = polgs("fit", data / "A", "-o", run, "--iterations", "4", "--quiet", "--resume", "--log-every", "1")
     assert r.returncode == 0, r.stderr
     assert not debris.exists()
     cfg = strict_json(run / "config.json")

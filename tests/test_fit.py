@@ -112,7 +112,7 @@ def test_cli_fit_and_eval(sphere, tmp_path):
     assert 0 <= m["normal_mae_deg"] <= 90 and m["chamfer"] > 0 and len(m["per_view"]) == 4
     assert (run / "eval" / "summary.html").is_file() and (run / "eval" / "000_normal_err.png").is_file()
     page = (run / "eval" / "summary.html").read_text()  # the page reads the run's log, config and timing
-    assert 'data-series="loss"' in page and "<td>n_init</td><td>500</td>" in page and "training (s)" in page
+    assert 'data-series="loss"' in page and "<td>model.n_init</td><td>500</td>" in page and "training (s)" in page
     # README's run-folder paragraph names every file the run folder holds
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
     previews = re.search(r"<view>_\{([\w,]+)\}\.png", readme).group(1).split(",")

@@ -164,7 +164,7 @@ def test_force_with_a_mistyped_dataset_keeps_the_old_run(data, tmp_path):
     (["--lr-means", "1e30"], "--lr-means (optim.lr_means) must be at most 1.0"),
     (["--iterations", "100000000000000000000000"], "--iterations (iterations) must be at most 10000000"),
     (["--seed", str(2**40)], "--seed (seed) must be at most"),
-    (["--lambda-dn", "1e30"], "--lambda-dn (lambda_dn) must be at most"),
+    (["--lambda-dn", "1e30"], "--lambda-dn (objective.lambda_dn) must be at most"),
     (["--densify.max-surfels", str(2**40)], "--densify.max-surfels (max_surfels) must be at most"),
 ])
 def test_absurd_config_values_are_refused(data, tmp_path, args, needle):
@@ -245,9 +245,9 @@ def test_sizes_past_the_memory_are_refused_before_any_work(data, tmp_path, args,
 
 def test_library_limits_and_a_bad_memory_setting(data, tmp_path, scene):
     one_line_error(run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, "--mesh-resolution", "4096"), 2,
-                   "--mesh-resolution (mesh_resolution) must be at most 1290")
+                   "--mesh-resolution (outputs.mesh_resolution) must be at most 1290")
     one_line_error(run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, "--n-init", str(2**31)), 2,
-                   "--n-init (n_init) must be at most 2147483647")
+                   "--n-init (model.n_init) must be at most 2147483647")
     one_line_error(run_mem("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, env={"POLGS_MEMORY_GIB": "x"}),
                    2, "POLGS_MEMORY_GIB='x' must be a positive number")
     ds = tmp_path / "ds"
