@@ -4,7 +4,7 @@ A field's check is part of its type: `Annotated[float, Range(0, 1)]` bounds it, 
 rest (bool: true or false; Literal: one of its values; int: an integer; float: a finite number; `| None`:
 may be unset; a dataclass: a component, checked field by field). `Hidden[...]` (tyro's Suppress) keeps a
 field out of the command line and its --help: a knob nobody moves from its default (docs/method.md,
-"Hidden settings"). tyro reads the same annotations to make the flags, so a field, its flag, its help
+"Configuration and hidden settings"). tyro reads the same annotations to make the flags, so a field, its flag, its help
 (the comment after it) and its check are written once.
 
 `validate(obj)` checks a dataclass and its components; a bad value is one ValueError naming the flag and

@@ -7,7 +7,7 @@ resume, logging and checkpoint intervals): given on every command line, never st
 flags, one per field, named as the field with '-' for '_' (the components add no prefix, except
 DensifyConfig's --densify.*), the help from the comment after the field; each field's check is part of its
 type (polgs/checks.py). Hidden fields (`Hidden[...]`) have no flag: knobs nobody moves from their default
-and experiments measured worse, listed in docs/method.md ("Hidden settings").
+and experiments measured worse, listed in docs/method.md ("Configuration and hidden settings").
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
 published numbers) and the paper's value is named in docs/method.md. The polarimetric model departs from

@@ -165,7 +165,7 @@ def test_force_with_a_mistyped_dataset_keeps_the_old_run(data, tmp_path):
     (["--iterations", "100000000000000000000000"], "--iterations (iterations) must be at most 10000000"),
     (["--seed", str(2**40)], "--seed (seed) must be at most"),
     (["--lambda-dn", "1e30"], "--lambda-dn (objective.lambda_dn) must be at most"),
-    (["--densify.max-surfels", str(2**40)], "--densify.max-surfels (max_surfels) must be at most"),
+    (["--densify.max-surfels", str(2**40)], "--densify.max-surfels (densify.max_surfels) must be at most"),
 ])
 def test_absurd_config_values_are_refused(data, tmp_path, args, needle):
     r = run("polgs", "fit", data / "A", "-o", tmp_path / "run", *TINY, *args)
