@@ -208,7 +208,9 @@ def _bench_locked(args, root: Path, out: Path, datasets, fit_options: dict, chan
             from .summary import flat_items
 
             a, b = dict(flat_items(old)), dict(flat_items(json.loads(json.dumps(fit_options))))
-            diff = sorted(k.split(".", 1)[-1] for k in set(a) | set(b) if a.get(k) != b.get(k))
+            # by flat name (the flag's), densify.* with its prefix
+            diff = sorted(".".join(k.split(".")[-2 if ".densify." in k else -1:]) for k in set(a) | set(b)
+                          if a.get(k) != b.get(k))
             raise BenchError(f"{out} holds results made with other fit options ({', '.join(diff)}); use the same "
                              "options or another -o folder")
     else:
