@@ -8,20 +8,14 @@ baseline that training must beat (normals and AoP)."""
 
 import json
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from roundtrip_helpers import cli, fit_eval_all
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cli(*args):
-    r = subprocess.run([sys.executable, "-m", *map(str, args)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr[-3000:]
-    return r
 
 
 def raw_folder_from_dataset(ds: Path, out: Path, **raw_json) -> Path:
@@ -59,19 +53,11 @@ def mono_camera(tmp_path_factory):
     its noise-free Stokes as a one-channel dataset (ideal)."""
     tmp = tmp_path_factory.mktemp("mono")
     shutil.copy(ROOT / "scenes" / "blob.xml", tmp / "blob.xml")
-    _cli("polsynth.cli", "render", tmp / "blob.xml", "-o", tmp / "ds", "--views", 12, "--width", 64,
+    cli("polsynth.cli", "render", tmp / "blob.xml", "-o", tmp / "ds", "--views", 12, "--width", 64,
          "--height", 64, "--spp", 32, "--variant", "llvm_ad_mono_polarized", "--camera", "sensor", "--mosaic")
     raw_folder_from_dataset(tmp / "ds", tmp / "raw")
     ideal_dataset_from_sensor(tmp / "ds", tmp / "ideal")
     return tmp
-
-
-def _fit_eval(src, gt, run, iterations, *extra):
-    _cli("polgs.cli", "fit", src, "-o", run, "--iterations", iterations, "--n-init", 4000, "--hull-grid", 64,
-         "--warmup", min(150, iterations), "--env-resolution", 16, "--mesh-resolution", 128,
-         "--densify.start", 50, "--densify.interval", 50, "--quiet", *extra)
-    _cli("polgs.cli", "eval", run, "--gt", gt, "--points", 20000)
-    return json.loads((run / "metrics.json").read_text())
 
 
 def _line(name, m):
@@ -88,12 +74,15 @@ def test_mono_round_trip_beats_the_visual_hull(mono_camera):
 
     raw = read_raw(tmp / "raw")
     assert raw.colors == ("Y",) and raw.stokes(0).shape == (4, 64, 64, 1)
-    hull = _fit_eval(tmp / "ideal", tmp / "ideal", tmp / "hull", 0, "--init-opacity", "0.99", "--lobe", "diffuse")
-    fit = _fit_eval(tmp / "ideal", tmp / "ideal", tmp / "fit", 400)
-    cam = _fit_eval(tmp / "raw", tmp / "ideal", tmp / "cam", 400, "--demosaic", "guided")
+    fits = fit_eval_all({  # at once, one thread each (tests/roundtrip_helpers.py)
+        "hull": (tmp / "ideal", tmp / "ideal", tmp / "hull", 0, "--init-opacity", "0.99", "--lobe", "diffuse"),
+        "fit": (tmp / "ideal", tmp / "ideal", tmp / "fit", 400, "--threads", "1"),
+        "cam": (tmp / "raw", tmp / "ideal", tmp / "cam", 400, "--threads", "1", "--demosaic", "guided"),
+    })
+    hull, fit, cam = fits["hull"], fits["fit"], fits["cam"]
     print(_line("hull", hull), _line("fit", fit), _line("mosaic", cam), sep="\n")
-    # measured (2 cores): hull MAE 6.72°, AoP 50°, PSNR 15.6; ideal mono fit MAE 5.04°, AoP 7.5° (colour: 5.2°,
-    # 7.9°); mosaic fit MAE 13.3°, AoP 24.2° against the ideal Stokes, PSNR 20.5
+    # measured (one thread each): hull MAE 6.72°, AoP 50°, PSNR 15.6; ideal mono fit MAE 4.98°, AoP 7.2°, PSNR 25.0
+    # (colour at 400 iterations: 5.2°, 7.9°); mosaic fit MAE 13.3°, AoP 24.5° against the ideal Stokes, PSNR 20.3
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"] and fit["normal_mae_deg"] < 15.0
     assert fit["aop_err_deg"] < 15.0 and fit["psnr_s0"] > hull["psnr_s0"] + 5
     assert cam["aop_err_deg"] < hull["aop_err_deg"] - 10 and cam["aop_err_deg"] < 32.0
@@ -114,7 +103,7 @@ def test_mono_dataset_converts_for_nersp_and_pandora(mono_camera, tmp_path):
 
     ds = load_dataset(mono_camera / "ds")
     for to in ("nersp", "pandora"):
-        _cli("polgs.cli", "convert", mono_camera / "ds", tmp_path / to, "--to", to)
+        cli("polgs.cli", "convert", mono_camera / "ds", tmp_path / to, "--to", to)
         back = open_any(tmp_path / to)
         s, want = back.stokes(0), ds.stokes(0)
         assert s.shape == (4, 64, 64, 3)

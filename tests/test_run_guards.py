@@ -305,16 +305,22 @@ def test_a_signal_during_a_render_is_an_interrupt_and_the_render_resumes(scene, 
 
 
 # ---------------------------------------------------------------------------- messages (item 8)
-@pytest.mark.parametrize("args, needle", [
+BAD_RENDER_OPTIONS = [
     (["--variant", "nosuchvariant"], "--variant 'nosuchvariant' is not a variant of this Mitsuba build; its "
                                      "polarized ones: "),
     (["--variant", "scalar_rgb"], "--variant 'scalar_rgb' is not polarized; polsynth needs one of "),
     (["--camera", "sensor", "--seed", "-1"], "--seed must be at least 0, got -1"),
-])
-def test_bad_render_options_are_usage_errors_before_anything_is_written(scene, tmp_path, args, needle):
+]
+
+
+def test_bad_render_options_are_usage_errors_before_anything_is_written(scene, tmp_path):
+    """Each bad option on one dataset folder: refused with exit 2 and nothing written, so the corrected command
+    (once, after all of them: the folder is still absent) starts afresh. One corrected render stands for
+    each case's: nothing the bad ones could have pinned exists."""
     ds = tmp_path / "ds"
-    line = one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, *args), 2, needle)
-    assert "llvm_ad_spectral_polarized" in line or "--seed" in line
-    assert not ds.exists()  # nothing pinned: the corrected command starts afresh
-    r = run("polsynth", "render", scene, "-o", ds, *SMALL, *[a for a in args if a in ("--camera", "sensor")])
+    for args, needle in BAD_RENDER_OPTIONS:
+        line = one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, *args), 2, needle)
+        assert "llvm_ad_spectral_polarized" in line or "--seed" in line
+        assert not ds.exists(), args  # nothing pinned: the corrected command starts afresh
+    r = run("polsynth", "render", scene, "-o", ds, *SMALL, "--camera", "sensor")
     assert r.returncode == 0, r.stderr
