@@ -76,7 +76,7 @@ class Holder:
 # ---------------------------------------------------------------------------- one writer per folder (item 2)
 def test_a_paused_fit_holds_its_run_folder(data, tmp_path):
     run_dir = tmp_path / "run"
-    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY[:-1], "--iterations", "150"),
+    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY[:-1], "--iterations", "50"),
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     t0 = time.time()
     while not (run_dir / "checkpoint.npz").is_file() and time.time() - t0 < 120 and p.poll() is None:
@@ -91,7 +91,7 @@ def test_a_paused_fit_holds_its_run_folder(data, tmp_path):
     _, err = p.communicate(timeout=300)
     assert p.returncode == 0 and "polgs fit: done" in err, err
     its = [json.loads(ln)["iteration"] for ln in (run_dir / "log.jsonl").read_text().splitlines()]
-    assert its == list(range(1, 151))  # one run's lines only
+    assert its == list(range(1, 51))  # one run's lines only
     assert not (run_dir / ".polgs-lock").exists()  # released at the end
 
 

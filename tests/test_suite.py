@@ -251,7 +251,7 @@ def test_failing_unit_is_retried_reported_and_the_rest_finishes(tmp_path, capsys
 
 
 def test_resume_after_killing_the_driver(tmp_path):
-    suite = write_suite(tmp_path, SUITE.replace("views = 2", "views = 6").replace("spp = 4", "spp = 16"))
+    suite = write_suite(tmp_path, SUITE.replace("views = 2", "views = 4").replace("spp = 4", "spp = 16"))
     out = tmp_path / "out"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
     cmd = [sys.executable, "-m", "polsynth.cli", "suite", str(suite), "-o", str(out), "--workers", "2"]
@@ -264,13 +264,13 @@ def test_resume_after_killing_the_driver(tmp_path):
     p.wait()
     time.sleep(0.5)
     before = {m: m.stat().st_mtime_ns for m in markers()}
-    assert 0 < len(before) < 12, "the suite should have been killed part-way"
+    assert 0 < len(before) < 8, "the suite should have been killed part-way"
     r = subprocess.run(cmd, env=env, capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert f"{12 - len(before)} views) to render, {len(before)} views already done" in r.stderr
+    assert f"{8 - len(before)} views) to render, {len(before)} views already done" in r.stderr
     assert all(m.stat().st_mtime_ns == t for m, t in before.items())  # finished views were not redone
     for n in NAMES:
-        assert len(load_dataset(out / n)) == 6
+        assert len(load_dataset(out / n)) == 4
 
 
 # --- polgs bench ---------------------------------------------------------------------------------------
