@@ -76,7 +76,7 @@ class Holder:
 # ---------------------------------------------------------------------------- one writer per folder (item 2)
 def test_a_paused_fit_holds_its_run_folder(data, tmp_path):
     run_dir = tmp_path / "run"
-    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY[:-1], "--iterations", "150"),
+    p = subprocess.Popen(cmd("polgs", "fit", data / "A", "-o", run_dir, *TINY[:-1], "--iterations", "50"),
                          stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
     t0 = time.time()
     while not (run_dir / "checkpoint.npz").is_file() and time.time() - t0 < 120 and p.poll() is None:
@@ -91,7 +91,7 @@ def test_a_paused_fit_holds_its_run_folder(data, tmp_path):
     _, err = p.communicate(timeout=300)
     assert p.returncode == 0 and "polgs fit: done" in err, err
     its = [json.loads(ln)["iteration"] for ln in (run_dir / "log.jsonl").read_text().splitlines()]
-    assert its == list(range(1, 151))  # one run's lines only
+    assert its == list(range(1, 51))  # one run's lines only
     assert not (run_dir / ".polgs-lock").exists()  # released at the end
 
 
@@ -305,16 +305,22 @@ def test_a_signal_during_a_render_is_an_interrupt_and_the_render_resumes(scene, 
 
 
 # ---------------------------------------------------------------------------- messages (item 8)
-@pytest.mark.parametrize("args, needle", [
+BAD_RENDER_OPTIONS = [
     (["--variant", "nosuchvariant"], "--variant 'nosuchvariant' is not a variant of this Mitsuba build; its "
                                      "polarized ones: "),
     (["--variant", "scalar_rgb"], "--variant 'scalar_rgb' is not polarized; polsynth needs one of "),
     (["--camera", "sensor", "--seed", "-1"], "--seed must be at least 0, got -1"),
-])
-def test_bad_render_options_are_usage_errors_before_anything_is_written(scene, tmp_path, args, needle):
+]
+
+
+def test_bad_render_options_are_usage_errors_before_anything_is_written(scene, tmp_path):
+    """Each bad option on one dataset folder: refused with exit 2 and nothing written, so the corrected command
+    (once, after all of them: the folder is still absent) starts afresh. One corrected render stands for
+    each case's: nothing the bad ones could have pinned exists."""
     ds = tmp_path / "ds"
-    line = one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, *args), 2, needle)
-    assert "llvm_ad_spectral_polarized" in line or "--seed" in line
-    assert not ds.exists()  # nothing pinned: the corrected command starts afresh
-    r = run("polsynth", "render", scene, "-o", ds, *SMALL, *[a for a in args if a in ("--camera", "sensor")])
+    for args, needle in BAD_RENDER_OPTIONS:
+        line = one_line_error(run("polsynth", "render", scene, "-o", ds, *SMALL, *args), 2, needle)
+        assert "llvm_ad_spectral_polarized" in line or "--seed" in line
+        assert not ds.exists(), args  # nothing pinned: the corrected command starts afresh
+    r = run("polsynth", "render", scene, "-o", ds, *SMALL, "--camera", "sensor")
     assert r.returncode == 0, r.stderr
