@@ -297,7 +297,7 @@ def test_azimuth_gradient_matches_finite_differences(sphere, tmp_path):
         dr.set_thread_count(old)
 
 
-def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_path, monkeypatch):
+def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_path, monkeypatch, request):
     """Trainer(timing=hook): the hook gets each stage of polgs.fit.STAGES once per step, in order, with a wall
     time; the timed step makes the same update as an untimed one; without a hook the step waits for the
     device nowhere (dr.sync_thread is never called)."""
@@ -306,7 +306,9 @@ def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_p
     from polgs import llvm_target
     from polgs.fit import STAGES
 
-    cfg = tiny(iterations=6, warmup=1)
+    # one thread: with several, LLVM's atomic adds make two identical steps differ in the last bits
+    request.addfinalizer(lambda n=dr.thread_count(): dr.set_thread_count(n))
+    cfg = tiny(iterations=6, warmup=1, threads=1)
     ds = load_dataset(sphere)
     seen = []
     timed = Trainer(ds, tmp_path / "a", *cfg, progress=False, timing=lambda n, s: seen.append((n, s)))
