@@ -55,6 +55,7 @@ class ObjectiveConfig:
     aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces
     aop_dop_min: Hidden[Annotated[float, Range(0, 1)]] = 0.02  # GT DoP below this: no AoP supervision
     lambda_distortion: Hidden[Weight] = 0.0  # 2DGS depth distortion (px²): measured worse
+    distortion_start: Hidden[Annotated[float, Range(0, 1)]] = 0.0  # fraction of the iterations before it switches on
     lambda_opacity_entropy: Hidden[Weight] = 0.0  # entropy of the surfel opacities: measured worse
 
 
@@ -70,6 +71,7 @@ class ModelConfig:
     detach_pol_colors: bool = False  # L_pol moves geometry only (official)
     roughness: bool = True  # learned GGX roughness per surfel
     raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.3  # px² added to each projected covariance
+    raster_antialiased: Hidden[bool] = False  # opacity × sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting): measured worse
 
 
 @dataclass

@@ -224,7 +224,8 @@ class Trainer:
         feats = surfel_features(act, self.cfg.model.roughness)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
                            lowpass=self.cfg.model.raster_lowpass,
-                           depth2=self.cfg.objective.lambda_distortion > 0)
+                           depth2=self.cfg.objective.lambda_distortion > 0,
+                           antialiased=self.cfg.model.raster_antialiased)
 
     def shade_view(self, dv: DeviceView, act, out, it: int | None = None) -> ViewRender:
         """Stage "shade": the pBRDF's Stokes images of view dv from its raster output (it: the iteration,

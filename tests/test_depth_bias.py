@@ -137,3 +137,36 @@ def test_the_trainer_steps_with_the_distortion_term(sphere, tmp_path):
     st = tr.step(0)
     d = float(st.terms["distortion"].array[0]) if hasattr(st.terms["distortion"], "array") else float(st.terms["distortion"][0])
     assert np.isfinite(st.loss) and d > 0
+
+
+def test_antialiased_keeps_the_splat_integral():
+    """--raster-antialiased scales the opacity by sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting's 2D
+    filter): against closed form from the projected covariance, and then a splat whose peak alpha stays
+    below the clamp integrates to the same total alpha, ∫ o G = o 2π sqrt(det Σ2D), for any dilation."""
+    from polgs.camera import Camera
+    from polgs.raster._project import ALPHA_MIN
+
+    m = B.ad()
+    cam = Camera(K=np.array([[40.0, 0, 32], [0, 40.0, 32], [0, 0, 1]]), w2c=np.eye(4), width=64, height=64)
+    one = lambda v: m.Float(np.array([v], np.float32))  # noqa: E731
+    tot = {}
+    for lp in (0.3, 1.5):
+        for aa in (False, True):
+            out = render(cam, m.Array3f(one(0.02), one(-0.01), one(2.0)),
+                         m.Array4f(one(0.9), one(0.3), one(0.1), one(0.0)), m.Array2f(one(0.06), one(0.04)),
+                         one(0.3), m.TensorXf(np.zeros((1, 3), np.float32)), lowpass=lp, antialiased=aa)
+            c = out.meta.projected.conic
+            S = np.linalg.inv(np.array([[c.x[0], c.y[0]], [c.y[0], c.z[0]]], np.float64))
+            o = float(out.meta.projected.opacity[0])
+            if aa:
+                S0 = S - lp * np.eye(2)
+                np.testing.assert_allclose(o, 0.3 * np.sqrt(np.linalg.det(S0) / np.linalg.det(S)), rtol=1e-4)
+            else:
+                assert o == pytest.approx(0.3)
+            alpha_sum = float(np.asarray(out.alpha.array, np.float64).sum())
+            tot[lp, aa] = alpha_sum * o / (o - ALPHA_MIN)  # the mass without the cut tail
+            # alpha < ALPHA_MIN is dropped: the tail G < ALPHA_MIN / o carries ALPHA_MIN / o of the mass
+            np.testing.assert_allclose(alpha_sum, (o - ALPHA_MIN) * 2 * np.pi * np.sqrt(np.linalg.det(S)),
+                                       rtol=0.005)
+    assert tot[1.5, False] > 1.5 * tot[0.3, False]  # the plain dilation widens the splat's mass
+    np.testing.assert_allclose(tot[1.5, True], tot[0.3, True], rtol=0.02)  # the antialiased one keeps it

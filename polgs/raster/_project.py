@@ -144,12 +144,16 @@ def _rot(R, v):
     return tuple(R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3))
 
 
-def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowpass: float = LOWPASS) -> Projected:
+def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowpass: float = LOWPASS,
+            antialiased: bool = False) -> Projected:
     """World -> screen for every surfel (differentiable w.r.t. means, quats, scales, opacities).
 
     means Array3f [N], quats Array4f [N] (w,x,y,z; normalized here), scales Array2f [N] (>0),
     opacities Float [N] in [0,1]; lowpass: px² added to the projected covariance's diagonal (3DGS's
-    dilation, 0.3; docs/raster.md "Definitions"). Returns :class:`Projected`.
+    dilation, 0.3; docs/raster.md "Definitions"); antialiased: scale each opacity by
+    sqrt(det Σ / det(Σ + lowpass I)) so the dilation keeps the splat's integral instead of widening it
+    (Mip-Splatting's 2D filter, gsplat's "antialiased" mode; docs/raster.md "Definitions").
+    Returns :class:`Projected`.
     """
     m = _b.ad()
     cp = camera if isinstance(camera, CameraParams) else camera_params(camera)
@@ -185,6 +189,9 @@ def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowp
     cyy = ay * ay + by * by + lowpass
     det = cxx * cyy - cxy * cxy
     idet = 1.0 / det
+    if antialiased:
+        det0 = (cxx - lowpass) * (cyy - lowpass) - cxy * cxy
+        opacities = opacities * dr.sqrt(dr.clip(det0 * idet, 0.0, 1.0))
     conic = m.Array3f(cyy * idet, -cxy * idet, cxx * idet)
     xy = m.Array2f(cp.fx * p[0] * inv_z + cp.cx, cp.fy * p[1] * inv_z + cp.cy)
 
