@@ -84,7 +84,7 @@ def objective(cfg, it: int, r, dv, aop_target=None):
         terms["mask"] = cfg.objective.lambda_mask * dr.mean(out.alpha.array * dv.outside, axis=None)
     if cfg.objective.lambda_opacity > 0:
         terms["opacity"] = cfg.objective.lambda_opacity * opacity_loss(r.act.opacities)
-    if cfg.objective.lambda_distortion > 0:
+    if cfg.objective.lambda_distortion > 0 and it >= cfg.objective.distortion_start * cfg.iterations:
         f = dr.opaque(type(out.alpha.array), dv.camera.focal_px)
         terms["distortion"] = cfg.objective.lambda_distortion * depth_distortion_loss(out.alpha.array, out.depth.array,
                                                                             out.depth2.array, f)

@@ -137,10 +137,16 @@ def test_the_trainer_steps_with_the_distortion_term(sphere, tmp_path):
     st = tr.step(0)
     d = float(st.terms["distortion"].array[0]) if hasattr(st.terms["distortion"], "array") else float(st.terms["distortion"][0])
     assert np.isfinite(st.loss) and d > 0
+    # distortion_start 0.5: off in the first half of the iterations, on from it
+    late = replace(FitConfig(iterations=4), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
+                   lambda_distortion=0.01, distortion_start=0.5)
+    tr = Trainer(sphere, tmp_path / "late", late, progress=False)
+    assert "distortion" not in tr.step(0).terms and "distortion" not in tr.step(1).terms
+    assert "distortion" in tr.step(2).terms
 
 
 def test_antialiased_keeps_the_splat_integral():
-    """--raster-antialiased scales the opacity by sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting's 2D
+    """model.raster_antialiased scales the opacity by sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting's 2D
     filter): against closed form from the projected covariance, and then a splat whose peak alpha stays
     below the clamp integrates to the same total alpha, ∫ o G = o 2π sqrt(det Σ2D), for any dilation."""
     from polgs.camera import Camera
