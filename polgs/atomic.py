@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from typing import Callable
 
+from .commandline import one_line
+
 
 def _umask() -> int:
     mask = os.umask(0)
@@ -121,7 +123,7 @@ def read_json_object(path: str | os.PathLike, error: type[Exception] = ValueErro
     except FileNotFoundError:
         raise error(f"missing file {path}") from None
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise error(f"{path} is not valid JSON ({' '.join(str(getattr(e, 'strerror', None) or e).split())})") from None
+        raise error(f"{path} is not valid JSON ({one_line(getattr(e, 'strerror', None) or e)})") from None
     if not isinstance(data, dict):
         raise error(f"{path} must hold a JSON object, got a {type(data).__name__}")
     return data

@@ -29,8 +29,14 @@ class UsageError(ValueError):
     """The command line is wrong: a bad option value or a contradiction (exit status 2); one line."""
 
 
-def one_line(e) -> str:
-    return " ".join(str(e).split()) or type(e).__name__
+def one_line(e, limit: int | None = None, typed: bool = False) -> str:
+    """An error (or any message) as one line: white space folded to single spaces; with `typed` its type name
+    in front (`KeyError: 'x'`), and the type name alone for an empty message; cut to `limit` characters
+    (ending in '...'). The one formatting of error text for every message of both commands."""
+    s = " ".join(str(e).split())
+    if typed or not s:
+        s = f"{type(e).__name__}: {s}" if s else type(e).__name__
+    return s if limit is None or len(s) <= limit else s[: limit - 3] + "..."
 
 
 def os_error_text(e: OSError) -> str:

@@ -17,6 +17,7 @@ import numpy as np
 
 from .camera import Camera
 from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic
+from .commandline import one_line
 from .exr import read_exr, stack_channels, write_exr
 from .names import safe_name, safe_relpath
 
@@ -53,7 +54,7 @@ def _decode_png(path: Path, data: bytes) -> np.ndarray:
         with Image.open(io.BytesIO(data)) as im:
             return np.asarray(im)
     except Exception as e:  # truncated or garbage file: PIL raises OSError / SyntaxError / ValueError
-        raise DatasetError(f"{path} is not a readable PNG image ({' '.join(str(e).split()) or type(e).__name__})") \
+        raise DatasetError(f"{path} is not a readable PNG image ({one_line(e)})") \
             from None
 
 

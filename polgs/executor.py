@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
+from .commandline import one_line
+
 EXECUTORS = ("local", "ray")
 
 
@@ -41,11 +43,9 @@ class Outcome:
     seconds: float = 0.0  # wall time of the successful attempt
 
 
-def one_line(e: BaseException, limit: int = 300) -> str:
-    import re
-
-    s = re.sub(r"\s+", " ", f"{type(e).__name__}: {e}").strip()
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+def _error_line(e: BaseException) -> str:
+    """A unit's error as one line of the failure report (its type named, at most 300 characters)."""
+    return one_line(e, limit=300, typed=True)
 
 
 def available_cpus() -> list[int]:
@@ -103,7 +103,7 @@ def ray_init(address: str | None = None, num_cpus: int | None = None):
                             runtime_env={"env_vars": {"PYTHONPATH": path}}, **kw)
     except Exception as e:  # ConnectionError, RuntimeError, ...
         where = f"the Ray cluster at {address}" if address else "a local Ray cluster"
-        raise ExecutorError(f"cannot start or reach {where}: {one_line(e)}") from None
+        raise ExecutorError(f"cannot start or reach {where}: {_error_line(e)}") from None
     return ray
 
 
@@ -176,7 +176,7 @@ def _finish(unit: Unit, out: Outcome, value: Any, t0: float, on_result, prog: _P
         if on_result is not None:
             on_result(unit, value)
     except Exception as e:
-        out.errors.append(f"on the driver: {one_line(e)}")
+        out.errors.append(f"on the driver: {_error_line(e)}")
         return False
     out.ok, out.seconds = True, time.perf_counter() - t0
     prog.line(f"done {unit.key} ({out.seconds:.1f} s" + (f", attempt {out.attempts})" if out.attempts > 1 else ")"))
@@ -228,7 +228,7 @@ def _run_local(units, workers, threads, retries, on_result, fresh_process, prog)
                     broken = True
                     out.errors.append("a worker process died (killed or out of memory)")
                 except Exception as e:
-                    out.errors.append(one_line(e))
+                    out.errors.append(_error_line(e))
                 else:
                     if _finish(u, out, value, t0, on_result, prog):
                         prog.step()
@@ -252,7 +252,7 @@ def _run_local(units, workers, threads, retries, on_result, fresh_process, prog)
 
 def _ray_error(e: BaseException) -> str:
     cause = getattr(e, "cause", None)  # RayTaskError carries the unit's own exception
-    return one_line(cause) if isinstance(cause, BaseException) else one_line(e)
+    return _error_line(cause) if isinstance(cause, BaseException) else _error_line(e)
 
 
 def _run_ray(units, threads, retries, address, on_result, fresh_process, prog) -> list[Outcome]:

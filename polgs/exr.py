@@ -14,6 +14,7 @@ import numpy as np
 import OpenEXR
 
 from .atomic import write_atomic
+from .commandline import one_line
 
 
 def write_exr(path: str | os.PathLike, channels: dict[str, np.ndarray], half: bool = False) -> None:
@@ -42,7 +43,7 @@ def _os_error(e: RuntimeError, path) -> OSError:
     """OpenEXR's RuntimeError for a failed write as the OSError it stands for (its errno recognised from the
     system's message in its text, EIO otherwise), naming `path`: a full disk is a failure of the work, not
     an internal error (polgs/commandline.py)."""
-    text = " ".join(str(e).split())
+    text = one_line(e)
     code = next((c for c in _WRITE_ERRNOS if os.strerror(c) in text), errno.EIO)
     return OSError(code, os.strerror(code) if code != errno.EIO else text, str(path))
 
@@ -58,7 +59,7 @@ def read_exr(path: str | os.PathLike, data: bytes | None = None) -> dict[str, np
             f = OpenEXR.File(src, separate_channels=True)
             return {k: np.asarray(v.pixels, dtype=np.float32) for k, v in f.channels().items()}
     except Exception as e:  # OpenEXR raises RuntimeError/ValueError with messages like "Invalid part index"
-        detail = " ".join(str(e).split()) or type(e).__name__
+        detail = one_line(e)
         size = len(data) if data is not None else path.stat().st_size
         raise ValueError(f"{path} is not a readable EXR image ({'empty file' if size == 0 else detail})") from None
 

@@ -13,6 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
+from polgs.commandline import one_line
+
 from . import assets
 
 # BSDFs whose polarization Mitsuba keeps (docs/conventions.md, "Mitsuba notes"); others are rendered but flagged.
@@ -27,10 +29,9 @@ class SceneError(RuntimeError):
     """A scene cannot be used; the message is one line that says why."""
 
 
-def one_line(msg: object, limit: int = 400) -> str:
-    """Collapse a (Mitsuba) error message to one line."""
-    s = re.sub(r"\s+", " ", str(msg)).strip()
-    return s if len(s) <= limit else s[: limit - 3] + "..."
+def _mitsuba_line(e) -> str:
+    """A (Mitsuba) error message as one line of at most 400 characters."""
+    return one_line(e, limit=400)
 
 
 def _mitsuba():
@@ -61,7 +62,7 @@ def set_variant(variant: str):
     try:
         mi.set_variant(variant)
     except Exception as e:  # cuda without a GPU, missing LLVM
-        raise SceneError(f"cannot use variant {variant}: {one_line(e)}") from None
+        raise SceneError(f"cannot use variant {variant}: {_mitsuba_line(e)}") from None
     return mi
 
 
@@ -117,7 +118,7 @@ def _ensure_assets(tree: ET.ElementTree, folder: Path) -> list[str]:
             try:
                 assets.make(p)
             except FileNotFoundError as e:  # (a subclass of OSError: caught first)
-                raise SceneError(one_line(e)) from None
+                raise SceneError(_mitsuba_line(e)) from None
             except OSError as e:
                 raise SceneError(f"cannot write the generated asset {p}: {e.strerror or e}") from None
             made.append(str(p))
@@ -133,7 +134,7 @@ def load_scene(path: str | Path, variant: str) -> LoadedScene:
     try:
         scene = mi.load_file(str(path))
     except Exception as e:
-        raise SceneError(f"Mitsuba cannot load {path.name}: {one_line(e)}") from None
+        raise SceneError(f"Mitsuba cannot load {path.name}: {_mitsuba_line(e)}") from None
     shapes = scene.shapes()
     if not shapes:
         raise SceneError(f"{path} has no shapes to render")
@@ -301,7 +302,7 @@ def load_split_scene(loaded: LoadedScene, part: str):
     try:
         return mi.load_string(ET.tostring(tree.getroot(), encoding="unicode"))
     except Exception as e:
-        raise SceneError(f"cannot load the {part}-only scene for --split: {one_line(e)}") from None
+        raise SceneError(f"cannot load the {part}-only scene for --split: {_mitsuba_line(e)}") from None
 
 
 # --- ground truth geometry and environment ----------------------------------------------------
@@ -379,6 +380,6 @@ def read_image_linear(path: str | Path) -> np.ndarray:
     try:
         bmp = mi.Bitmap(str(path))
     except Exception as e:
-        raise SceneError(f"cannot read image {path}: {one_line(e)}") from None
+        raise SceneError(f"cannot read image {path}: {_mitsuba_line(e)}") from None
     bmp = bmp.convert(mi.Bitmap.PixelFormat.RGB, mi.Struct.Type.Float32, srgb_gamma=False)
     return np.array(bmp, np.float32)

@@ -8,7 +8,7 @@ import errno
 import pytest
 
 from polgs import cli as polgs_cli
-from polgs.commandline import UsageError, _tyro_message, run
+from polgs.commandline import UsageError, _tyro_message, one_line, run
 from polgs.dataset import DatasetError
 from polsynth import cli as polsynth_cli
 
@@ -44,6 +44,15 @@ def test_the_exit_status_rule(capsys, monkeypatch):
     monkeypatch.setenv("X_DEBUG", "1")
     with pytest.raises(ZeroDivisionError):
         run("prog", raising(ZeroDivisionError()), None, debug_env="X_DEBUG")
+
+
+def test_one_line_is_the_one_error_format():
+    assert one_line(ValueError("a.json is not\n  valid JSON")) == "a.json is not valid JSON"
+    assert one_line(KeyError()) == "KeyError"  # an empty message is its type
+    assert one_line(KeyError("x"), typed=True) == "KeyError: 'x'"
+    cut = one_line(RuntimeError("word " * 100), limit=30, typed=True)
+    assert len(cut) == 30 and cut.startswith("RuntimeError: word word") and cut.endswith("...")
+    assert one_line("short", limit=30) == "short"
 
 
 def test_version_on_both(capsys):

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from ..camera import Camera, stokes_frame
+from ..commandline import one_line
 from ..dataset import DatasetError
 from ..names import safe_name
 from ..atomic import save_json_atomic as save_json  # noqa: F401  (re-exported for the layouts)
@@ -110,7 +111,7 @@ def load_npy(path: Path, what: str = "array") -> np.ndarray:
     try:
         return np.load(path, allow_pickle=False)
     except Exception as e:  # EOFError (empty), ValueError (truncated, not .npy, pickled), OSError
-        detail = "empty file" if path.stat().st_size == 0 else " ".join(str(e).split()) or type(e).__name__
+        detail = "empty file" if path.stat().st_size == 0 else one_line(e)
         raise DatasetError(f"{path} is not a readable .npy array ({detail})") from None
 
 

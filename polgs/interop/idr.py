@@ -18,6 +18,7 @@ import numpy as np
 
 from ..atomic import save_npz_atomic
 from ..camera import Camera, decompose_projection
+from ..commandline import one_line
 from ..dataset import DatasetError
 
 
@@ -39,7 +40,7 @@ def read_cameras_npz(
         with np.load(path, allow_pickle=False) as z:
             data = {k: z[k] for k in z.files}
     except Exception as e:  # zipfile.BadZipFile, EOFError, ValueError (pickled member), OSError ...
-        detail = "empty file" if path.stat().st_size == 0 else " ".join(str(e).split()) or type(e).__name__
+        detail = "empty file" if path.stat().st_size == 0 else one_line(e)
         raise DatasetError(f"{path} is not a readable .npz camera file ({detail})") from None
     names = _suffix_order(list(data), "world_mat_")
     if not names:
