@@ -1,7 +1,11 @@
-"""The logistic activation of opacities (and of the environment's texels), once.
+"""The activations of raw parameters, once: the logistic one of opacities (and of the environment's texels)
+and the zero-order SH colour of the surfels.
 
 Dr.Jit side: `sigmoid` (Dr.Jit has no dr.sigmoid). numpy side: scipy.special's `expit` and `logit`;
 `inverse_sigmoid` clips first so that 0 and 1 map to finite raw values.
+Colour: a surfel stores its diffuse colour as 3DGS stores it, the zero-order SH coefficient
+dc = (rgb - 0.5) / SH_C0 (`color_to_dc`); `dc_to_color` is rgb = SH_C0 dc + 0.5, for numpy and Dr.Jit
+arrays (the model clamps it at 0; a PLY reader does not).
 """
 
 from __future__ import annotations
@@ -9,7 +13,9 @@ from __future__ import annotations
 import numpy as np
 from scipy.special import expit, logit
 
-__all__ = ["sigmoid", "expit", "logit", "inverse_sigmoid"]
+__all__ = ["sigmoid", "expit", "logit", "inverse_sigmoid", "SH_C0", "color_to_dc", "dc_to_color"]
+
+SH_C0 = 0.28209479177387814  # the zero-order real spherical harmonic, 1 / (2 sqrt(pi))
 
 
 def sigmoid(x):
@@ -22,3 +28,13 @@ def sigmoid(x):
 def inverse_sigmoid(p, eps: float = 1e-6) -> np.ndarray:
     """logit(p) of probabilities p (numpy), p clipped to [eps, 1 - eps] first."""
     return logit(np.clip(np.asarray(p, np.float64), eps, 1 - eps))
+
+
+def color_to_dc(rgb) -> np.ndarray:
+    """The zero-order SH coefficient of a colour (numpy): (rgb - 0.5) / SH_C0."""
+    return (np.asarray(rgb) - 0.5) / SH_C0
+
+
+def dc_to_color(dc):
+    """The colour of a zero-order SH coefficient, SH_C0 dc + 0.5 (numpy or Dr.Jit; not clamped)."""
+    return SH_C0 * dc + 0.5

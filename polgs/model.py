@@ -5,7 +5,7 @@ Raw parameters (what the optimizer moves) and their activations:
   quats [N, 4] (w,x,y,z) -> rotations (normalized in the rasterizer); normal = third column
   log_scales [N, 2]     -> scales = exp(.) of the two tangent axes (the third is flat)
   opacity_logit [N]     -> opacity = sigmoid(x) (polgs.activation)
-  color_dc [N, 3]       -> diffuse colour = max(SH_C0 * x + 0.5, 0) (zero-order SH, as 3DGS stores it)
+  color_dc [N, 3]       -> diffuse colour = max(SH_C0 * x + 0.5, 0) (polgs.activation.dc_to_color)
   roughness_logit [N]   -> GGX roughness = sigmoid(x) (used with `--roughness`: picks the cube map's
                            pre-filtered level, docs/method.md "Roughness"; unused, without gradient, otherwise)
 """
@@ -18,9 +18,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend
-from .activation import expit, inverse_sigmoid, sigmoid
-
-SH_C0 = 0.28209479177387814
+from .activation import color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoid
 
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
                           "roughness_logit": 1}
@@ -34,10 +32,6 @@ def _leaf(a: np.ndarray):
     p = backend.device(a)
     dr.enable_grad(p)
     return p
-
-
-def color_to_dc(rgb: np.ndarray) -> np.ndarray:
-    return (np.asarray(rgb) - 0.5) / SH_C0
 
 
 @dataclass
@@ -128,7 +122,7 @@ class SurfelModel:
         quats = dr.unravel(m.Array4f, p["quats"])
         scales = dr.exp(dr.unravel(m.Array2f, p["log_scales"]))
         opac = sigmoid(p["opacity_logit"])
-        colors = dr.maximum(SH_C0 * dr.unravel(m.Array3f, p["color_dc"]) + 0.5, 0.0)
+        colors = dr.maximum(dc_to_color(dr.unravel(m.Array3f, p["color_dc"])), 0.0)
         return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]))
 
     def host_activated(self) -> dict[str, np.ndarray]:
@@ -139,6 +133,6 @@ class SurfelModel:
             "quats": h["quats"] / np.linalg.norm(h["quats"], axis=1, keepdims=True),
             "scales": np.exp(h["log_scales"]),
             "opacities": expit(h["opacity_logit"][:, 0]),
-            "colors": np.maximum(SH_C0 * h["color_dc"] + 0.5, 0),
+            "colors": np.maximum(dc_to_color(h["color_dc"]), 0),
             "roughness": expit(h["roughness_logit"][:, 0]),
         }

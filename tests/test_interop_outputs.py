@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
+from polgs.activation import SH_C0
 from polgs.camera import Camera, intrinsics_from_fov, look_at
 from polgs.exr import read_exr
 from polgs.latlong import mitsuba_latlong_directions, mitsuba_latlong_lookup
 from polgs.interop.outputs import (
-    ENVMAP_TO_WORLD, SH_C0, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
+    ENVMAP_TO_WORLD, read_ply_vertices, read_surfels_ply, surfel_attribute_names,
     write_envmap_exr, write_mesh, write_mitsuba_scene, write_surfels_ply,
 )
 

@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from polgs.activation import expit, inverse_sigmoid, sigmoid
+from polgs.activation import SH_C0, color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoid
 from polgs.rotation import matrix_to_quat, quat_normals, quat_to_matrix
 
 
@@ -41,3 +41,17 @@ def test_sigmoid_sides_agree():
     assert np.isfinite(inverse_sigmoid(np.array([0.0, 1.0]))).all()
     np.testing.assert_allclose(inverse_sigmoid(np.array([0.0]), eps=1e-4), np.log(1e-4 / (1 - 1e-4)))
     assert dr.width(sigmoid(Float(x))) == len(x)
+
+
+def test_sh_colour_is_3dgs_zero_order_sh_both_ways():
+    assert abs(SH_C0 - 0.5 / np.sqrt(np.pi)) < 1e-16  # Y_00 = 1 / (2 sqrt(pi))
+    rgb = np.array([[0.0, 0.5, 1.0], [0.2, 0.7, 0.9]])
+    dc = color_to_dc(rgb)
+    np.testing.assert_allclose(dc[0], [-0.5 / SH_C0, 0.0, 0.5 / SH_C0], rtol=1e-15)
+    np.testing.assert_allclose(dc_to_color(dc), rgb, atol=1e-15)
+    import drjit as dr
+    from drjit.llvm.ad import Float
+
+    got = dc_to_color(Float(*dc.ravel()))  # the same formula on a Dr.Jit array (the model's activation)
+    np.testing.assert_allclose(np.asarray(got), rgb.ravel(), atol=1e-6)
+    assert isinstance(got, Float) and dr.width(got) == 6

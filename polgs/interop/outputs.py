@@ -4,7 +4,7 @@ and a Mitsuba 3 scene XML that re-renders the reconstruction with polsynth's pol
 Surfels PLY — the attribute layout of the original 3DGS code (graphdeco `GaussianModel.save_ply`; Gaussian
 Surfels and PolGS write the same), binary little-endian float32, one `vertex` element and nothing else:
     x y z  nx ny nz  f_dc_0 f_dc_1 f_dc_2  f_rest_0 .. f_rest_44  opacity  scale_0 scale_1 scale_2  rot_0 .. rot_3
-f_dc = (rgb - 0.5) / C0 (SH degree 0, C0 = 0.28209479177387814), f_rest = 0 (SH degree 3 of view-independent
+f_dc = (rgb - 0.5) / C0 (SH degree 0, polgs.activation.color_to_dc), f_rest = 0 (SH degree 3 of view-independent
 colour), opacity = logit(alpha), scale = log(s), rot = unit quaternion (w, x, y, z). A 2D surfel's flat third
 axis is stored as log(max(s, 1e-7)). The three readers this is for (docs/interop.md, "Outputs"):
 graphdeco's `load_ply` at its default SH degree 3 asserts 45 f_rest_*; SIBR reads a fixed 62-float record per
@@ -27,12 +27,11 @@ from xml.sax.saxutils import quoteattr
 import numpy as np
 
 from ..camera import Camera
-from ..activation import expit, logit
+from ..activation import color_to_dc, dc_to_color, expit, logit
 from ..atomic import write_atomic
 from ..exr import write_exr
 from ..latlong import latlong_lookup, mitsuba_latlong_directions
 
-SH_C0 = 0.28209479177387814
 ENVMAP_TO_WORLD = np.array([[0.0, 0.0, -1.0], [-1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 
@@ -72,7 +71,7 @@ def write_surfels_ply(
     qn = np.linalg.norm(q, axis=1, keepdims=True)
     if (qn < 1e-12).any():
         raise ValueError("rotation has zero quaternions")
-    cols = [xyz, normals, (rgb - 0.5) / SH_C0, np.zeros((N, f_rest)), logit(op)[:, None],
+    cols = [xyz, normals, color_to_dc(rgb), np.zeros((N, f_rest)), logit(op)[:, None],
             np.log(np.maximum(sc, 1e-7)), q / qn]
     data = np.ascontiguousarray(np.concatenate(cols, 1).astype("<f4"))
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {N}"]
@@ -101,7 +100,7 @@ def read_surfels_ply(path: str | os.PathLike) -> dict[str, np.ndarray]:
     return {
         "xyz": st("x", "y", "z"),
         "normals": st("nx", "ny", "nz"),
-        "rgb": st("f_dc_0", "f_dc_1", "f_dc_2") * SH_C0 + 0.5,
+        "rgb": dc_to_color(st("f_dc_0", "f_dc_1", "f_dc_2")),
         "opacity": expit(v["opacity"].astype(np.float64)),
         "scale": np.exp(st("scale_0", "scale_1", "scale_2")),
         "rotation": st("rot_0", "rot_1", "rot_2", "rot_3"),
