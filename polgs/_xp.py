@@ -3,23 +3,32 @@
 Why: the Fresnel and cube-map maths is needed both in float64 numpy (references, dataset tools,
 lat-long export) and in Dr.Jit AD kernels. Instead of two twins that can drift apart, the formulas
 call `xp(x)` and get the handful of element-wise functions they need from the right library.
-Private module: only the functions the shading modules use are here.
+Private module: only the functions the shading modules use are here, with the floor `TINY` that every
+denominator and squared norm of those formulas is kept above.
 """
 
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 
 import numpy as np
 
+TINY = 1e-12  # the floor under a denominator or a squared norm (Fresnel, pBRDF, image ops, losses)
+
 
 def is_drjit(*xs) -> bool:
-    """True if any argument is a Dr.Jit array (Python scalars and numpy arrays are not)."""
-    try:
-        import drjit as dr
-    except ImportError:  # pragma: no cover - drjit is a hard dependency
-        return False
-    return any(dr.is_array_v(x) for x in xs)
+    """True if any argument is a Dr.Jit array (Python scalars and numpy arrays are not). Imports nothing:
+    with drjit not imported yet no argument can be one of its arrays."""
+    dr = sys.modules.get("drjit")
+    return dr is not None and any(dr.is_array_v(x) for x in xs)
+
+
+def safe_normalize(v):
+    """v / |v| for a Dr.Jit 3-vector, 0 where |v| = 0, with finite gradients everywhere."""
+    import drjit as dr
+
+    return v * dr.rsqrt(dr.maximum(dr.squared_norm(v), TINY))
 
 
 _SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor", "log")  # identical in numpy and Dr.Jit
@@ -32,6 +41,8 @@ def _np_ns() -> SimpleNamespace:
         atan2=np.arctan2,
         acos=lambda x: np.arccos(np.clip(x, -1.0, 1.0)),
         asarray=lambda x: np.asarray(x, dtype=np.float64),
+        cross=np.cross,
+        unit=lambda v: v / np.linalg.norm(v, axis=-1, keepdims=True),  # rows [..., 3]
         is_dr=False,
     )
 
@@ -45,6 +56,8 @@ def _dr_ns() -> SimpleNamespace:
         atan2=dr.atan2,
         acos=dr.safe_acos,
         asarray=lambda x: x,
+        cross=dr.cross,
+        unit=safe_normalize,
         is_dr=True,
     )
 

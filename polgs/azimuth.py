@@ -93,7 +93,7 @@ def azimuth_loss(normal, target: AopTarget, branch: str = "min", specular_domina
     """Σ w · azimuth_error / Σ w for a rendered normal (Array3f [H*W], any length; normalized here)."""
     import drjit as dr
 
-    from .pbrdf import safe_normalize
+    from ._xp import safe_normalize
 
     if target.weight_sum <= 0:
         return dr.zeros(type(target.weight), 1)

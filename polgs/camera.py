@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ._xp import xp
+
 
 @dataclass(frozen=True)
 class Camera:
@@ -77,16 +79,17 @@ class Camera:
         return uv, z
 
 
-def stokes_frame(d: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def stokes_frame(d, up):
     """Per-pixel Stokes reference frame of Mitsuba's stokes integrator (docs/conventions.md, "Stokes frame").
 
-    x_m = normalize(d x up), y_m = (-d) x x_m, with d the ray direction [..., 3] and up the camera's
-    up vector [3]. At the image centre x_m is image right and y_m image up.
+    x_m = normalize(d x up), y_m = (-d) x x_m, with d the ray direction and up the camera's up vector:
+    numpy rows (d [..., 3], up [3] or [..., 3]) or Dr.Jit 3-vectors (d Array3f [N], up Array3f [1 or N];
+    the normalization is then polgs._xp.safe_normalize, 0 for a zero cross product, finite gradients).
+    At the image centre x_m is image right and y_m image up.
     """
-    x = np.cross(d, up)
-    x /= np.linalg.norm(x, axis=-1, keepdims=True)
-    y = np.cross(-d, x)
-    return x, y
+    ops = xp(d)
+    x = ops.unit(ops.cross(d, up))
+    return x, ops.cross(-d, x)
 
 
 def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:

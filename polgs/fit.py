@@ -109,7 +109,8 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
 
     (Shading only the covered pixels, alpha > 0 compacted, was tried: on a trained blob at 256² it saved
     0.5 ms of ~11 ms, within the noise, for a host sync per step; docs/bench.md.)"""
-    from .pbrdf import safe_normalize, shade
+    from ._xp import safe_normalize
+    from .pbrdf import shade
 
     m = backend.ad()
     C, roughness = pixel_features(features, alpha, cfg.roughness)

@@ -30,9 +30,7 @@ Gradients are finite (no NaN) on the whole closed range theta in [0, pi/2] for e
 
 from __future__ import annotations
 
-from polgs._xp import xp
-
-_TINY = 1e-12
+from polgs._xp import TINY, xp
 
 
 def _clamp01(c, ops):
@@ -47,7 +45,7 @@ def snell_cos(cos_outside, eta: float = 1.5):
     ops = xp(cos_outside)
     c = _clamp01(ops.asarray(cos_outside), ops)
     sin2_t = (1.0 - c * c) / (eta * eta)
-    return ops.sqrt(ops.maximum(1.0 - sin2_t, _TINY))
+    return ops.sqrt(ops.maximum(1.0 - sin2_t, TINY))
 
 
 def fresnel(cos_i, eta: float = 1.5):
@@ -62,9 +60,9 @@ def fresnel(cos_i, eta: float = 1.5):
     sin2_t = (1.0 - c * c) / (eta * eta)
     tir = sin2_t >= 1.0
     # the max() keeps sqrt's derivative finite in the TIR branch that `where` discards
-    ct = ops.sqrt(ops.maximum(1.0 - sin2_t, _TINY))
-    r_s = (c - eta * ct) / ops.maximum(c + eta * ct, _TINY)
-    r_p = (eta * c - ct) / ops.maximum(eta * c + ct, _TINY)
+    ct = ops.sqrt(ops.maximum(1.0 - sin2_t, TINY))
+    r_s = (c - eta * ct) / ops.maximum(c + eta * ct, TINY)
+    r_p = (eta * c - ct) / ops.maximum(eta * c + ct, TINY)
     R_perp = ops.where(tir, 1.0, r_s * r_s)
     R_par = ops.where(tir, 1.0, r_p * r_p)
     return R_perp, R_par, 1.0 - R_perp, 1.0 - R_par
@@ -74,7 +72,7 @@ def rho_s_cos(cos_theta, eta: float = 1.5):
     """Specular degree of polarization (R_perp - R_par)/(R_perp + R_par) at view cosine cos_theta."""
     ops = xp(cos_theta)
     R_perp, R_par, _, _ = fresnel(cos_theta, eta)
-    return (R_perp - R_par) / ops.maximum(R_perp + R_par, _TINY)
+    return (R_perp - R_par) / ops.maximum(R_perp + R_par, TINY)
 
 
 def rho_d_cos(cos_theta, eta: float = 1.5):
@@ -89,7 +87,7 @@ def rho_d_cos(cos_theta, eta: float = 1.5):
     d_s = c + eta * ci
     d_p = eta * c + ci
     d_s2, d_p2 = d_s * d_s, d_p * d_p
-    return (d_s2 - d_p2) / ops.maximum(d_s2 + d_p2, _TINY)
+    return (d_s2 - d_p2) / ops.maximum(d_s2 + d_p2, TINY)
 
 
 def fresnel_plus_cos(cos_theta, eta: float = 1.5):

@@ -15,9 +15,7 @@ from typing import Literal
 
 import numpy as np
 
-from ._xp import array_module
-
-TINY = 1e-12
+from ._xp import array_module, safe_normalize
 
 
 # ------------------------------------------------------------------------------------ plumbing
@@ -254,7 +252,8 @@ def normals_from_depth(depth, K, mask, kind):
 
     e_u, e_d, e_l, e_r = edge(-1, 0), edge(1, 0), edge(0, -1), edge(0, 1)
     n = dr.cross(e_u, e_l) + dr.cross(e_r, e_u) + dr.cross(e_d, e_r) + dr.cross(e_l, e_d)
-    return n * dr.rsqrt(dr.maximum(dr.squared_norm(n), TINY)) * mf
+    return safe_normalize(n) * mf
+
 
 def normal_field(normal, world_to_camera):
     import drjit as dr
@@ -266,4 +265,4 @@ def normal_field(normal, world_to_camera):
         # opaque: a camera's rotation baked in as literals would compile one kernel per view
         r = [[dr.opaque(F, float(R[i, j])) for j in range(3)] for i in range(3)]
         n = type(n)(*(r[i][0] * n[0] + r[i][1] * n[1] + r[i][2] * n[2] for i in range(3)))
-    return n * dr.rsqrt(dr.maximum(dr.squared_norm(n), TINY))
+    return safe_normalize(n)

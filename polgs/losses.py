@@ -51,7 +51,8 @@ from typing import Literal
 
 import numpy as np
 
-from .imageops import TINY, mask_flat, normal_field, normals_from_depth, pixel_broadcast, shape3, shifted, vshift
+from ._xp import TINY
+from .imageops import mask_flat, normal_field, normals_from_depth, pixel_broadcast, shape3, shifted, vshift
 
 Denominator = Literal["all", "mask"]
 

@@ -38,9 +38,8 @@ from typing import Any
 import numpy as np
 
 from polgs import fresnel as F
-from polgs._xp import array_module
-
-_TINY = 1e-12
+from polgs._xp import TINY, array_module, safe_normalize
+from polgs.camera import stokes_frame
 
 
 # ---------------------------------------------------------------------------------- Dr.Jit kernels
@@ -61,24 +60,6 @@ def _as_vec(v, T):
     return T(float(v[0]), float(v[1]), float(v[2]))
 
 
-def safe_normalize(v):
-    """v / |v| for a Dr.Jit 3-vector, 0 where |v| = 0, with finite gradients everywhere."""
-    import drjit as dr
-
-    n2 = dr.squared_norm(v)
-    return v * dr.rsqrt(dr.maximum(n2, _TINY))
-
-
-def stokes_frame(d, up):
-    """Per-pixel Stokes frame (x_m, y_m) = (normalize(d x up), (-d) x x_m) for Dr.Jit 3-vectors."""
-    import drjit as dr
-
-    T = _vec_type(d)
-    x = safe_normalize(dr.cross(d, _as_vec(up, T)))
-    y = dr.cross(-d, x)
-    return x, y
-
-
 def polarization_factors(normal, ray_d, up, eta: float = 1.5):
     """Angle factors of the pBRDF for Dr.Jit 3-vectors [N].
 
@@ -89,10 +70,10 @@ def polarization_factors(normal, ray_d, up, eta: float = 1.5):
 
     n = safe_normalize(normal)
     d = safe_normalize(ray_d)
-    x_m, y_m = stokes_frame(d, up)
+    x_m, y_m = stokes_frame(d, _as_vec(up, _vec_type(d)))
     a = dr.dot(n, x_m)
     b = dr.dot(n, y_m)
-    r2 = dr.maximum(a * a + b * b, _TINY)
+    r2 = dr.maximum(a * a + b * b, TINY)
     cos2phi = (a * a - b * b) / r2
     sin2phi = 2.0 * a * b / r2
     cos_theta = -dr.dot(n, d)
@@ -222,13 +203,10 @@ def render_stokes_reference(
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     nl = np.linalg.norm(n, axis=-1, keepdims=True)
     n = np.where(nl > 0, n / np.where(nl > 0, nl, 1.0), 0.0)
-    up = np.broadcast_to(np.asarray(up, np.float64), d.shape)
-    x_m = np.cross(d, up)
-    x_m /= np.linalg.norm(x_m, axis=-1, keepdims=True)
-    y_m = np.cross(-d, x_m)
+    x_m, y_m = stokes_frame(d, np.broadcast_to(np.asarray(up, np.float64), d.shape))
     a, b = np.sum(n * x_m, -1)[..., None], np.sum(n * y_m, -1)[..., None]
     phi = np.arctan2(b, a)
-    has_phi = (a * a + b * b) > 1e-12  # no azimuth: no polarization (as render_stokes)
+    has_phi = (a * a + b * b) > TINY  # no azimuth: no polarization (as render_stokes)
     cos_t = np.sum(n * -d, -1)[..., None]
     theta = np.arccos(np.clip(cos_t, 0.0, 1.0))
     rd, rs = F.rho_d(theta, eta), F.rho_s(theta, eta)

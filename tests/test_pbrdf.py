@@ -70,6 +70,22 @@ def test_matches_reference(name, fw):
 
 
 @pytest.mark.parametrize("name", BACKENDS)
+def test_one_stokes_frame_for_numpy_and_drjit(name):
+    """camera.stokes_frame is the frame of the datasets (numpy rows) and of the kernels (Dr.Jit vectors)."""
+    m = use_backend(name)
+    cam, n, d, up, hit = sphere_scene(25.0)
+    x_m, y_m = stokes_frame(d, up)
+    np.testing.assert_allclose(np.sum(x_m * d, -1), 0, atol=1e-12)  # orthonormal, right-handed with -d
+    np.testing.assert_allclose(np.linalg.norm(x_m, axis=-1), 1, atol=1e-12)
+    np.testing.assert_allclose(np.cross(x_m, y_m), -d, atol=1e-12)
+    xd, yd = stokes_frame(V(m, d, f64=True), m.Array3f64(*(float(u) for u in up)))
+    np.testing.assert_allclose(N(xd), x_m, atol=1e-12)
+    np.testing.assert_allclose(N(yd), y_m, atol=1e-12)
+    z, _ = stokes_frame(m.Array3f(0.0, 0.0, 1.0), m.Array3f(0.0, 0.0, 1.0))  # d parallel to up: 0, not NaN
+    assert np.all(N(z) == 0)
+
+
+@pytest.mark.parametrize("name", BACKENDS)
 @pytest.mark.parametrize("roll", [0.0, 25.0, 90.0])
 def test_sphere_aop_dop(name, roll):
     """Diffuse AoP = phi, specular AoP = phi + 90 deg, DoP = Fresnel; AoP radial in the image at any roll."""
