@@ -1,4 +1,5 @@
-"""Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways.
+"""Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways;
+`writable_folder`, the one check that a folder can be written before anything goes into it.
 
 A crash or a kill never leaves a half-written file that a resumed run would take for finished.
 """
@@ -43,6 +44,20 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def writable_folder(folder: str | os.PathLike, error: type[Exception] = OSError, what: str = "output folder") -> Path:
+    """Create `folder` (and its parents) and prove it writable by writing and removing a probe file;
+    error("cannot write to WHAT FOLDER: REASON") when it cannot be (read-only, a file in the way, ...)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise error(f"cannot write to {what} {folder}: {e.strerror or e}") from None
+    return folder
 
 
 def save_json_atomic(path: str | os.PathLike, data) -> None:

@@ -16,8 +16,9 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
-from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic
+from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic, writable_folder
 from .commandline import one_line
+from .digest import file_sha256
 from .exr import read_exr, stack_channels, write_exr
 from .names import safe_name, safe_relpath
 
@@ -56,17 +57,6 @@ def _decode_png(path: Path, data: bytes) -> np.ndarray:
     except Exception as e:  # truncated or garbage file: PIL raises OSError / SyntaxError / ValueError
         raise DatasetError(f"{path} is not a readable PNG image ({one_line(e)})") \
             from None
-
-
-def file_sha256(path: Path) -> str:
-    """SHA-256 hex digest of a file, read in 1 MiB chunks."""
-    import hashlib
-
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _finite(a: np.ndarray, path: Path, what: str) -> np.ndarray:
@@ -200,9 +190,7 @@ class Dataset(MetaProperties):
         want = self.sums.get(view.name, {}).get(kind) if self.verify else None
         if want is None:
             return
-        import hashlib
-
-        got = hashlib.sha256(data).hexdigest()
+        got = file_sha256(path, data)
         if len(data) != want[0] or got != want[1]:
             raise DatasetError(
                 f"{path} is not the file recorded in views/{view.name}.json ({len(data)} bytes, SHA-256 "
@@ -400,13 +388,8 @@ class DatasetWriter:
 
     def __post_init__(self) -> None:
         self.root = Path(self.root)
-        try:
-            (self.root / "views").mkdir(parents=True, exist_ok=True)
-            probe = self.root / ".write-test"
-            probe.write_text("")
-            probe.unlink()
-        except OSError as e:
-            raise DatasetError(f"cannot write to output folder {self.root}: {e.strerror or e}") from None
+        writable_folder(self.root, DatasetError)
+        (self.root / "views").mkdir(exist_ok=True)
         # debris of killed writes; an hour old, so a shard writing into the same folder keeps its own
         clean_stale_parts(self.root, min_age_s=3600)
 

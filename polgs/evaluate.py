@@ -15,8 +15,9 @@ import numpy as np
 from . import metrics as M
 from .atomic import save_png_atomic, write_json_atomic
 from .exr import read_exr, stack_channels
-from .dataset import Dataset, DatasetError
+from .dataset import Dataset
 from .outputs import read_render
+from .runfolder import RunError
 from .summary import write_summary
 from .views import data_channels
 
@@ -44,7 +45,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
     if not (run_dir / "renders").is_dir():
-        raise DatasetError(f"{run_dir} has no renders/ (is it the output folder of `polgs fit`?)")
+        raise RunError(f"{run_dir} has no renders/ (is it the output folder of `polgs fit`?)")
     eval_dir = run_dir / "eval"
     eval_dir.mkdir(exist_ok=True)
     preds, gts, masks, per_view = [], [], [], []

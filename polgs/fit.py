@@ -24,13 +24,14 @@ from pathlib import Path
 import drjit as dr
 import numpy as np
 
-from . import backend, divergence, llvm_target, runinfo
-from .config import FitConfig
-from .dataset import DatasetError
-from .densify import Densifier
+from . import backend, divergence, llvm_target
 from .atomic import save_npz_atomic
+from .checkpoint import CheckpointError, checkpoint_states, open_checkpoint, pack_checkpoint
+from .config import FitConfig
+from .densify import Densifier
+from .fingerprint import fingerprint_views
 from .init_hull import HullInit, hull_points
-from .model import DEFAULTS, GROUPS, SurfelModel
+from .model import GROUPS, SurfelModel
 from .optim import Adam, update_params
 from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
@@ -155,7 +156,7 @@ class Trainer:
         if cfg.threads > 0:
             dr.set_thread_count(cfg.threads)
         self.views = load_views(dataset)  # validates everything before training starts
-        self.dataset_fp = runinfo.fingerprint_views(self.views, dataset)  # stored in checkpoints
+        self.dataset_fp = fingerprint_views(self.views, dataset)  # stored in checkpoints
         self.eta = cfg.eta if cfg.eta is not None else float(getattr(dataset, "ior", 1.5))
         self.dev: list[DeviceView] = [to_device(v) for v in self.views]
         cams = [v.camera for v in self.views]
@@ -325,7 +326,7 @@ class Trainer:
             raise ValueError(f"it has no {', '.join(missing)} state")
         self.model.load_state_dict(states["model"])
         self.env.load_state_dict(states["env"])
-        self.opt.load_state_dict(states["opt"], self.params, fresh=tuple(DEFAULTS))  # (groups old checkpoints lack)
+        self.opt.load_state_dict(states["opt"], self.params)
         self.densifier.load_state_dict(states["dens"])
         if len(self.densifier.state.count) != self.model.n:
             raise ValueError(f"its density-control state covers {len(self.densifier.state.count)} surfels, "
@@ -335,7 +336,7 @@ class Trainer:
     def save_checkpoint(self, it: int) -> Path:
         """Everything needed to continue exactly (state_dict), written atomically to run/checkpoint.npz."""
         meta = {"iteration": it, "config": self.cfg.to_json(), "dataset": self.dataset_fp}
-        arrays = runinfo.pack_checkpoint(self.state_dict(), meta)
+        arrays = pack_checkpoint(self.state_dict(), meta)
         for k, v in arrays.items():
             if v.dtype.kind == "f" and not np.isfinite(v).all():
                 raise TrainingError(f"refusing to write a checkpoint with NaN/inf in {k} (iteration {it})")
@@ -344,20 +345,20 @@ class Trainer:
         return path
 
     def _read_checkpoint(self, path: Path) -> tuple[int, dict[str, dict]]:
-        """(iteration, component states) of a checkpoint of this dataset (DatasetError naming the file)."""
-        data, meta = runinfo.open_checkpoint(path, self.dataset_fp)  # refuses another dataset's checkpoint
-        return int(meta["iteration"]), runinfo.checkpoint_states(path, data, meta)
+        """(iteration, component states) of a checkpoint of this dataset (CheckpointError naming the file)."""
+        data, meta = open_checkpoint(path, self.dataset_fp)  # refuses another dataset's checkpoint
+        return int(meta["iteration"]), checkpoint_states(path, data, meta)
 
     def _from_checkpoint(self, fn, path: Path | None = None):
-        """fn() with its KeyError/ValueError turned into one DatasetError naming the checkpoint."""
+        """fn() with its KeyError/ValueError turned into one CheckpointError naming the checkpoint."""
         path = path or self.out / "checkpoint.npz"
         try:
             return fn()
         except (KeyError, ValueError, TypeError) as e:
-            if isinstance(e, DatasetError):
+            if isinstance(e, CheckpointError):
                 raise
             what = f"it has no {e.args[0]}" if isinstance(e, KeyError) else str(e)
-            raise DatasetError(f"{path} does not fit this fit ({what}); resume it with the config it was made "
+            raise CheckpointError(f"{path} does not fit this fit ({what}); resume it with the config it was made "
                                "with, or fit into a new folder") from None
 
     def load_checkpoint(self, path: Path | None = None) -> int:

@@ -23,8 +23,6 @@ from .activation import color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoi
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
                           "roughness_logit": 1}
 ROUGHNESS_INIT = 0.1  # initial GGX roughness of every surfel (mid-range for glossy dielectrics)
-# groups older run folders may lack, with the raw value they get when missing
-DEFAULTS: dict[str, float] = {"roughness_logit": float(inverse_sigmoid(np.array(ROUGHNESS_INIT)))}
 
 
 def _leaf(a: np.ndarray):
@@ -80,10 +78,7 @@ class SurfelModel:
     def load_host(self, host: dict[str, np.ndarray]) -> None:
         n = None
         for k, rows in GROUPS.items():
-            if k not in host and k in DEFAULTS and n is not None:
-                a = np.full((n, rows), DEFAULTS[k], np.float32)
-            else:
-                a = np.asarray(host[k], np.float32).reshape(-1, rows)
+            a = np.asarray(host[k], np.float32).reshape(-1, rows)
             if n is None:
                 n = len(a)
             elif len(a) != n:
@@ -108,9 +103,8 @@ class SurfelModel:
         return self.to_host()
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Replace every group (ValueError when one is missing, of another length, or not finite); a group
-        of DEFAULTS may be missing (older checkpoints)."""
-        missing = [k for k in GROUPS if k not in state and k not in DEFAULTS]
+        """Replace every group (ValueError when one is missing, of another length, or not finite)."""
+        missing = [k for k in GROUPS if k not in state]
         if missing:
             raise ValueError(f"the surfel state lacks {', '.join(missing)}")
         self.load_host(state)

@@ -160,20 +160,15 @@ class Adam(dr.opt.Adam):
             out[f"lr.{k}"] = np.array(float(lr), np.float64)
         return out
 
-    def load_state_dict(self, state: dict[str, np.ndarray], params: Mapping, fresh: tuple[str, ...] = ()) -> None:
-        """Moments, step counts and (when present) learning rates of every registered group, for the
-        owners' values `params` (name -> Float: the moments must fit them). A group in `fresh` that the
-        state lacks starts from zero moments; ValueError when another group is missing or its moments do
-        not fit its parameter."""
+    def load_state_dict(self, state: dict[str, np.ndarray], params: Mapping) -> None:
+        """Moments, step counts and learning rates of every registered group, for the owners' values
+        `params` (name -> Float: the moments must fit them); ValueError when a group is missing or its
+        moments do not fit its parameter."""
         new = {}
         for k, (_, promoted, lr, (t, m, v, vmax)) in self.state.items():
             width = dr.width(params[k])
-            if f"m.{k}" not in state or f"v.{k}" not in state or f"t.{k}" not in state:
-                if k in fresh:
-                    new[k] = (None, promoted, lr, (type(t)(0), dr.opaque(type(m), 0, width),
-                                                   dr.opaque(type(v), 0, width), vmax))
-                    continue
-                raise ValueError(f"the optimizer state has no moments for {k}")
+            if any(f"{s}.{k}" not in state for s in ("m", "v", "t", "lr")):
+                raise ValueError(f"the optimizer state has no moments or learning rate for {k}")
             Float = type(m)
             mv = []
             for key in (f"m.{k}", f"v.{k}"):
@@ -182,8 +177,7 @@ class Adam(dr.opt.Adam):
                     raise ValueError(f"optimizer moments {key} hold {len(a)} values, the parameter {width}")
                 mv.append(backend.device(a, Float))
             t2 = type(t)(int(state[f"t.{k}"]))
-            lr2 = float(state[f"lr.{k}"]) if f"lr.{k}" in state else lr
-            new[k] = (None, promoted, lr2, (t2, mv[0], mv[1], vmax))
+            new[k] = (None, promoted, float(state[f"lr.{k}"]), (t2, mv[0], mv[1], vmax))
         self.state.update(new)
 
 

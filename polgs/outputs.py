@@ -2,7 +2,7 @@
 
 run/
   config.json            the resolved FitConfig
-  run.json               dataset fingerprint and render hashes (polgs.runinfo; docs/dataset-format.md)
+  run.json               dataset fingerprint and render hashes (polgs.runrecord; docs/dataset-format.md)
   log.jsonl              one JSON line per logged iteration
   checkpoint.npz         resumable state
   surfels.ply            surfels in the 3DGS attribute layout at SH degree 3 (graphdeco, SIBR, SuperSplat)

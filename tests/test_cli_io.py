@@ -138,6 +138,29 @@ def test_truncated_checkpoint_is_one_line(data, run_a, tmp_path):
     one_line_error(polgs("fit", data / "A", "-o", tmp_path / "new", "--resume"), 1, "no checkpoint")
 
 
+@pytest.mark.parametrize("version", [None, 1, 3])
+def test_a_checkpoint_of_another_version_is_one_line(data, run_a, tmp_path, version):
+    """Only this polgs's checkpoint layout resumes: one written by polgs 0.1 (no version, or version 1) or a
+    newer one is refused in one line naming the file and the version, and the run folder stays as it was."""
+    from polgs.atomic import save_npz_atomic
+
+    run = copy_run(run_a, tmp_path)
+    ck = run / "checkpoint.npz"
+    arrays = dict(np.load(ck))
+    meta = json.loads(bytes(arrays["meta"]).decode())
+    meta.pop("version")
+    if version is not None:
+        meta["version"] = version
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
+    save_npz_atomic(ck, arrays)
+    before = {p: (run / p).read_bytes() for p in ("checkpoint.npz", "run.json", "log.jsonl")}
+    line = one_line_error(polgs("fit", data / "A", "-o", run, "--resume", "--quiet"), 1, str(ck),
+                          f"version {version or 1} checkpoint", "resumes version 2 only")
+    assert ("an older polgs" in line) == (version != 3), line
+    for p, b in before.items():
+        assert (run / p).read_bytes() == b, p
+
+
 # ---------------------------------------------------------------------------------- eval (item 3, 9)
 def test_eval_writes_strict_json_and_refuses_another_dataset(data, run_a):
     r = polgs("eval", run_a, "--gt", data / "A", "--points", "1000")
@@ -197,8 +220,8 @@ def test_nan_gt_depth_is_refused_naming_the_file(data, tmp_path):
 
 def test_perfect_s0_gives_null_psnr_in_strict_json(data, run_a, tmp_path):
     """PSNR of an exact s0 is +inf: metrics.json says null (strict JSON), not Infinity."""
-    from polgs import runinfo
     from polgs.dataset import load_dataset
+    from polgs.runrecord import render_hashes, write_run_record
     from polgs.exr import read_exr, write_exr
 
     run = copy_run(run_a, tmp_path)
@@ -210,7 +233,7 @@ def test_perfect_s0_gives_null_psnr_in_strict_json(data, run_a, tmp_path):
         ch.update({f"S0.{c}": s0[..., j] for j, c in enumerate("RGB")})
         write_exr(p, ch)
     rec = json.loads((run / "run.json").read_text())
-    runinfo.write_run_record(run, rec["dataset"], runinfo.render_hashes(run, [v.name for v in ds.views]))
+    write_run_record(run, rec["dataset"], render_hashes(run, [v.name for v in ds.views]))
     r = polgs("eval", run, "--gt", data / "A", "--points", "1000")
     assert r.returncode == 0, r.stderr
     m = strict_json(run / "metrics.json")

@@ -222,8 +222,10 @@ def test_adam_state_dict_roundtrip_and_refuses_wrong_sizes():
         np.testing.assert_array_equal(sa[k], sb[k], err_msg=k)
     with pytest.raises(ValueError, match="m.x hold 4 values"):
         b.load_state_dict({**sa, "m.x": np.zeros(4, np.float32)}, params)
-    with pytest.raises(ValueError, match="no moments for x"):
+    with pytest.raises(ValueError, match="no moments or learning rate for x"):
         b.load_state_dict({}, params)
+    with pytest.raises(ValueError, match="no moments or learning rate for x"):  # every part, the rate too
+        b.load_state_dict({k: v for k, v in sa.items() if k != "lr.x"}, params)
 
 
 def test_update_params_hands_values_to_their_owners_and_resizes_the_moments():

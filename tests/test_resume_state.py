@@ -11,8 +11,8 @@ import pytest
 
 from polgs import fit as fit_mod
 from polgs.atomic import save_npz_atomic
+from polgs.checkpoint import CheckpointError
 from polgs.config import FitConfig
-from polgs.dataset import DatasetError
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer, TrainingInterrupted
 
@@ -94,54 +94,32 @@ def test_stop_signal_writes_the_checkpoint_once(sphere, tmp_path, restore_thread
         assert meta["iteration"] == 4
 
 
-def _write_version1(tr: Trainer, it: int) -> None:
-    """A checkpoint in the layout polgs wrote before the components owned their state (no version)."""
-    st = tr.state_dict()
-    arrays = {f"model.{k}": v for k, v in st["model"].items()}
-    arrays["envmap"] = st["env"]["texels"].reshape(-1)
-    arrays.update({f"opt.{k}": v for k, v in st["opt"].items() if not k.startswith("lr.")})
-    d = st["dens"]
-    arrays.update({"dens.grad_accum": d["grad_accum"], "dens.count": d["count"], "dens.max_radius": d["max_radius"],
-                   "dens.resets": np.array(d["resets"])})
-    meta = {"iteration": it, "order": st["views"]["order"], "rng": st["views"]["rng"], "densify_rng": d["rng"],
-            "config": tr.cfg.to_json(), "dataset": tr.dataset_fp}
-    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), np.uint8)
-    save_npz_atomic(tr.out / "checkpoint.npz", arrays)
-
-
-def test_a_version1_checkpoint_resumes(sphere, tmp_path, restore_threads):
-    from polgs.model import DEFAULTS
-
+def test_a_checkpoint_of_polgs_0_1_is_refused_in_one_line(sphere, tmp_path, restore_threads):
+    """The layout before components owned their state (no version) and a checkpoint without the roughness
+    group are no longer read: each is one CheckpointError naming the file (no defaults filled in)."""
     tr = Trainer(sphere, tmp_path / "run", cfg(), progress=False).run(until=5)
-    want = tr.state_dict()
-    for k in [k for k in want["opt"] if k.startswith("lr.")]:  # version 1 kept no learning rates
-        del want["opt"][k]
-    _write_version1(tr, 5)
-    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
-    got = r.state_dict()
-    assert r.start_it == 5
-    assert_same_state({**got, "opt": {k: v for k, v in got["opt"].items() if k in want["opt"]}}, want, "version 1")
-    # one written before the roughness group existed: default roughness, fresh moments
-    data = dict(np.load(tr.out / "checkpoint.npz"))
-    old = {k: v for k, v in data.items() if "roughness_logit" not in k}
-    assert len(old) == len(data) - 4  # model + m, v, t
-    save_npz_atomic(tr.out / "checkpoint.npz", old)
-    r = Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
-    got = r.state_dict()
-    np.testing.assert_array_equal(got["model"]["roughness_logit"], np.float32(DEFAULTS["roughness_logit"]))
-    assert not got["opt"]["m.roughness_logit"].any() and int(got["opt"]["t.roughness_logit"]) == 0
-    np.testing.assert_array_equal(got["model"]["means"], want["model"]["means"])
+    ck = tr.out / "checkpoint.npz"
+    data = dict(np.load(ck))
+    meta = json.loads(bytes(data["meta"]).decode())
+    old = {**data, "meta": np.frombuffer(json.dumps({k: v for k, v in meta.items() if k != "version"}).encode(),
+                                         np.uint8)}
+    save_npz_atomic(ck, old)
+    with pytest.raises(CheckpointError, match=f"{ck} is a version 1 checkpoint .*older polgs.*version 2 only"):
+        Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
+    save_npz_atomic(ck, {k: v for k, v in data.items() if "roughness_logit" not in k})
+    with pytest.raises(CheckpointError, match=f"{ck} does not fit this fit .*roughness_logit"):
+        Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
 
 
 def test_a_checkpoint_that_does_not_fit_is_one_clear_error(sphere, tmp_path, restore_threads):
     Trainer(sphere, tmp_path / "run", cfg(iterations=2), progress=False).run()
     ck = tmp_path / "run" / "checkpoint.npz"
-    with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*resolution 8"):
+    with pytest.raises(CheckpointError, match=f"{ck} does not fit this fit.*resolution 8"):
         Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True, env_resolution=4), progress=False)
     data = dict(np.load(ck))
     del data["dens.count"]
     save_npz_atomic(ck, data)
-    with pytest.raises(DatasetError, match=f"{ck} does not fit this fit.*lacks count"):
+    with pytest.raises(CheckpointError, match=f"{ck} does not fit this fit.*lacks count"):
         Trainer(sphere, tmp_path / "run", cfg(iterations=2, resume=True), progress=False)
 
 
