@@ -4,7 +4,6 @@ tiled reference, and kernel compiles per step. A script, not a test:
     python bench/raster.py                    # 20k and 100k surfels at 256^2 and 512^2
     python bench/raster.py --quick            # 20k at 256^2 only
     python bench/raster.py --torch-steps 1    # fewer torch repetitions
-    python bench/raster.py --cull rect,ellipse --torch-steps 0   # tile culling before/after, one run
     python bench/raster.py --layout 8/1/16/16,default --torch-steps 0   # tile layouts (docs/raster.md), one run
     python bench/raster.py --gathers vector,scalar --torch-steps 0      # LLVM gather lowering (polgs.llvm_target)
 
@@ -96,7 +95,7 @@ def compiles(hist) -> int:
     return sum(1 for k in hist if k["type"] == dr.KernelType.JIT and not k.get("cache_hit", 0))
 
 
-def drjit_step(cam, xs, cots, cull: str, layout, gathers: str | None = None):
+def drjit_step(cam, xs, cots, layout, gathers: str | None = None):
     """One timed forward + backward with `layout` as the backend's tile layout and (LLVM, not None) the
     gather lowering `gathers`: (fwd s, bwd s, cpu s, compiles, entries)."""
     _project.LAYOUTS[B.backend()] = layout
@@ -109,7 +108,7 @@ def drjit_step(cam, xs, cots, cull: str, layout, gathers: str | None = None):
     with LT.gathers():  # as Trainer.step runs it
         c0 = time.process_time()
         t0 = time.perf_counter()
-        out = render(cam, *xs, cull=cull)
+        out = render(cam, *xs)
         dr.eval(out.features, out.alpha, out.depth, out.normal)
         dr.sync_thread()
         t1 = time.perf_counter()
@@ -125,13 +124,13 @@ def drjit_step(cam, xs, cots, cull: str, layout, gathers: str | None = None):
 
 
 def bench_drjit(cam, xs, cots, steps: int, variants):
-    """Per variant (label, cull mode, tile layout, gather lowering): medians of `steps` steps after 2 warm-up steps; the
+    """Per variant (label, tile layout, gather lowering): medians of `steps` steps after 2 warm-up steps; the
     variants alternate step by step (round robin), so a change of the machine's load hits all of them
     alike."""
     rec = {v[0]: [] for v in variants}
     for it in range(steps + 2):
-        for c, cull, lay, gat in variants:
-            r = drjit_step(cam, xs, cots, cull, lay, gat)
+        for c, lay, gat in variants:
+            r = drjit_step(cam, xs, cots, lay, gat)
             if it >= 2:  # warm-up: first step compiles, second may hit the disk cache
                 rec[c].append(r)
     res = {}
@@ -169,10 +168,8 @@ def main() -> None:
     ap.add_argument("--torch-steps", type=int, default=2, help="timed torch steps (0 = skip torch)")
     ap.add_argument("--torch-max-n", type=int, default=20000, help="skip the torch baseline above this N")
     ap.add_argument("--threads", type=int, default=0, help="Dr.Jit worker threads (0 = one per core)")
-    ap.add_argument("--cull", default="ellipse", help="comma-separated tile culling modes of bin_tiles, timed "
-                    "round robin in one run (e.g. rect,ellipse for a before/after ratio)")
     ap.add_argument("--layout", default="default", help="comma-separated tile layouts T/G/KF/KB or 'default', "
-                    "timed round robin with the cull modes (e.g. 8/1/16/16,default: the former 8x8 tiles vs now)")
+                    "timed round robin (e.g. 8/1/16/16,default: the former 8x8 tiles vs now)")
     ap.add_argument("--gathers", default=None, help="comma-separated LLVM gather lowerings (vector, scalar, auto), "
                     "timed round robin with the other variants (default: the process's, POLGS_LLVM_GATHERS)")
     ap.add_argument("--sizes", default=None, help="comma-separated N:res configurations (e.g. 20000:256,100000:512)")
@@ -184,7 +181,6 @@ def main() -> None:
     configs = [(20000, 256)] if args.quick else [(20000, 256), (20000, 512), (100000, 256), (100000, 512)]
     if args.sizes:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.sizes.split(",")]
-    culls = tuple(args.cull.split(","))
     layouts = [(t, parse_layout(t)) for t in args.layout.split(",")]
     gathers = [None] if args.gathers is None else args.gathers.split(",")
     bad = [g for g in gathers if g not in (None, *LT.MODES)]
@@ -192,14 +188,13 @@ def main() -> None:
         sys.exit(f"bench/raster.py: --gathers {args.gathers!r}: expected a comma-separated list of "
                  f"{', '.join(LT.MODES)}, on the LLVM backend")
 
-    def label(c, t, g):  # the parts that vary between variants
-        parts = [c] + ([t] if len(layouts) > 1 else []) + ([g] if len(gathers) > 1 else [])
-        return "@".join(parts)
+    def label(t, g):  # the parts that vary between variants
+        return "@".join(([t] if len(layouts) > 1 else []) + ([g] if len(gathers) > 1 else [])) or "default"
 
-    culls = tuple((label(c, t, g), c, lay, g) for c in culls for t, lay in layouts for g in gathers)
+    variants = tuple((label(t, g), lay, g) for t, lay in layouts for g in gathers)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
           f" gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
-    w = max(7, *(len(c[0]) for c in culls))
+    w = max(7, *(len(c[0]) for c in variants))
     print(f"{'N':>7} {'res':>5} {'variant':>{w}} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")
     for n, res in configs:
@@ -210,7 +205,7 @@ def main() -> None:
         cots_np = [rng.normal(size=(res, res, C)), rng.normal(size=(res, res)), rng.normal(size=(res, res)),
                    rng.normal(size=(res, res, 3))]
         cots = [m.TensorXf(c.astype(np.float32)) for c in cots_np]
-        results = bench_drjit(cam, xs, cots, args.steps, culls)
+        results = bench_drjit(cam, xs, cots, args.steps, variants)
         torch_t = None
         if args.torch_steps > 0 and n <= args.torch_max_n:
             torch_t = bench_torch(cam, arrs, cots_np, args.torch_steps)
@@ -220,11 +215,11 @@ def main() -> None:
                 tf, tb, ts = torch_t
                 line += f" | {tf:9.0f} {tb:9.0f} {ts:10.0f} {ts / s:7.1f}x"
             print(line, flush=True)
-        if len(culls) > 1:
-            base = results[culls[0][0]]
-            print("        ratios to " + culls[0][0] + ": " + ", ".join(
+        if len(variants) > 1:
+            base = results[variants[0][0]]
+            print("        ratios to " + variants[0][0] + ": " + ", ".join(
                 f"{c}: entries {r[6] / base[6]:.2f} fwd {r[0] / base[0]:.2f} bwd {r[1] / base[1]:.2f} "
-                f"step {r[2] / base[2]:.2f} cpu {r[4] / base[4]:.2f}" for c, r in results.items() if c != culls[0][0]),
+                f"step {r[2] / base[2]:.2f} cpu {r[4] / base[4]:.2f}" for c, r in results.items() if c != variants[0][0]),
                 flush=True)
     print(f"load_avg at end={os.getloadavg()[0]:.2f}. step = forward + backward wall time (median), min step =\n"
           "fastest step, cpu ms = process CPU time per step summed over threads (robust to other load),\n"

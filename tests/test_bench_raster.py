@@ -1,4 +1,4 @@
-"""bench/raster.py runs its variants (cull modes x tile layouts x gather lowerings) round robin and reports each."""
+"""bench/raster.py runs its variants (tile layouts x gather lowerings) round robin and reports each."""
 
 import os
 import subprocess
@@ -17,11 +17,11 @@ def test_layout_variants_are_timed_side_by_side():
              "--layout", "8/1/16/16,default")
     assert r.returncode == 0, r.stderr
     rows = [ln.split() for ln in r.stdout.splitlines() if ln.split()[:2] == ["300", "32"]]
-    assert [row[2] for row in rows] == ["ellipse@8/1/16/16", "ellipse@default"], r.stdout
+    assert [row[2] for row in rows] == ["8/1/16/16", "default"], r.stdout
     # the same surfels binned into 8x8 tiles and into the backend's tiles: at most as many entries with 8x8
     e8, ed = int(rows[0][3]), int(rows[1][3])
     assert 0 < e8 <= ed
-    assert "ratios to ellipse@8/1/16/16" in r.stdout
+    assert "ratios to 8/1/16/16" in r.stdout
 
 
 def test_bad_layout_is_one_clear_line():
@@ -34,9 +34,9 @@ def test_gather_variants_are_timed_side_by_side():
     r = _run("--sizes", "300:32", "--steps", "1", "--torch-steps", "0", "--threads", "1", "--gathers", "vector,scalar")
     assert r.returncode == 0, r.stderr
     rows = [ln.split() for ln in r.stdout.splitlines() if ln.split()[:2] == ["300", "32"]]
-    assert [row[2] for row in rows] == ["ellipse@vector", "ellipse@scalar"], r.stdout
+    assert [row[2] for row in rows] == ["vector", "scalar"], r.stdout
     assert rows[0][3] == rows[1][3] != "0"
-    assert "ratios to ellipse@vector" in r.stdout
+    assert "ratios to vector" in r.stdout
 
 
 def test_bad_gathers_is_one_clear_line():

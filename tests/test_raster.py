@@ -204,9 +204,15 @@ def test_project_matches_reference(backend):
     assert ((n * view).sum(1)[vis] < 0).all()
 
 
+def _square_pairs(xy, r, vis, rects) -> int:
+    """(tile, surfel) pairs of the square bound: visible surfels whose box [x - r, x + r] x [y - r, y + r]
+    meets a tile's rectangle of pixel centres (what binning without the ellipse test would list)."""
+    return sum(int((vis & (xy[:, 0] + r >= x0) & (xy[:, 0] - r <= x1) & (xy[:, 1] + r >= y0)
+                    & (xy[:, 1] - r <= y1)).sum()) for x0, x1, y0, y1 in rects)
+
+
 @pytest.mark.parametrize("layout", [None, (8, 1, 1, 1), (4, 4, 16, 16), (2, 8, 4, 4)])
-@pytest.mark.parametrize("cull", ["rect", "ellipse"])
-def test_bin_tiles_lists(backend, cull, layout, monkeypatch):
+def test_bin_tiles_lists(backend, layout, monkeypatch):
     """Brute-force lists for the backend's tile layout and others (row-major and grouped tile ids)."""
     from polgs.raster import _project
 
@@ -215,7 +221,7 @@ def test_bin_tiles_lists(backend, cull, layout, monkeypatch):
     cam, *arrs = random_scene(6, n=40, width=29, height=19)
     cp = camera_params(cam)
     proj = project(cp, *to_drjit(*arrs)[:4])
-    bins = bin_tiles(proj, cp, cull=cull)
+    bins = bin_tiles(proj, cp)
     ids, start, end = bins.ids.numpy(), bins.start.numpy(), bins.end.numpy()
     xy, r, vis = proj.xy.numpy().T, proj.radius.numpy(), proj.visible.numpy()
     a, b, c = np.asarray(proj.conic.numpy(), np.float64)
@@ -223,7 +229,7 @@ def test_bin_tiles_lists(backend, cull, layout, monkeypatch):
     z = proj.depth.numpy()
     T = bins.layout.tile
     assert bins.n_tiles_x == -(-29 // T) and bins.n_tiles_y == -(-19 // T) and len(ids) == bins.n_entries
-    n_hit, seen = 0, set()
+    n_hit, seen, rects = 0, set(), []
     for t in range(bins.n_tiles):
         lst = bins.order.numpy()[ids[start[t]:end[t]]]
         x0, x1, y0, y1 = bins.tile_rect(t)
@@ -232,61 +238,43 @@ def test_bin_tiles_lists(backend, cull, layout, monkeypatch):
             continue
         seen.add((x0, y0))
         x1, y1 = min(x1, cam.width - 1), min(y1, cam.height - 1)
-        if cull == "rect":  # brute force: visible surfels whose radius box meets the tile's pixel centres
-            hit = vis & (xy[:, 0] + r >= x0) & (xy[:, 0] - r <= x1) & (xy[:, 1] + r >= y0) & (xy[:, 1] - r <= y1)
-            assert set(lst.tolist()) == set(np.nonzero(hit)[0].tolist()), f"tile {t}"
-        else:
-            # every surfel with a pixel of alpha >= 1/255 in the tile is listed (float64, pixel by pixel) ...
-            py, px = np.mgrid[y0:y1 + 1, x0:x1 + 1].reshape(2, -1, 1)
-            dx, dy = xy[:, 0] - px, xy[:, 1] - py
-            q = a * dx * dx + 2 * b * dx * dy + c * dy * dy
-            hit = vis & (q <= t2).any(0)
-            assert set(np.nonzero(hit)[0].tolist()) <= set(lst.tolist()), f"tile {t} misses a contributor"
-            # ... and every listed one has its cut-off ellipse meet the tile (sampled 0.1 px finely)
-            sy, sx = np.mgrid[y0:y1 + 1e-9:0.1, x0:x1 + 1e-9:0.1].reshape(2, -1, 1)
-            dx, dy = xy[lst, 0] - sx, xy[lst, 1] - sy
-            qs = (a[lst] * dx * dx + 2 * b[lst] * dx * dy + c[lst] * dy * dy).min(0)
-            assert (qs <= t2[lst] * 1.01 + 0.05).all(), f"tile {t} lists a surfel whose ellipse misses it"
-            n_hit += hit.sum()
+        rects.append((x0, x1, y0, y1))
+        # every surfel with a pixel of alpha >= 1/255 in the tile is listed (float64, pixel by pixel) ...
+        py, px = np.mgrid[y0:y1 + 1, x0:x1 + 1].reshape(2, -1, 1)
+        dx, dy = xy[:, 0] - px, xy[:, 1] - py
+        q = a * dx * dx + 2 * b * dx * dy + c * dy * dy
+        hit = vis & (q <= t2).any(0)
+        assert set(np.nonzero(hit)[0].tolist()) <= set(lst.tolist()), f"tile {t} misses a contributor"
+        # ... and every listed one has its cut-off ellipse meet the tile (sampled 0.1 px finely)
+        sy, sx = np.mgrid[y0:y1 + 1e-9:0.1, x0:x1 + 1e-9:0.1].reshape(2, -1, 1)
+        dx, dy = xy[lst, 0] - sx, xy[lst, 1] - sy
+        qs = (a[lst] * dx * dx + 2 * b[lst] * dx * dy + c[lst] * dy * dy).min(0)
+        assert (qs <= t2[lst] * 1.01 + 0.05).all(), f"tile {t} lists a surfel whose ellipse misses it"
+        n_hit += hit.sum()
         assert len(lst) == len(set(lst.tolist()))
         assert (np.diff(z[lst]) >= 0).all(), f"tile {t} not depth sorted"
     assert len(seen) == bins.n_tiles_x * bins.n_tiles_y, "some tile of the image has no id"
-    if cull == "ellipse":
-        assert n_hit > 0
-        rect = bin_tiles(proj, cp, cull="rect")
-        assert bins.n_entries < rect.n_entries, "the ellipse test culled nothing on a scene of tilted surfels"
-    with pytest.raises(ValueError, match="cull"):
-        bin_tiles(proj, cp, cull="circle")
+    assert n_hit > 0
+    assert bins.n_entries < _square_pairs(xy, r, vis, rects), "the ellipse test culled nothing on tilted surfels"
 
 
 @pytest.mark.parametrize("seed", [0, 7])
-def test_culled_equals_unculled(backend, seed):
-    """Ellipse culling drops only (tile, surfel) pairs that no pixel uses: the images are bitwise the
-    ones of the square bound, the gradients equal up to float32 summation order; on elongated,
-    tilted surfels (the case the ellipse test is for) it drops a sizeable share of the pairs."""
-    scene = random_scene(seed, n=80, width=40, height=32, scale_px=5.0)
-    sc = list(scene)
-    sc[3] = sc[3] * np.array([1.0, 0.15])  # needle-like surfels
-    res = {}
-    m = B.ad()
-    rng = np.random.default_rng(seed)
-    cots = [m.TensorXf(rng.normal(size=s).astype(np.float32)) for s in ((32, 40, 3), (32, 40), (32, 40), (32, 40, 3))]
-    for cull in ("rect", "ellipse"):
-        xs = to_drjit(*sc[1:], grad=True)
-        out = render(sc[0], *xs, cull=cull)
-        loss = sum(dr.sum(c * o, axis=None) for c, o in zip(cots, (out.features, out.alpha, out.depth, out.normal)))
-        dr.backward(loss)
-        res[cull] = (_outputs(out), [dr.grad(x).numpy() for x in xs], out.meta.n_entries,
-                     out.meta.mean2d_grad_norm().numpy())
-    (fr, gr, er, dr_), (fe, ge, ee, de) = res["rect"], res["ellipse"]
-    for x, y in zip(fr, fe):
-        np.testing.assert_array_equal(x, y)
-    # gradients are summed with multi-threaded float atomics, whose order varies run to run (measured up to
-    # 3.7e-5 relative on one element under load): 1e-4, still far below any culling error
-    for x, y in zip(gr, ge):
-        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-6 * np.abs(x).max())
-    np.testing.assert_allclose(dr_, de, rtol=1e-4, atol=1e-6 * np.abs(dr_).max())
-    assert ee <= 0.85 * er, f"ellipse culling kept {ee} of {er} pairs"
+def test_ellipse_culling_keeps_every_contributor(backend, seed):
+    """On elongated, tilted surfels (the case the ellipse test is for) binning drops a sizeable share of
+    the square bound's (tile, surfel) pairs, and the images and gradients still match the float64
+    reference, which composites every surfel in every pixel."""
+    scene = list(random_scene(seed, n=80, width=40, height=32, scale_px=5.0))
+    scene[3] = scene[3] * np.array([1.0, 0.15])  # needle-like surfels
+    out, ref, grads = _vjp_both(scene, seed)
+    _compare_forward(out, ref)
+    for name, g, gr in grads:
+        rel = np.linalg.norm(g - gr) / max(np.linalg.norm(gr), 1e-12)
+        assert rel <= GRAD_TOL, f"{name}: relative VJP error {rel:.3g}"
+    bins, proj = out.meta.bins, out.meta.projected
+    rects = [bins.tile_rect(t) for t in range(bins.n_tiles)]
+    rects = [(x0, min(x1, 39), y0, min(y1, 31)) for x0, x1, y0, y1 in rects if x0 < 40 and y0 < 32]
+    square = _square_pairs(proj.xy.numpy().T, proj.radius.numpy(), proj.visible.numpy(), rects)
+    assert out.meta.n_entries <= 0.85 * square, f"ellipse culling kept {out.meta.n_entries} of {square} pairs"
 
 
 def test_stages_chain_equals_render(backend):

@@ -71,8 +71,7 @@ bucket compiles once). Keep parameters as Dr.Jit-owned arrays: arrays wrapping n
 unaligned, and Dr.Jit compiles alignment-specialized kernel variants for them.
 NaN/inf inputs raise ValueError; forward-mode AD (dr.forward) through the rasterizer is not
 implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units);
-``render(..., cull="ellipse")`` picks the tile culling of :func:`bin_tiles` ("rect": the older
-square around the screen radius; same images and gradients, more (tile, surfel) pairs).
+A tile lists a surfel only where its cut-off ellipse meets the tile (:func:`bin_tiles`).
 """
 
 from __future__ import annotations
@@ -257,7 +256,7 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
 
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
-           near: float = 0.2, cull: str = "ellipse", lowpass: float = LOWPASS, depth2: bool = False) -> RenderOutput:
+           near: float = 0.2, lowpass: float = LOWPASS, depth2: bool = False) -> RenderOutput:
     """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
     m = _b.ad()
     N, C = _validate(means, quats, scales, opacities, features)
@@ -274,7 +273,7 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
     # evaluate once: binning, packing and the AD graph all read these
     dr.eval(proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, proj.depth, proj.radius,
             proj.visible)
-    bins = bin_tiles(proj, cam, cull)
+    bins = bin_tiles(proj, cam)
     meta = RenderMeta(radii=proj.radius, visible=proj.visible, width=cam.width, height=cam.height,
                       n_entries=bins.n_entries, projected=proj, bins=bins, cam=cam)
     f, a, d, n, *d2 = rasterize(proj, bins, cam, features, background, meta, depth2)

@@ -9,7 +9,6 @@ import drjit as dr
 from .. import backend as _b
 from ._project import CameraParams, Projected, TileLayout
 
-CULL_MODES = ("ellipse", "rect")
 # The ellipse test runs in float32 like the kernels: widen its threshold by this relative and absolute
 # margin so that rounding can never drop a tile in which some pixel has alpha >= 1/255.
 CULL_REL_MARGIN = 1e-3
@@ -93,16 +92,13 @@ def _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, ty, cam):
     return c0, dr.select(meets, c1, c0)
 
 
-def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins:
+def bin_tiles(proj: Projected, cam: CameraParams) -> Bins:
     """Sort visible surfels by depth and emit one (tile, surfel) entry per overlapped tile.
 
-    cull="ellipse" (default): a tile gets the surfel only if the surfel's cut-off ellipse (where
-    opacity * G = 1/255, the projected conic) meets the rectangle of the tile's pixel centres, and the
-    candidate tiles are those of the ellipse's bounding box. cull="rect": every tile of the square
-    [x - r, x + r] x [y - r, y + r] (r = proj.radius, the circle around the ellipse). Both hold every
-    (tile, surfel) pair with a pixel of alpha >= 1/255, so the images and gradients are the same."""
-    if cull not in CULL_MODES:
-        raise ValueError(f"polgs.raster.bin_tiles: cull must be one of {CULL_MODES}, got {cull!r}")
+    A tile gets the surfel only if the surfel's cut-off ellipse (where opacity * G = 1/255, the projected
+    conic) meets the rectangle of the tile's pixel centres; the candidate tiles are those of the ellipse's
+    bounding box (docs/raster.md, "Tile culling"). Every (tile, surfel) pair with a pixel of
+    alpha >= 1/255 is listed."""
     m = _b.ad()
     U, Fl = m.UInt32, m.Float
     lay = cam.layout
@@ -115,23 +111,16 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     if N == 0:
         return empty
     x, y = dr.detach(proj.xy.x), dr.detach(proj.xy.y)
-    r = dr.detach(proj.radius)
     vis = proj.visible
-    ellipse = cull == "ellipse"
-    if ellipse:
-        a, b, c = dr.detach(proj.conic.x), dr.detach(proj.conic.y), dr.detach(proj.conic.z)
-        op = dr.detach(proj.opacity)
-        t2 = 2.0 * dr.log(dr.maximum(op * 255.0, 1.0)) * (1.0 + CULL_REL_MARGIN) + CULL_ABS_MARGIN
-        idet = 1.0 / dr.maximum(a * c - b * b, 1e-30)
-        rx, ry = dr.sqrt(t2 * c * idet), dr.sqrt(t2 * a * idet)  # bounding box of the ellipse
-    else:
-        rx = ry = r
+    a, b, c = dr.detach(proj.conic.x), dr.detach(proj.conic.y), dr.detach(proj.conic.z)
+    op = dr.detach(proj.opacity)
+    t2 = 2.0 * dr.log(dr.maximum(op * 255.0, 1.0)) * (1.0 + CULL_REL_MARGIN) + CULL_ABS_MARGIN
+    idet = 1.0 / dr.maximum(a * c - b * b, 1e-30)
+    rx, ry = dr.sqrt(t2 * c * idet), dr.sqrt(t2 * a * idet)  # bounding box of the ellipse
     # the candidate tiles: those of the bounding box
     tx0, tx1 = _tile_span(x - rx, x + rx, TILE, Fl(cam.ntx))
     ty0, ty1 = _tile_span(y - ry, y + ry, TILE, Fl(U(cam.H + (TILE - 1)) // TILE))
     vis = vis & (tx1 > tx0) & (ty1 > ty0)
-    wdt = dr.select(vis, tx1 - tx0, 0)
-    n_rect = dr.select(vis, wdt * (ty1 - ty0), 0)
     key = dr.select(vis, dr.detach(proj.depth), dr.inf)
     order = dr.argsort(key)
     rank = dr.arange(U, N)
@@ -139,24 +128,18 @@ def bin_tiles(proj: Projected, cam: CameraParams, cull: str = "ellipse") -> Bins
     dr.scatter(rank_of, rank, order)
 
     # Row by row through the candidate rows, the tile columns [c0, c1) each row gets.
-    if ellipse:
-        det = a * c - b * b
+    det = a * c - b * b
 
-        def span(cy):
-            return _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, cy, cam)
-    else:
-        def span(cy):
-            return U(tx0), U(tx1)
+    def span(cy):
+        return _ellipse_row_span(x, y, a, b, c, t2, det, rx, ry, cy, cam)
 
     nrows = dr.select(vis, ty1 - ty0, 0)
-    if ellipse:
-        def count_body(cy, k):
-            c0, c1 = span(cy)
-            return cy + 1, k + (c1 - c0)
 
-        _, cnt = dr.while_loop(state=(U(ty0), dr.zeros(U, N)), cond=lambda cy, k: cy < ty0 + nrows, body=count_body)
-    else:
-        cnt = n_rect
+    def count_body(cy, k):
+        c0, c1 = span(cy)
+        return cy + 1, k + (c1 - c0)
+
+    _, cnt = dr.while_loop(state=(U(ty0), dr.zeros(U, N)), cond=lambda cy, k: cy < ty0 + nrows, body=count_body)
     cnt_s = dr.gather(U, cnt, order)
     offs_s = dr.prefix_sum(cnt_s)
     total = dr.sum(cnt_s)
