@@ -21,7 +21,7 @@ Official PolGS code (gaussian_renderer/__init__.py, utils/polarization_utils.py)
   normal through the reflected direction), so the Stokes loss only moves geometry through the
   Fresnel/angle factors: `detach_pol_colors=True` reproduces that. s0 keeps full gradients.
 - The specular term (s0 included) is zeroed where n.o <= 1e-7 (`clip_spec=True`):
-  `clip_backfacing=True` (default) zeroes it where n.o <= 0.
+  here it is always zeroed where n.o <= 0.
 - Their frame is built from world z (x_o = normalize(-o_y, o_x, 0), y_o = x_o x o) and their
   phi_o = atan2(-n.x_o, n.y_o); with their signed T-/T+ < 0 this is the same physics as here, but
   breaks for cameras looking along world z. Here the frame is the dataset's (camera up vector).
@@ -103,7 +103,6 @@ def shade(
     eta: float = 1.5,
     detach_pol_colors: bool = False,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ) -> Shading:
     """The PolGS pBRDF in the dataset frame; see `render_stokes` for the options."""
     import drjit as dr
@@ -116,8 +115,7 @@ def shade(
         w_d, w_s = t_plus, r_plus
     else:
         w_d, w_s = 1.0, 1.0
-    if clip_backfacing:
-        w_s = dr.select(cos_theta > 0.0, w_s, 0.0)
+    w_s = dr.select(cos_theta > 0.0, w_s, 0.0)  # no specular lobe where n.o <= 0 (official)
     C = diffuse * w_d
     L = specular * w_s
     Cp = dr.detach(C) if detach_pol_colors else C
@@ -138,7 +136,6 @@ def render_stokes(
     eta: float = 1.5,
     detach_pol_colors: bool = False,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ):
     """Stokes (s0, s1, s2), each Array3f [N] (RGB), of the PolGS pBRDF in the dataset frame.
 
@@ -146,10 +143,10 @@ def render_stokes(
     then moves only geometry). fresnel_weights: s0 weights T+ (diffuse) and R+ (specular) instead of
     1 (official: absorbed, False); then `specular` is the incident radiance E along the mirror
     direction and the same Fresnel terms weight s1/s2 (the physically based lobe, docs/method.md).
-    clip_backfacing: zero the specular term where n.o <= 0 (official).
+    The specular term is zero where n.o <= 0 (official).
     """
     sh = shade(normal, ray_d, up, diffuse, specular, eta=eta, detach_pol_colors=detach_pol_colors,
-               fresnel_weights=fresnel_weights, clip_backfacing=clip_backfacing)
+               fresnel_weights=fresnel_weights)
     return sh.s0, sh.s1, sh.s2
 
 
@@ -192,7 +189,6 @@ def render_stokes_reference(
     *,
     eta: float = 1.5,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Obviously-correct float64 numpy twin of `render_stokes` (explicit atan2/acos), for tests.
 
@@ -216,8 +212,7 @@ def render_stokes_reference(
         R_perp, R_par, _, _ = F.fresnel(np.cos(theta), eta)
         Rp = 0.5 * (R_perp + R_par)
         C, L = C * (1 - Rp), L * Rp
-    if clip_backfacing:
-        L = L * (cos_t > 0)
+    L = L * (cos_t > 0)
     s0 = C + L
     s1 = (C * rd * np.cos(2 * phi) - L * rs * np.cos(2 * phi)) * has_phi
     s2 = (C * rd * np.sin(2 * phi) - L * rs * np.sin(2 * phi)) * has_phi
