@@ -48,7 +48,7 @@ def _np_ns() -> SimpleNamespace:
 
 
 def _dr_ns() -> SimpleNamespace:
-    import drjit as dr
+    import drjit as dr  # here, not above: polgs.camera (polsynth's and the readers' import path) uses this module
 
     return SimpleNamespace(
         **{k: getattr(dr, k) for k in _SAME_NAME},

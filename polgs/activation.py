@@ -20,7 +20,7 @@ SH_C0 = 0.28209479177387814  # the zero-order real spherical harmonic, 1 / (2 sq
 
 def sigmoid(x):
     """Logistic function 1 / (1 + exp(-x)) of a Dr.Jit array."""
-    import drjit as dr
+    import drjit as dr  # here, not above: polsynth and the interop readers import this module without Dr.Jit
 
     return dr.rcp(1.0 + dr.exp(-x))
 

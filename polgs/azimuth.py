@@ -22,9 +22,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import drjit as dr
 import numpy as np
 
 from . import backend
+from ._xp import safe_normalize
 from .camera import stokes_frame
 
 DOP_FULL = 0.1  # DoP at which a pixel's AoP gets full confidence
@@ -74,8 +76,6 @@ def azimuth_error(n, e, e_perp, branch: str = "min", specular_dominant=None):
     """Per-pixel error (Float [N]) of unit normals n (Array3f [N]) against the AoP directions e, e⊥.
 
     branch "min" | "specular" | "pbrdf" (then `specular_dominant`, a Bool [N], picks the specular branch)."""
-    import drjit as dr
-
     es = dr.square(dr.dot(n, e))  # zero when the AoP is the specular one
     ed = dr.square(dr.dot(n, e_perp))  # zero when the AoP is the diffuse one
     if branch == "min":
@@ -91,10 +91,6 @@ def azimuth_error(n, e, e_perp, branch: str = "min", specular_dominant=None):
 
 def azimuth_loss(normal, target: AopTarget, branch: str = "min", specular_dominant=None):
     """Σ w · azimuth_error / Σ w for a rendered normal (Array3f [H*W], any length; normalized here)."""
-    import drjit as dr
-
-    from ._xp import safe_normalize
-
     if target.weight_sum <= 0:
         return dr.zeros(type(target.weight), 1)
     err = azimuth_error(safe_normalize(normal), target.e, target.e_perp, branch, specular_dominant)

@@ -13,6 +13,8 @@ import os
 from types import ModuleType
 from typing import Literal
 
+import drjit as dr
+
 Backend = Literal["llvm", "cuda"]
 
 _current: Backend | None = None
@@ -71,8 +73,6 @@ def _init_llvm() -> None:
 def set_backend(name: Backend | Literal["auto"] = "auto") -> Backend:
     """Choose the backend for everything polgs builds from now on; returns the one chosen."""
     global _current
-    import drjit as dr
-
     if name == "auto":
         name = "cuda" if _cuda_available() else "llvm"
     if name == "llvm":
@@ -97,8 +97,6 @@ def set_backend(name: Backend | Literal["auto"] = "auto") -> Backend:
 def _cuda_available() -> bool:
     if ctypes.util.find_library("cuda") is None and not os.path.exists("/usr/lib/x86_64-linux-gnu/libcuda.so.1"):
         return False
-    import drjit as dr
-
     try:
         return bool(dr.has_backend(dr.JitBackend.CUDA))
     except Exception:
@@ -120,8 +118,6 @@ def ad() -> ModuleType:
 
 def jit_backend():
     """The dr.JitBackend enum member of the current backend."""
-    import drjit as dr
-
     return dr.JitBackend.CUDA if backend() == "cuda" else dr.JitBackend.LLVM
 
 

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import drjit as dr
 import numpy as np
 
 from polgs._xp import array_module, is_drjit, xp
@@ -87,8 +88,6 @@ def reflect(d, n):
     numpy arrays [..., 3] or Dr.Jit 3-vectors.
     """
     if is_drjit(d, n):
-        import drjit as dr
-
         return d - 2.0 * dr.dot(d, n) * n
     d = np.asarray(d, np.float64)
     n = np.asarray(n, np.float64)
@@ -204,8 +203,6 @@ def activate(raw, activation: Activation):
     if activation == "none":
         return raw
     if is_drjit(raw):
-        import drjit as dr
-
         return dr.exp(raw) if activation == "exp" else sigmoid(raw)
     return np.exp(raw) if activation == "exp" else expit(raw)
 
@@ -300,8 +297,6 @@ class EnvironmentCubemap:
 
         convention as in `from_latlong` (default: polgs.latlong, the layout of every envmap.exr we write).
         """
-        import drjit as dr
-
         width = 2 * height if width is None else width
         directions, _ = _latlong_layout(convention, to_world)
         d = directions(height, width).reshape(-1, 3)
@@ -322,8 +317,6 @@ class EnvironmentCubemap:
         values: flat texel values of one level (default: the raw texels); tables: that level's
         `_pad_tables` (default: the base level's).
         """
-        import drjit as dr
-
         values = self.texels if values is None else values
         idx, w, corner = self._pad if tables is None else tables
         g0 = dr.gather(self._Float, values, idx[0])
@@ -355,8 +348,6 @@ class EnvironmentCubemap:
         Level 0 is the activated texels; level k + 1 is the 2x2 box mean of level k (mip_child_tables).
         Filtering happens on radiance (after the activation), so a coarse level keeps the mean radiance.
         """
-        import drjit as dr
-
         sizes, children, pads, _, _ = self._mip_tables()
         level = activate(self.texels, self.activation)
         out = [self.padded(level, pads[0])]
@@ -370,8 +361,6 @@ class EnvironmentCubemap:
     def _bilinear(self, tex, dirs, size, offset):
         """Seamless bilinear lookup in padded faces of size `size` (an int, or Float [N] per direction) starting
         at texel `offset` (likewise): the raw interpolated values, no activation."""
-        import drjit as dr
-
         m = self._m
         face, s, t = dir_to_face_st(dirs[0], dirs[1], dirs[2])
         u = (s + 1.0) * (0.5 * size) + 0.5  # + 1 (border) - 0.5 (texel centre)
@@ -396,8 +385,6 @@ class EnvironmentCubemap:
         texels, the directions and the level. Level 0 is bilinear on the activated texels (`lookup`
         interpolates before the activation, so the two differ slightly at level 0).
         """
-        import drjit as dr
-
         m = self._m
         _, _, _, offsets, sizes = self._mip_tables()
         L = self.n_levels
@@ -463,8 +450,6 @@ class EnvironmentCubemap:
 
     def _leaf(self, values: np.ndarray):
         """Flat host values as the texels' Dr.Jit type, an AD leaf (the texels are trained)."""
-        import drjit as dr
-
         t = self._Float(values)
         dr.enable_grad(t)
         return t

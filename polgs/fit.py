@@ -25,6 +25,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend, divergence, llvm_target
+from ._xp import safe_normalize
 from .atomic import save_npz_atomic
 from .checkpoint import CheckpointError, checkpoint_states, open_checkpoint, pack_checkpoint
 from .config import FitConfig
@@ -33,6 +34,7 @@ from .fingerprint import fingerprint_views
 from .init_hull import HullInit, hull_points
 from .model import GROUPS, SurfelModel
 from .optim import Adam, update_params
+from .pbrdf import shade
 from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
 
@@ -110,9 +112,6 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
 
     (Shading only the covered pixels, alpha > 0 compacted, was tried: on a trained blob at 256² it saved
     0.5 ms of ~11 ms, within the noise, for a host sync per step; docs/bench.md.)"""
-    from ._xp import safe_normalize
-    from .pbrdf import shade
-
     m = backend.ad()
     C, roughness = pixel_features(features, alpha, cfg.roughness)
     if spec_on:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import drjit as dr
 import numpy as np
 
 from ._xp import array_module, safe_normalize
@@ -30,8 +31,6 @@ def _float_type(t):
 
 def _coords(m, H: int, W: int, C: int):
     """Per-element (flat index, x, y) as Int32 arrays for an [H, W, C] image."""
-    import drjit as dr
-
     idx = dr.arange(m.Int32, H * W * C)
     x = (idx // C) % W
     y = idx // (C * W)
@@ -39,8 +38,6 @@ def _coords(m, H: int, W: int, C: int):
 
 def shifted(src, H, W, C, dy: int, dx: int, mode: Literal["zero", "replicate"] = "zero"):
     """src [H*W*C] flat, value at (y + dy, x + dx); zero (or the clamped border value) outside."""
-    import drjit as dr
-
     m = array_module(src)
     idx, x, y = _coords(m, H, W, C)
     xs, ys = x + dx, y + dy
@@ -56,8 +53,6 @@ def shifted(src, H, W, C, dy: int, dx: int, mode: Literal["zero", "replicate"] =
 
 def pixel_broadcast(mask, H, W, C):
     """mask TensorXf [H, W, 1] or [H, W, C] -> flat [H*W*C]."""
-    import drjit as dr
-
     if mask.shape[0] != H or mask.shape[1] != W or mask.shape[2] not in (1, C):
         raise ValueError(f"mask shape {mask.shape} does not fit an image [{H}, {W}, {C}]")
     if mask.shape[2] == C:
@@ -86,8 +81,6 @@ def blur_pass(src, H, W, C, taps, axis: int):
 def blur_many(srcs, H, W, C, taps):
     """Zero-padded separable blur of several flat [H*W*C] arrays: one kernel per pass for all of them
     (the vertical pass is left unevaluated, to fuse with what uses it)."""
-    import drjit as dr
-
     hs = [blur_pass(s, H, W, C, taps, axis=1) for s in srcs]
     dr.eval(*hs)
     return [blur_pass(h, H, W, C, taps, axis=0) for h in hs]
@@ -105,8 +98,6 @@ class SSIMTarget:
     """A fixed SSIM target image y (TensorXf [H, W, C]) with its blurred mean and second moment."""
 
     def __init__(self, gt, size: int = 11, sigma: float = 1.5):
-        import drjit as dr
-
         self.H, self.W, self.C = shape3(gt, "gt")
         self.taps = tuple(float(t) for t in gaussian_window(size, sigma))
         y = dr.detach(gt.array)
@@ -115,8 +106,6 @@ class SSIMTarget:
         dr.eval(self.mu, self.e2)
 
 def _make_fused_ssim_op():
-    import drjit as dr
-
     class _FusedSSIM(dr.CustomOp):
         def eval(self, x, tgt):
             self.x, self.tgt = x, tgt
@@ -164,8 +153,6 @@ _SSIM_OP = None
 
 def ssim_fused(pred, target: SSIMTarget):
     """Mean SSIM of TensorXf [H, W, C] `pred` against a fixed `target` (equal to `ssim(pred, gt)`)."""
-    import drjit as dr
-
     global _SSIM_OP
     H, W, C = shape3(pred, "pred")
     if (H, W, C) != (target.H, target.W, target.C):
@@ -186,8 +173,6 @@ def _vtype(x):
 
 def split3(img):
     """TensorXf [H, W, 3] -> Array3f [H*W] via one strided gather per component."""
-    import drjit as dr
-
     H, W, C = shape3(img, "image")
     if C != 3:
         raise ValueError(f"expected [H, W, 3], got {img.shape}")
@@ -231,8 +216,6 @@ def _pixel_rays(V, H: int, W: int, K_bytes: bytes, kind: str):
     return r
 
 def mask_flat(mask, H, W, like):
-    import drjit as dr
-
     if mask is None:
         return dr.full(_float_type(like), 1.0, H * W)
     if tuple(mask.shape) != (H, W, 1):
@@ -240,8 +223,6 @@ def mask_flat(mask, H, W, like):
     return mask.array
 
 def normals_from_depth(depth, K, mask, kind):
-    import drjit as dr
-
     H, W, _ = shape3(depth, "depth")
     P = _backproject(depth, K, kind)
     mf = mask_flat(mask, H, W, depth)
@@ -256,8 +237,6 @@ def normals_from_depth(depth, K, mask, kind):
 
 
 def normal_field(normal, world_to_camera):
-    import drjit as dr
-
     n = split3(normal)
     if world_to_camera is not None:
         R = np.asarray(world_to_camera, np.float64)[:3, :3]

@@ -31,6 +31,8 @@ import ctypes
 import os
 import time
 
+import drjit as dr
+
 MODES = ("auto", "vector", "scalar")
 ENV = "POLGS_LLVM_GATHERS"
 SCALAR_FEATURE = "+prefer-no-gather"
@@ -47,8 +49,6 @@ class _Core:
     def __init__(self):
         self.ok = False
         try:
-            import drjit as dr
-
             lib = ctypes.CDLL(os.path.join(os.path.dirname(dr.__file__), "libdrjit-core.so"))
             f = {k: getattr(lib, v) for k, v in self.NAMES.items()}
         except (OSError, AttributeError):
@@ -93,8 +93,6 @@ def available() -> bool:
     """True when this Dr.Jit exposes the target functions and the LLVM backend targets x86."""
     global _core, _base
     if _core is None:
-        import drjit as dr
-
         _core = _Core()
         if _core.ok and dr.has_backend(dr.JitBackend.LLVM):
             from drjit.llvm import UInt32
@@ -111,7 +109,6 @@ def choose(t_vector: float, t_scalar: float) -> str:
 
 def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
     """(vector, scalar) seconds of one kernel gathering n random 32-bit values, best of reps each."""
-    import drjit as dr
     import numpy as np
     from drjit.llvm import UInt32
 

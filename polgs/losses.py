@@ -49,6 +49,7 @@ from __future__ import annotations
 
 from typing import Literal
 
+import drjit as dr
 import numpy as np
 
 from ._xp import TINY
@@ -58,16 +59,12 @@ Denominator = Literal["all", "mask"]
 
 
 def _mean(x):
-    import drjit as dr
-
     return dr.mean(x, axis=None)
 
 
 # ---------------------------------------------------------------------------------- simple terms
 def l1(pred, gt):
     """mean |pred - gt| over all elements; pred, gt TensorXf of equal shape."""
-    import drjit as dr
-
     if tuple(pred.shape) != tuple(gt.shape):
         raise ValueError(f"l1: shapes differ {pred.shape} vs {gt.shape}")
     return _mean(dr.abs(pred.array - gt.array))
@@ -77,8 +74,6 @@ def masked_l1(pred, gt, mask=None, denominator: Denominator = "all"):
 
     denominator "all": sum(mask |d|) / (H W C) (official normalization); "mask": / sum(mask) C.
     """
-    import drjit as dr
-
     H, W, C = shape3(pred, "pred")
     if tuple(pred.shape) != tuple(gt.shape):
         raise ValueError(f"masked_l1: shapes differ {pred.shape} vs {gt.shape}")
@@ -100,8 +95,6 @@ def normalized_stokes_loss(s1, s2, gt_s1, gt_s2, gt_s0, mask, s0_floor: float = 
     On objects whose polarized parts are ~1/30 of s0 the plain L1 is noise in the total; dividing by the
     GT s0 compares s1/s0, s2/s0 (DoP cos 2·AoP, DoP sin 2·AoP) without the 0/0 of a predicted s0 near zero.
     All TensorXf [H, W, 3] except mask [H, W, 1]."""
-    import drjit as dr
-
     H, W, C = shape3(s1, "s1")
     w = pixel_broadcast(mask, H, W, C) / dr.maximum(gt_s0.array, s0_floor)
     d = dr.abs(s1.array - gt_s1.array) + dr.abs(s2.array - gt_s2.array)
@@ -110,15 +103,11 @@ def normalized_stokes_loss(s1, s2, gt_s1, gt_s2, gt_s0, mask, s0_floor: float = 
 def alpha_bce(alpha, mask, eps: float = 1e-4):
     """Binary cross-entropy of the rendered alpha (Float [H*W]) against the undilated GT mask (Float [H*W]),
     mean over pixels: unlike the dilated mask term it also empties the narrow gaps between thin parts."""
-    import drjit as dr
-
     a = dr.clip(alpha, eps, 1.0 - eps)
     return -_mean(mask * dr.log(a) + (1.0 - mask) * dr.log(1.0 - a))
 
 def visibility_mask(opacity, threshold: float = 1e-5):
     """Detached {0, 1} mask [H, W, 1] of pixels with rendered opacity > threshold (official 1e-5)."""
-    import drjit as dr
-
     a = dr.detach(opacity.array)
     return type(opacity)(dr.select(a > threshold, 1.0, 0.0), shape=tuple(opacity.shape))
 
@@ -134,8 +123,6 @@ def depth_normal_loss(
     denominator: Denominator = "all",
 ):
     """Depth-normal consistency: sum over valid pixels of (1 - n . n_depth), / H W or / #valid."""
-    import drjit as dr
-
     H, W, _ = shape3(depth, "depth")
     nd = normals_from_depth(depth, K, mask, kind)
     n = normal_field(normal, world_to_camera)
@@ -150,8 +137,6 @@ def curvature_loss(normal, mask=None, world_to_camera=None, denominator: Denomin
 
     normal: TensorXf [H, W, 3] (normalized here), mask [H, W, 1]; replicate padding at borders.
     """
-    import drjit as dr
-
     H, W, _ = shape3(normal, "normal")
     n = normal_field(normal, world_to_camera)
     mf = mask_flat(mask, H, W, normal)
@@ -172,8 +157,6 @@ def opacity_loss(opacity):
     opacity: Float [N] (activated). w = 1 on (0.2, 0.8], 0.01 on (0.01, 0.2] and (0.8, 0.99], else 0:
     pushes mid opacities to 0 or 1. Official weight 0.01.
     """
-    import drjit as dr
-
     a = opacity
     w = dr.select((a > 0.2) & (a <= 0.8), 1.0, dr.select(((a > 0.01) & (a <= 0.2)) | ((a > 0.8) & (a <= 0.99)), 0.01, 0.0))
     return _mean(dr.exp(-20.0 * (a - 0.5) * (a - 0.5)) * w)
@@ -184,8 +167,6 @@ def opacity_entropy_loss(opacity, eps: float = 1e-6):
     activated, clamped to [eps, 1 - eps]). Its gradient ln((1 - a) / a) pushes every opacity below ½ toward
     0 and every one above toward 1, so a stack of translucent layers that the photometric terms need to
     sum to an opaque surface concentrates onto fewer, opaque surfels (docs/roundtrip.md, "Depth bias")."""
-    import drjit as dr
-
     a = dr.clip(opacity, eps, 1.0 - eps)
     return _mean(-(a * dr.log(a) + (1.0 - a) * dr.log(1.0 - a)))
 
@@ -197,8 +178,6 @@ def depth_distortion_loss(alpha, depth, depth2, focal):
     (z̄ / focal)² at the pixel's expected depth z̄ = depth / alpha (detached), mean over all pixels. Zero
     when every ray's weight sits at one depth; a stack of translucent layers spread over k footprints
     costs ~alpha² k² / 4 (docs/roundtrip.md, "Depth bias")."""
-    import drjit as dr
-
     zbar = dr.detach(depth / dr.maximum(alpha, 1e-4))
     var = dr.maximum(alpha * depth2 - depth * depth, 0.0)
     return _mean(var * (focal * focal) / dr.maximum(zbar * zbar, 1e-4))

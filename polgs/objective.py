@@ -6,6 +6,8 @@ windowed terms.
 
 from __future__ import annotations
 
+import drjit as dr
+
 from .imageops import SSIMTarget, array_module, ssim_fused
 from .losses import (alpha_bce, curvature_loss, depth_distortion_loss, depth_normal_loss, l1, normalized_stokes_loss,
                      opacity_entropy_loss, opacity_loss, stokes_loss, visibility_mask)
@@ -21,8 +23,6 @@ def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, s
     alpha: TensorXf [H, W] (depth alpha-weighted, as rendered); ssim_target: the SSIMTarget of gt0's crop
     (built here when None; the trainer keeps one per view). A term whose weight is 0 is left out.
     """
-    import drjit as dr
-
     m = array_module(s0)
     T = m.TensorXf
     H, W = alpha.shape[0], alpha.shape[1]
@@ -61,8 +61,6 @@ def objective(cfg, it: int, r, dv, aop_target=None):
     azimuth loss); mask_bce; mask (the official dilated-mask term, tests/loss_reference.py `mask_loss`, with
     the dilation precomputed per view); opacity. Terms with weight 0 are left out.
     """
-    import drjit as dr
-
     out = r.raster
     terms = windowed_losses(cfg, it, r.s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
                             dv.ssim_target)

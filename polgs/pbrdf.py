@@ -35,6 +35,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import drjit as dr
 import numpy as np
 
 from polgs import fresnel as F
@@ -44,16 +45,12 @@ from polgs.camera import stokes_frame
 
 # ---------------------------------------------------------------------------------- Dr.Jit kernels
 def _vec_type(x):
-    import drjit as dr
-
     if not dr.is_array_v(x) or dr.size_v(x) != 3:
         raise TypeError(f"expected a Dr.Jit 3-vector array (e.g. Array3f), got {type(x).__name__}")
     return type(x)
 
 
 def _as_vec(v, T):
-    import drjit as dr
-
     if dr.is_array_v(v):
         return v
     v = np.asarray(v, dtype=np.float64).reshape(3)
@@ -66,8 +63,6 @@ def polarization_factors(normal, ray_d, up, eta: float = 1.5):
     Returns (cos_theta, cos2phi, sin2phi, rho_d, rho_s), each a Float [N]; cos_theta = n.o is not
     clamped (negative for back-facing normals), the rho's use max(cos_theta, 0).
     """
-    import drjit as dr
-
     n = safe_normalize(normal)
     d = safe_normalize(ray_d)
     x_m, y_m = stokes_frame(d, _as_vec(up, _vec_type(d)))
@@ -105,8 +100,6 @@ def shade(
     fresnel_weights: bool = False,
 ) -> Shading:
     """The PolGS pBRDF in the dataset frame; see `render_stokes` for the options."""
-    import drjit as dr
-
     T = _vec_type(normal)
     up = _as_vec(up, T)
     cos_theta, c2, s2, rho_d, rho_s = polarization_factors(normal, ray_d, up, eta)
@@ -153,8 +146,6 @@ def render_stokes(
 # ------------------------------------------------------------------------------ image conveniences
 def image_to_vec3(img):
     """TensorXf [H, W, 3] -> Array3f [H*W] (row-major pixels), differentiable."""
-    import drjit as dr
-
     if len(img.shape) != 3 or img.shape[2] != 3:
         raise ValueError(f"expected an image tensor [H, W, 3], got shape {img.shape}")
     m = array_module(img)
@@ -164,8 +155,6 @@ def image_to_vec3(img):
 
 def vec3_to_image(v, height: int, width: int):
     """Array3f [H*W] -> TensorXf [H, W, 3], differentiable."""
-    import drjit as dr
-
     m = array_module(v)
     Tn = m.TensorXf64 if "64" in type(v).__name__ else m.TensorXf
     return Tn(dr.ravel(v), shape=(height, width, 3))
