@@ -23,3 +23,13 @@ def test_no_test_tools_imported():
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_polsynth_and_the_readers_load_without_drjit():
+    """`polsynth --help`, the suite and the dataset readers do not start Dr.Jit: the modules on their import
+    path (polgs.camera, polgs._xp, polgs.activation, polgs.executor) import it inside functions."""
+    code = ("import sys\n"
+            "import polgs, polgs.interop, polgs.interop.outputs, polgs.executor, polsynth.cli, polsynth.suite\n"
+            "sys.exit(1 if 'drjit' in sys.modules else 0)\n")
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True)
+    assert r.returncode == 0, "importing them loaded drjit" + r.stderr
