@@ -76,6 +76,10 @@ class SurfelModel:
         return dr.width(self.params["opacity_logit"])
 
     def load_host(self, host: dict[str, np.ndarray]) -> None:
+        """Every group from host arrays (ValueError when one is missing, of another length, or not finite)."""
+        missing = [k for k in GROUPS if k not in host]
+        if missing:
+            raise ValueError(f"the surfel state lacks {', '.join(missing)}")
         n = None
         for k, rows in GROUPS.items():
             a = np.asarray(host[k], np.float32).reshape(-1, rows)
@@ -103,10 +107,7 @@ class SurfelModel:
         return self.to_host()
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
-        """Replace every group (ValueError when one is missing, of another length, or not finite)."""
-        missing = [k for k in GROUPS if k not in state]
-        if missing:
-            raise ValueError(f"the surfel state lacks {', '.join(missing)}")
+        """Replace every group (load_host's ValueErrors)."""
         self.load_host(state)
 
     def activated(self) -> Activated:

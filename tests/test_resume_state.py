@@ -107,7 +107,7 @@ def test_a_checkpoint_of_polgs_0_1_is_refused_in_one_line(sphere, tmp_path, rest
     with pytest.raises(CheckpointError, match=f"{ck} is a version 1 checkpoint .*older polgs.*version 2 only"):
         Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
     save_npz_atomic(ck, {k: v for k, v in data.items() if "roughness_logit" not in k})
-    with pytest.raises(CheckpointError, match=f"{ck} does not fit this fit .*roughness_logit"):
+    with pytest.raises(CheckpointError, match=f"{ck} does not fit this fit .*lacks roughness_logit"):
         Trainer(sphere, tmp_path / "run", cfg(resume=True), progress=False)
 
 

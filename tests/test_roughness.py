@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from polgs.config import FitConfig
 from polgs.fit import Trainer
@@ -51,8 +52,10 @@ def test_without_the_flag_roughness_has_no_effect(sphere, tmp_path, restore_thre
     np.testing.assert_allclose(_rough(tr), ROUGHNESS_INIT, rtol=1e-5)  # no gradient reached it
 
 
-def test_models_without_roughness_get_the_default():
+def test_models_without_roughness_are_refused():
     m = SurfelModel.from_points(np.zeros((3, 3)), np.tile([0, 0, 1.0], (3, 1)), 0.1)
+    np.testing.assert_allclose(m.host_activated()["roughness"], ROUGHNESS_INIT, rtol=1e-5)
     h = m.to_host()
-    del h["roughness_logit"]  # a run folder written before the roughness existed
-    np.testing.assert_allclose(SurfelModel(h).host_activated()["roughness"], ROUGHNESS_INIT, rtol=1e-5)
+    del h["roughness_logit"]  # a state written before the roughness existed: no default filled in
+    with pytest.raises(ValueError, match="the surfel state lacks roughness_logit"):
+        SurfelModel(h)
