@@ -1,4 +1,5 @@
-"""Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways.
+"""Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways;
+`writable_folder`, the one check that a folder can be written before anything goes into it.
 
 A crash or a kill never leaves a half-written file that a resumed run would take for finished.
 """
@@ -9,6 +10,8 @@ import os
 import tempfile
 from pathlib import Path
 from typing import Callable
+
+from .commandline import one_line
 
 
 def _umask() -> int:
@@ -41,6 +44,20 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> None
     finally:
         if tmp.exists():
             tmp.unlink()
+
+
+def writable_folder(folder: str | os.PathLike, error: type[Exception] = OSError, what: str = "output folder") -> Path:
+    """Create `folder` (and its parents) and prove it writable by writing and removing a probe file;
+    error("cannot write to WHAT FOLDER: REASON") when it cannot be (read-only, a file in the way, ...)."""
+    folder = Path(folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise error(f"cannot write to {what} {folder}: {e.strerror or e}") from None
+    return folder
 
 
 def save_json_atomic(path: str | os.PathLike, data) -> None:
@@ -121,7 +138,7 @@ def read_json_object(path: str | os.PathLike, error: type[Exception] = ValueErro
     except FileNotFoundError:
         raise error(f"missing file {path}") from None
     except (OSError, json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise error(f"{path} is not valid JSON ({' '.join(str(getattr(e, 'strerror', None) or e).split())})") from None
+        raise error(f"{path} is not valid JSON ({one_line(getattr(e, 'strerror', None) or e)})") from None
     if not isinstance(data, dict):
         raise error(f"{path} must hold a JSON object, got a {type(data).__name__}")
     return data

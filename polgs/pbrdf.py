@@ -21,7 +21,7 @@ Official PolGS code (gaussian_renderer/__init__.py, utils/polarization_utils.py)
   normal through the reflected direction), so the Stokes loss only moves geometry through the
   Fresnel/angle factors: `detach_pol_colors=True` reproduces that. s0 keeps full gradients.
 - The specular term (s0 included) is zeroed where n.o <= 1e-7 (`clip_spec=True`):
-  `clip_backfacing=True` (default) zeroes it where n.o <= 0.
+  here it is always zeroed where n.o <= 0.
 - Their frame is built from world z (x_o = normalize(-o_y, o_x, 0), y_o = x_o x o) and their
   phi_o = atan2(-n.x_o, n.y_o); with their signed T-/T+ < 0 this is the same physics as here, but
   breaks for cameras looking along world z. Here the frame is the dataset's (camera up vector).
@@ -35,48 +35,26 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any
 
+import drjit as dr
 import numpy as np
 
 from polgs import fresnel as F
-from polgs._xp import array_module
-
-_TINY = 1e-12
+from polgs._xp import TINY, array_module, safe_normalize
+from polgs.camera import stokes_frame
 
 
 # ---------------------------------------------------------------------------------- Dr.Jit kernels
 def _vec_type(x):
-    import drjit as dr
-
     if not dr.is_array_v(x) or dr.size_v(x) != 3:
         raise TypeError(f"expected a Dr.Jit 3-vector array (e.g. Array3f), got {type(x).__name__}")
     return type(x)
 
 
 def _as_vec(v, T):
-    import drjit as dr
-
     if dr.is_array_v(v):
         return v
     v = np.asarray(v, dtype=np.float64).reshape(3)
     return T(float(v[0]), float(v[1]), float(v[2]))
-
-
-def safe_normalize(v):
-    """v / |v| for a Dr.Jit 3-vector, 0 where |v| = 0, with finite gradients everywhere."""
-    import drjit as dr
-
-    n2 = dr.squared_norm(v)
-    return v * dr.rsqrt(dr.maximum(n2, _TINY))
-
-
-def stokes_frame(d, up):
-    """Per-pixel Stokes frame (x_m, y_m) = (normalize(d x up), (-d) x x_m) for Dr.Jit 3-vectors."""
-    import drjit as dr
-
-    T = _vec_type(d)
-    x = safe_normalize(dr.cross(d, _as_vec(up, T)))
-    y = dr.cross(-d, x)
-    return x, y
 
 
 def polarization_factors(normal, ray_d, up, eta: float = 1.5):
@@ -85,14 +63,12 @@ def polarization_factors(normal, ray_d, up, eta: float = 1.5):
     Returns (cos_theta, cos2phi, sin2phi, rho_d, rho_s), each a Float [N]; cos_theta = n.o is not
     clamped (negative for back-facing normals), the rho's use max(cos_theta, 0).
     """
-    import drjit as dr
-
     n = safe_normalize(normal)
     d = safe_normalize(ray_d)
-    x_m, y_m = stokes_frame(d, up)
+    x_m, y_m = stokes_frame(d, _as_vec(up, _vec_type(d)))
     a = dr.dot(n, x_m)
     b = dr.dot(n, y_m)
-    r2 = dr.maximum(a * a + b * b, _TINY)
+    r2 = dr.maximum(a * a + b * b, TINY)
     cos2phi = (a * a - b * b) / r2
     sin2phi = 2.0 * a * b / r2
     cos_theta = -dr.dot(n, d)
@@ -122,11 +98,8 @@ def shade(
     eta: float = 1.5,
     detach_pol_colors: bool = False,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ) -> Shading:
     """The PolGS pBRDF in the dataset frame; see `render_stokes` for the options."""
-    import drjit as dr
-
     T = _vec_type(normal)
     up = _as_vec(up, T)
     cos_theta, c2, s2, rho_d, rho_s = polarization_factors(normal, ray_d, up, eta)
@@ -135,8 +108,7 @@ def shade(
         w_d, w_s = t_plus, r_plus
     else:
         w_d, w_s = 1.0, 1.0
-    if clip_backfacing:
-        w_s = dr.select(cos_theta > 0.0, w_s, 0.0)
+    w_s = dr.select(cos_theta > 0.0, w_s, 0.0)  # no specular lobe where n.o <= 0 (official)
     C = diffuse * w_d
     L = specular * w_s
     Cp = dr.detach(C) if detach_pol_colors else C
@@ -157,7 +129,6 @@ def render_stokes(
     eta: float = 1.5,
     detach_pol_colors: bool = False,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ):
     """Stokes (s0, s1, s2), each Array3f [N] (RGB), of the PolGS pBRDF in the dataset frame.
 
@@ -165,18 +136,16 @@ def render_stokes(
     then moves only geometry). fresnel_weights: s0 weights T+ (diffuse) and R+ (specular) instead of
     1 (official: absorbed, False); then `specular` is the incident radiance E along the mirror
     direction and the same Fresnel terms weight s1/s2 (the physically based lobe, docs/method.md).
-    clip_backfacing: zero the specular term where n.o <= 0 (official).
+    The specular term is zero where n.o <= 0 (official).
     """
     sh = shade(normal, ray_d, up, diffuse, specular, eta=eta, detach_pol_colors=detach_pol_colors,
-               fresnel_weights=fresnel_weights, clip_backfacing=clip_backfacing)
+               fresnel_weights=fresnel_weights)
     return sh.s0, sh.s1, sh.s2
 
 
 # ------------------------------------------------------------------------------ image conveniences
 def image_to_vec3(img):
     """TensorXf [H, W, 3] -> Array3f [H*W] (row-major pixels), differentiable."""
-    import drjit as dr
-
     if len(img.shape) != 3 or img.shape[2] != 3:
         raise ValueError(f"expected an image tensor [H, W, 3], got shape {img.shape}")
     m = array_module(img)
@@ -186,8 +155,6 @@ def image_to_vec3(img):
 
 def vec3_to_image(v, height: int, width: int):
     """Array3f [H*W] -> TensorXf [H, W, 3], differentiable."""
-    import drjit as dr
-
     m = array_module(v)
     Tn = m.TensorXf64 if "64" in type(v).__name__ else m.TensorXf
     return Tn(dr.ravel(v), shape=(height, width, 3))
@@ -211,7 +178,6 @@ def render_stokes_reference(
     *,
     eta: float = 1.5,
     fresnel_weights: bool = False,
-    clip_backfacing: bool = True,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Obviously-correct float64 numpy twin of `render_stokes` (explicit atan2/acos), for tests.
 
@@ -222,13 +188,10 @@ def render_stokes_reference(
     d = d / np.linalg.norm(d, axis=-1, keepdims=True)
     nl = np.linalg.norm(n, axis=-1, keepdims=True)
     n = np.where(nl > 0, n / np.where(nl > 0, nl, 1.0), 0.0)
-    up = np.broadcast_to(np.asarray(up, np.float64), d.shape)
-    x_m = np.cross(d, up)
-    x_m /= np.linalg.norm(x_m, axis=-1, keepdims=True)
-    y_m = np.cross(-d, x_m)
+    x_m, y_m = stokes_frame(d, np.broadcast_to(np.asarray(up, np.float64), d.shape))
     a, b = np.sum(n * x_m, -1)[..., None], np.sum(n * y_m, -1)[..., None]
     phi = np.arctan2(b, a)
-    has_phi = (a * a + b * b) > 1e-12  # no azimuth: no polarization (as render_stokes)
+    has_phi = (a * a + b * b) > TINY  # no azimuth: no polarization (as render_stokes)
     cos_t = np.sum(n * -d, -1)[..., None]
     theta = np.arccos(np.clip(cos_t, 0.0, 1.0))
     rd, rs = F.rho_d(theta, eta), F.rho_s(theta, eta)
@@ -238,8 +201,7 @@ def render_stokes_reference(
         R_perp, R_par, _, _ = F.fresnel(np.cos(theta), eta)
         Rp = 0.5 * (R_perp + R_par)
         C, L = C * (1 - Rp), L * Rp
-    if clip_backfacing:
-        L = L * (cos_t > 0)
+    L = L * (cos_t > 0)
     s0 = C + L
     s1 = (C * rd * np.cos(2 * phi) - L * rs * np.cos(2 * phi)) * has_phi
     s2 = (C * rd * np.sin(2 * phi) - L * rs * np.sin(2 * phi)) * has_phi
