@@ -3,6 +3,11 @@
 K is 3x3 with a 0-based pixel index: the centre of pixel (u, v) is at (u + 0.5, v + 0.5) in continuous
 image coordinates, so an ideal centred camera has cx = W/2 - 0.5 when K maps to pixel indices.
 world_to_camera (w2c) is 4x4, camera = R @ world + t.
+
+Binning by an integer factor f (`Camera.binned`, `bin_image`; used by the raw mosaics' 'bin' demosaic and
+the coarse-to-fine levels of `polgs fit`): output pixel (u', v') is the area average of the f x f input
+pixels u = f u' .. f u' + f - 1 (the last W % f columns and H % f rows are dropped), so continuous
+coordinates scale by 1/f and K's pixel-index form becomes fx' = fx / f, cx' = (cx - (f - 1) / 2) / f.
 """
 
 from __future__ import annotations
@@ -60,6 +65,22 @@ class Camera:
         """The camera's up vector in world coordinates (-y of the OpenCV camera) [3]."""
         return -self.w2c[1, :3]
 
+    def binned(self, f: int) -> "Camera":
+        """The camera of this view's images binned f x f (module docstring): the same rays through each
+        output pixel's centre as through the centre of its f x f block."""
+        f = int(f)
+        if f < 1:
+            raise ValueError(f"binning factor must be a positive integer, got {f}")
+        if f == 1:
+            return self
+        if self.width < f or self.height < f:
+            raise ValueError(f"a {self.width}x{self.height} camera cannot be binned {f}x{f}")
+        K = self.K.copy()
+        K[:2, :] /= f
+        K[0, 2] = (self.K[0, 2] - (f - 1) / 2) / f
+        K[1, 2] = (self.K[1, 2] - (f - 1) / 2) / f
+        return Camera(K, self.w2c, self.width // f, self.height // f)
+
     def pixel_rays(self) -> tuple[np.ndarray, np.ndarray]:
         """World-space ray origins [3] and unit directions [H, W, 3] through every pixel centre."""
         u, v = np.meshgrid(np.arange(self.width) + 0.0, np.arange(self.height) + 0.0)
@@ -75,6 +96,24 @@ class Camera:
         z = pc[:, 2]
         uv = (pc @ self.K.T)[:, :2] / z[:, None]
         return uv, z
+
+
+def bin_image(img: np.ndarray, fy: int, fx: int | None = None) -> np.ndarray:
+    """img [H, W, ...] binned fy x fx (fx: fy when None): each output pixel the mean of its block, the
+    remainder rows and columns dropped (module docstring). Linear, so the Stokes of binned images are the
+    binned Stokes, and a binned coverage mask is each output pixel's covered fraction."""
+    fx = fy if fx is None else fx
+    fy, fx = int(fy), int(fx)
+    if fy < 1 or fx < 1:
+        raise ValueError(f"binning factors must be positive integers, got {fy}x{fx}")
+    a = np.asarray(img)
+    if fy == 1 and fx == 1:
+        return a
+    h, w = a.shape[0] // fy, a.shape[1] // fx
+    if h < 1 or w < 1:
+        raise ValueError(f"a {a.shape[1]}x{a.shape[0]} image cannot be binned {fx}x{fy}")
+    blocks = a[:h * fy, :w * fx].reshape(h, fy, w, fx, *a.shape[2:])
+    return blocks.mean(axis=(1, 3), dtype=np.float64 if a.dtype.kind != "f" else a.dtype)
 
 
 def stokes_frame(d: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

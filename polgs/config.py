@@ -58,6 +58,7 @@ class FitConfig:
     lr_color: float = 0.0025
     lr_env: float = 0.05  # official cube-map learning rate
     densify: DensifyConfig = field(default_factory=DensifyConfig)
+    coarse_to_fine: tuple[int, ...] = ()  # iterations at which the training images double in size: k of them start at 1/2^k (e.g. 300 900 with --preset fast: 1/4 to 300, 1/2 to 900; docs/method.md "Coarse to fine"); none: full size throughout
     mesh: Literal["tsdf", "poisson", "none"] = "tsdf"  # meshing of the rendered depth into run/mesh.ply
     mesh_resolution: int = 256  # TSDF voxels along the object's longest side
     mesh_depth: Literal["mean", "median"] = "mean"  # depth fused into the mesh: alpha-weighted mean, or where T first drops below 0.5 (2DGS; measured worse at 128², docs/roundtrip.md)
@@ -72,6 +73,8 @@ class FitConfig:
     def from_json(d: dict) -> "FitConfig":
         d = dict(d)
         dens = DensifyConfig(**d.pop("densify", {}))
+        if isinstance(d.get("coarse_to_fine"), list):  # JSON has no tuples
+            d["coarse_to_fine"] = tuple(d["coarse_to_fine"])
         known = {f.name for f in fields(FitConfig)}
         unknown = set(d) - known
         if unknown:
@@ -150,7 +153,7 @@ RULES: dict[str, tuple] = {
     "log_every": _int(1, MAX_ITERATIONS), "resume": ("bool",), "lobe": ("choice",), "env_activation": ("choice",),
     "pol_loss": ("choice",), "lambda_aop": _W, "aop_branch": ("choice",), "aop_dop_min": _num(0, 1),
     "lambda_mask_bce": _W, "threads": _int(0, 1024), "roughness": ("bool",), "init_opacity": _num(0, 1, lo_open=True),
-    "mesh_depth": ("choice",), "lr_roughness": _LR,
+    "mesh_depth": ("choice",), "lr_roughness": _LR, "coarse_to_fine": ("schedule",),
 }
 DENSIFY_RULES: dict[str, tuple] = {
     "start": _IT, "stop": _int(0, MAX_ITERATIONS, none=True), "interval": _int(1, MAX_ITERATIONS),
@@ -178,6 +181,17 @@ def _check(obj, name: str, rule: tuple, flag: str) -> None:
         if not isinstance(v, bool):
             raise ValueError(f"{where} must be true or false, got {v!r}")
         return
+    if kind == "schedule":  # coarse_to_fine (polgs/coarse.py); that it ends in time: `validate`
+        from .coarse import MAX_LEVELS
+
+        if not isinstance(v, tuple) or any(isinstance(x, bool) or not isinstance(x, int) for x in v):
+            raise ValueError(f"{where} must be a list of iterations, got {v!r}")
+        if len(v) > MAX_LEVELS:
+            raise ValueError(f"{where} takes at most {MAX_LEVELS} iterations (binning {2 ** MAX_LEVELS}x), got {len(v)}")
+        if any(x < 1 or x > MAX_ITERATIONS for x in v) or any(b <= a for a, b in zip(v, v[1:])):
+            raise ValueError(f"{where} must be increasing iterations from 1 to {MAX_ITERATIONS}, got "
+                             f"{' '.join(map(str, v))}")
+        return
     if kind == "densify":
         if not isinstance(v, DensifyConfig):
             raise ValueError(f"{where} must be a DensifyConfig")
@@ -204,4 +218,7 @@ def validate(cfg: FitConfig) -> FitConfig:
         _check(cfg, f.name, RULES[f.name], flag(f.name))
     for f in fields(DensifyConfig):
         _check(cfg.densify, f.name, DENSIFY_RULES[f.name], flag(f.name, "densify"))
+    if cfg.coarse_to_fine and cfg.coarse_to_fine[-1] > cfg.iterations:
+        raise ValueError(f"{flag('coarse_to_fine')} (coarse_to_fine) must reach full resolution by --iterations "
+                         f"({cfg.iterations}), got {' '.join(map(str, cfg.coarse_to_fine))}")
     return cfg

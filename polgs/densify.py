@@ -94,6 +94,7 @@ class Densifier:
         self.budget = int(cfg.max_surfels)
         self.grad_threshold = float(cfg.grad_threshold)
         self.silhouettes: list = []  # (camera, mask grown by mask_prune_px) per view, with mask_prune
+        self.level = 1  # the binning of the views being trained on (coarse to fine: `set_level`)
         if views is not None and len(views) > 0:
             self.budget = surfel_budget(cfg, [v.mask for v in views])
             w = np.mean([v.camera.width for v in views])
@@ -101,6 +102,15 @@ class Densifier:
             self.grad_threshold = scaled_grad_threshold(cfg, w, h)
             if cfg.mask_prune:
                 self.silhouettes = [(v.camera, grow_mask(v.mask, cfg.mask_prune_px)) for v in views]
+
+    def set_level(self, factor: int, masks) -> None:
+        """Coarse to fine (polgs/coarse.py): the views are now binned factor x factor, with these masks.
+        The budget becomes the level's (:func:`surfel_budget` of its masks: it grows with the resolution);
+        `observe` reads the statistics in full-resolution pixels from now on, so that one densification
+        interval may span a level change and the thresholds keep their meaning (gradient: the level's own
+        size-scaled threshold; radius: full-resolution pixels). The mask test stays at full resolution."""
+        self.level = int(factor)
+        self.budget = surfel_budget(self.cfg, masks)
 
     def off_mask(self, pts: np.ndarray) -> np.ndarray:
         """[N] int: the views in which points [N, 3] project into the image but off the grown mask."""
@@ -122,6 +132,8 @@ class Densifier:
 
     def observe(self, grad2d_norm: np.ndarray, radii: np.ndarray) -> None:
         """Accumulate the gradient statistics of one rendered view (visible = radius > 0)."""
+        if self.level != 1:  # a coarse level: in full-resolution units (`set_level`)
+            grad2d_norm, radii = grad2d_norm / self.level, radii * self.level
         vis = radii > 0
         s = self.state
         # in place, no boolean-index copies (3x faster at 100k surfels, the same numbers)

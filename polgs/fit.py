@@ -182,6 +182,7 @@ class Trainer:
                "roughness_logit": cfg.lr_roughness}
         self.opt = Adam(self.params, lrs, {**GROUPS, "envmap": 3})
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
+        self.levels = self._coarse_to_fine()
         if states is not None:
             self._from_checkpoint(lambda: self.load_state_dict(states))
         self.log_path = self.out / "log.jsonl"
@@ -210,6 +211,27 @@ class Trainer:
             cnt[idx] += 1
         col = np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], 0.5)
         return np.clip(col, 0.02, 0.98)
+
+    def _coarse_to_fine(self):
+        """polgs.coarse.Levels of cfg.coarse_to_fine (None: every step trains at full resolution)."""
+        if not self.cfg.coarse_to_fine:
+            return None
+        from .coarse import Levels
+
+        make_aop = None
+        if self.aop_targets is not None:
+            from .azimuth import make_target
+
+            make_aop = lambda v: make_target(v, self.cfg.aop_dop_min)  # noqa: E731
+        return Levels(self.cfg.coarse_to_fine, self.views, self.dev, self.aop_targets, make_aop)
+
+    def train_views(self, it: int) -> tuple[list[DeviceView], list | None]:
+        """(device views, AoP targets or None) that iteration it trains on: the full-resolution ones, or
+        with cfg.coarse_to_fine its level's (polgs/coarse.py; a level change also resets the density
+        control's budget and units)."""
+        if self.levels is None:
+            return self.dev, self.aop_targets
+        return self.levels.at(it, self.densifier)
 
     # ---------------------------------------------------------------------------------- stepping
     def rasterize_view(self, dv: DeviceView):
@@ -243,8 +265,8 @@ class Trainer:
         """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (polgs.objective)."""
         from .objective import objective
 
-        aop = self.aop_targets[idx] if self.aop_targets is not None else None
-        loss, terms = objective(self.cfg, it, r, self.dev[idx], aop)
+        dev, aops = self.train_views(it)
+        loss, terms = objective(self.cfg, it, r, dev[idx], aops[idx] if aops is not None else None)
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 
@@ -292,7 +314,7 @@ class Trainer:
     def _step(self, it: int) -> StepStats:
         stage = self._stage
         idx = self.sampler.next()
-        dv = self.dev[idx]
+        dv = self.train_views(it)[0][idx]
         act, out = stage("render", self.rasterize_view, dv,
                          evaluate=lambda r: [r[1].features, r[1].alpha, r[1].depth, r[1].normal])
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
@@ -409,6 +431,8 @@ class Trainer:
                         rate = (it - it0) / max(time.perf_counter() - t0, 1e-9)
                         rec = {"iteration": it, "loss": stats.loss, **stats.log_terms(), "surfels": stats.n,
                                **dens, "it_per_s": rate}
+                        if self.levels is not None:  # the binning of the step just logged
+                            rec["binning"] = self.levels.factor
                         dens = dict.fromkeys(dens, 0)
                         log.write(json.dumps(rec) + "\n")
                         log.flush()

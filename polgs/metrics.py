@@ -44,7 +44,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import Camera
+from .camera import Camera, bin_image
 from .envmap import reflect
 from .latlong import latlong_lookup
 from .init_hull import grow_mask
@@ -253,8 +253,7 @@ def _box_down(img: np.ndarray, height: int, width: int) -> np.ndarray:
     H, W = img.shape[:2]
     if H % height or W % width or (H, W) == (height, width):
         return img
-    fy, fx = H // height, W // width
-    return img.reshape(height, fy, width, fx, -1).mean((1, 3))
+    return bin_image(img, H // height, W // width)
 
 
 def environment_error(fit_env: np.ndarray, gt_env: np.ndarray, directions: np.ndarray) -> dict:

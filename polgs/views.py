@@ -71,7 +71,7 @@ class DeviceView:
     s1: object
     s2: object
     mask: object  # TensorXf [H, W, 1]
-    outside: object  # Float [H*W]: 1 outside the 9x9-dilated mask (the official mask loss's weight)
+    outside: object  # Float [H*W]: 1 outside the 9x9-dilated mask (the official mask loss's weight; a coarse level: the full-size one binned)
     ray_d: object  # Array3f [H*W] world ray directions (row-major pixels)
     up: object  # Array3f [1]: the camera's up vector in world coordinates (opaque: no per-view kernel)
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
@@ -100,16 +100,24 @@ def data_channels(img: np.ndarray, channels: int) -> np.ndarray:
     raise ValueError(f"cannot compare a {img.shape[-1]}-channel render with {channels}-channel data")
 
 
-def to_device(v: TrainView) -> DeviceView:
+def outside_weight(mask: np.ndarray) -> np.ndarray:
+    """[H, W] float32: 1 outside the 9x9-dilated mask, 0 on it (the official mask loss's weight)."""
+    from scipy.ndimage import maximum_filter
+
+    return 1.0 - maximum_filter(mask.astype(np.float32), size=9, mode="nearest")
+
+
+def to_device(v: TrainView, outside: np.ndarray | None = None) -> DeviceView:
+    """v's buffers on the backend; outside: the mask term's weight [H, W] (None: `outside_weight(v.mask)`;
+    the coarse-to-fine levels pass the full-resolution one binned, polgs/coarse.py)."""
     m = backend.ad()
     _, d = v.camera.pixel_rays()
     d = d.reshape(-1, 3).astype(np.float32)
     ray_d = m.Array3f(d[:, 0], d[:, 1], d[:, 2])
     T = m.TensorXf
     mask = T(np.ascontiguousarray(v.mask[..., None].astype(np.float32)))
-    from scipy.ndimage import maximum_filter
-
-    outside = 1.0 - maximum_filter(v.mask.astype(np.float32), size=9, mode="nearest")
+    if outside is None:
+        outside = outside_weight(v.mask)
     crop = loss_crop(v.mask)
     y0, y1, x0, x1 = crop
     s = [model_channels(c) for c in v.s]
@@ -120,7 +128,7 @@ def to_device(v: TrainView) -> DeviceView:
         s1=T(np.ascontiguousarray(s[1])),
         s2=T(np.ascontiguousarray(s[2])),
         mask=mask,
-        outside=m.Float(outside.reshape(-1)),
+        outside=m.Float(np.ascontiguousarray(outside, np.float32).reshape(-1)),
         ray_d=ray_d,
         up=m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)),
         crop=crop,

@@ -221,13 +221,7 @@ def raw_to_stokes(
 def output_camera(camera: Camera, method: Demosaic = "bilinear", color: Color = "mono") -> Camera:
     """The camera of the demosaiced images (K in sensor pixels -> output pixels)."""
     f = 1 if (color == "mono" and method != "bin") else (2 if color == "mono" else 4)
-    if f == 1:
-        return camera
-    K = camera.K.copy()
-    K[:2, :] /= f
-    K[0, 2] = (camera.K[0, 2] - (f - 1) / 2) / f
-    K[1, 2] = (camera.K[1, 2] - (f - 1) / 2) / f
-    return Camera(K, camera.w2c, camera.width // f, camera.height // f)
+    return camera.binned(f)  # polgs/camera.py: the binning convention
 
 
 def _load_raw(path: Path, cfg: dict | None = None) -> np.ndarray:
