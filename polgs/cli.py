@@ -207,6 +207,10 @@ def cmd_fit(args: Fit) -> int:
     _check_optional_dependencies(cfg)
     limits.check(limits.fit_needs(cfg))
     ds = _open(args.dataset, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
+    if cfg.coarse_to_fine:  # the coarsest level fits the views: before the run folder is touched
+        from .coarse import check_sizes
+
+        check_sizes(cfg.coarse_to_fine, ds.views)
     with held(out, "polgs fit", what="run folder"):
         try:
             return _fit_locked(args, ds, out, cfg)

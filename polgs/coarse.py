@@ -14,7 +14,6 @@ import numpy as np
 
 from .camera import bin_image
 
-MAX_LEVELS = 4  # at most 4 doublings: views binned 16 x 16 at the start
 MIN_LEVEL_SIZE = 8  # the coarsest level's views keep at least this many pixels on each side
 
 

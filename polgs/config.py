@@ -136,6 +136,7 @@ MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices
 MAX_LAMBDA = 1e3  # loss weights (the defaults are <= 5)
 MAX_TSDF = 1290  # mesh_resolution: open3d's UniformTSDFVolume counts its resolution³ voxels in a 32-bit int
 MAX_LR = 1.0  # Adam learning rates (lr_means × the scene's extent): a step of 1 moves a value by ~1
+MAX_LEVELS = 4  # coarse_to_fine: at most 4 doublings (views binned 16 x 16 at the start; polgs/coarse.py)
 _IT = _int(0, MAX_ITERATIONS)
 _W = _num(0, MAX_LAMBDA)
 _LR = _num(0, MAX_LR)
@@ -182,8 +183,6 @@ def _check(obj, name: str, rule: tuple, flag: str) -> None:
             raise ValueError(f"{where} must be true or false, got {v!r}")
         return
     if kind == "schedule":  # coarse_to_fine (polgs/coarse.py); that it ends in time: `validate`
-        from .coarse import MAX_LEVELS
-
         if not isinstance(v, tuple) or any(isinstance(x, bool) or not isinstance(x, int) for x in v):
             raise ValueError(f"{where} must be a list of iterations, got {v!r}")
         if len(v) > MAX_LEVELS:

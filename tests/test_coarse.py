@@ -177,4 +177,5 @@ def test_cli_fit_with_coarse_to_fine_completes_and_evaluates(sphere_dir, tmp_pat
                        capture_output=True, text=True)
     assert r.returncode == 1 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "--coarse-to-fine" in r.stderr and "4x4" in r.stderr
+    assert (run / "metrics.json").is_file()  # refused before --force emptied the old run
 
