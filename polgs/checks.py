@@ -2,7 +2,8 @@
 
 A field's check is part of its type: `Annotated[float, Range(0, 1)]` bounds it, and the type itself says the
 rest (bool: true or false; Literal: one of its values; int: an integer; float: a finite number; `| None`:
-may be unset; a dataclass: a component, checked field by field). `Hidden[...]` (tyro's Suppress) keeps a
+may be unset; a dataclass: a component, checked field by field); `Annotated[tuple[int, ...], Increasing(...)]`
+is an increasing list of integers in bounds (a schedule in iterations). `Hidden[...]` (tyro's Suppress) keeps a
 field out of the command line and its --help: a knob nobody moves from its default (docs/method.md,
 "Configuration and hidden settings"). tyro reads the same annotations to make the flags, so a field, its flag, its help
 (the comment after it) and its check are written once.
@@ -32,6 +33,7 @@ MAX_COUNT = 2**31 - 1  # surfel counts: Dr.Jit's 32-bit indices
 MAX_LAMBDA = 1e3  # loss weights (the defaults are <= 5)
 MAX_TSDF = 1290  # mesh_resolution: open3d's UniformTSDFVolume counts its resolution³ voxels in a 32-bit int
 MAX_LR = 1.0  # Adam learning rates (lr_means × the scene's extent): a step of 1 moves a value by ~1
+MAX_LEVELS = 4  # coarse_to_fine: at most 4 doublings (views binned 16 x 16 at the start; polgs/coarse.py)
 
 Hidden = Suppress  # no flag and no --help line: set from Python or config.json only
 
@@ -48,14 +50,24 @@ class Range:
     lo_open: bool = False
 
 
+@dataclass(frozen=True, eq=False)
+class Increasing:
+    """A tuple of integers, each in lo..hi, strictly increasing, at most max_len of them (None: any number)."""
+
+    lo: int = 0
+    hi: int = MAX_ITERATIONS
+    max_len: int | None = None
+
+
 @dataclass(frozen=True)
 class Leaf:
-    """One field of a config tree: its config.json key (dotted), its flag (None: hidden), its type and Range."""
+    """One field of a config tree: its config.json key (dotted), its flag (None: hidden), its type and its
+    bounds (a Range, or Increasing for a tuple)."""
 
     key: str
     flag: str | None
     kind: object
-    range: Range | None
+    range: Range | Increasing | None
     optional: bool
 
 
@@ -88,7 +100,7 @@ def _fields(cls: type, key: str, flag: str, hidden: bool):
         if dataclasses.is_dataclass(t):  # a component: arg(name="") adds no prefix to its flags
             yield f.name, None, (t, f"{key}{f.name}.", flag + (f"{name}." if name else ""), hid)
         else:
-            rng = next((m for m in meta if isinstance(m, Range)), None)
+            rng = next((m for m in meta if isinstance(m, (Range, Increasing))), None)
             yield f.name, Leaf(key + f.name, None if hid else flag + name, t, rng, optional), None
 
 
@@ -127,6 +139,9 @@ def _check(v, leaf: Leaf) -> None:
         raise ValueError(f"{where} must be an integer, got {v!r}")
     if t is float and (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v)):
         raise ValueError(f"{where} must be a finite number, got {v!r}")
+    if get_origin(t) is tuple:
+        _check_increasing(v, leaf.range or Increasing(None, None), where)
+        return
     r = leaf.range
     if r is None:
         return
@@ -134,6 +149,18 @@ def _check(v, leaf: Leaf) -> None:
         raise ValueError(f"{where} must be {'greater than' if r.lo_open else 'at least'} {r.lo}, got {v}")
     if r.hi is not None and v > r.hi:
         raise ValueError(f"{where} must be at most {r.hi}, got {v}")
+
+
+def _check_increasing(v, r: Increasing, where: str) -> None:
+    if not isinstance(v, tuple) or any(isinstance(x, bool) or not isinstance(x, int) for x in v):
+        raise ValueError(f"{where} must be a list of integers, got {v!r}")
+    if r.max_len is not None and len(v) > r.max_len:
+        raise ValueError(f"{where} takes at most {r.max_len} values, got {len(v)}")
+    low = any(x < r.lo for x in v) if r.lo is not None else False
+    high = any(x > r.hi for x in v) if r.hi is not None else False
+    if low or high or any(b <= a for a, b in zip(v, v[1:])):
+        bounds = f" from {r.lo}" * (r.lo is not None) + f" to {r.hi}" * (r.hi is not None)
+        raise ValueError(f"{where} must be increasing{bounds}, got {' '.join(map(str, v))}")
 
 
 def validate(obj, key: str = "", flag: str = "--", hidden: bool = False):

@@ -50,8 +50,8 @@ def test_every_field_but_the_hidden_is_a_flag_with_its_default_and_help():
 
 
 def test_fit_help_is_short():
-    """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~75 lines
-    (168 before the config was split per component)."""
+    """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~77 lines
+    (168 before the config was split per component; 75 before --coarse-to-fine)."""
     import os
     import subprocess
     import sys
@@ -60,7 +60,7 @@ def test_fit_help_is_short():
     r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", "--help"], capture_output=True, text=True,
                        cwd=Path(__file__).resolve().parents[1], env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
-    assert len(r.stdout.splitlines()) <= 75, len(r.stdout.splitlines())
+    assert len(r.stdout.splitlines()) <= 77, len(r.stdout.splitlines())
 
 
 def test_flat_names_are_unique_and_replace_reaches_every_component():
@@ -145,11 +145,14 @@ def test_presets_are_configs_and_flags_apply_on_top():
     assert _parse("bench", ["root", "--preset", "official", "--threads", "2"]).config.model.lobe == "official"
 def test_every_field_carries_its_check_and_defaults_pass():
     """The checks are in the field types (polgs/checks.py): every number has a Range, the defaults pass."""
-    from polgs.checks import leaves
+    from typing import get_origin
+
+    from polgs.checks import Increasing, leaves
     from polgs.config import validate
 
     for leaf in leaves(FitConfig) + leaves(RunSettings):
         assert leaf.range is not None or leaf.kind not in (int, float), leaf.key
+        assert isinstance(leaf.range, Increasing) or get_origin(leaf.kind) is not tuple, leaf.key
     validate(FitConfig())
     validate(RunSettings())
 
@@ -163,7 +166,10 @@ def test_config_json_values_are_validated_naming_the_key():
                       ({"densify": {"opacity_reset_factor": 0}}, "^densify.opacity_reset_factor must be greater"),
                       ({"optim": {"lr_env": -1}}, "^optim.lr_env must be at least 0"),  # hidden: the key alone
                       ({"model": {"n_init": 3.5}}, r"--n-init \(model.n_init\) must be an integer"),
-                      ({"model": 3}, "model must be an object")):
+                      ({"model": 3}, "model must be an object"),
+                      ({"objective": {"coarse_to_fine": [5, 3]}}, r"\(objective.coarse_to_fine\) must be increasing"),
+                      ({"objective": {"coarse_to_fine": [1.5]}}, "must be a list of integers"),
+                      ({"iterations": 4, "objective": {"coarse_to_fine": [2, 5]}}, "full resolution by --iterations")):
         with pytest.raises(ValueError, match=needle):
             FitConfig.from_json(d)
 
