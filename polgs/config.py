@@ -27,7 +27,8 @@ from typing import Annotated, Literal
 from tyro.conf import FlagCreatePairsOff, arg
 
 from . import checks
-from .checks import MAX_COUNT, MAX_ITERATIONS, MAX_LAMBDA, MAX_LR, MAX_SEED, MAX_TSDF, Hidden, Range
+from .checks import (MAX_COUNT, MAX_ITERATIONS, MAX_LAMBDA, MAX_LEVELS, MAX_LR, MAX_SEED, MAX_TSDF, Hidden, Increasing,
+                     Range)
 from .densify import DensifyConfig
 
 Iterations = Annotated[int, Range(0, MAX_ITERATIONS)]
@@ -50,6 +51,7 @@ class ObjectiveConfig:
     lambda_mask_bce: Weight = 0.0  # BCE of alpha vs the mask
     lambda_dn: Weight = 5.0  # depth-normal term, × (0.01 + 0.1 t/T)
     warmup: Iterations = 1000  # iterations before L_pol and the lobe
+    coarse_to_fine: Annotated[tuple[int, ...], Increasing(1, MAX_ITERATIONS, MAX_LEVELS), arg(metavar="ITER")] = ()  # images ×2 at each (k of them: from 1/2^k)
     lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
     lambda_opacity: Hidden[Weight] = 0.01  # opacities pushed to 0 or 1 (official 0.01)
     aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces
@@ -156,14 +158,22 @@ def _from_dict(cls, d, where: str):
                          "this polgs reads the nested layout it writes: fit the dataset again")
     if unknown:
         raise ValueError(f"unknown config keys: {[where + k for k in unknown]}")
-    kw = {k: (_from_dict(comps[k], v, f"{where}{k}.") if k in comps else v) for k, v in d.items()}
+    tuples = {f.name for f in fields(cls) if typing.get_origin(typing.get_type_hints(cls)[f.name]) is tuple}
+    kw = {k: (_from_dict(comps[k], v, f"{where}{k}.") if k in comps else
+              tuple(v) if k in tuples and isinstance(v, list) else v)  # JSON has no tuples
+          for k, v in d.items()}
     return cls(**kw)
 
 
 def validate(cfg):
     """`cfg` (a FitConfig or RunSettings) when every field passes its check (polgs/checks.py); else a
     ValueError naming the flag and the key."""
-    return checks.validate(cfg)
+    checks.validate(cfg)
+    c2f = cfg.objective.coarse_to_fine if isinstance(cfg, FitConfig) else ()
+    if c2f and c2f[-1] > cfg.iterations:  # polgs/coarse.py: the last level is the dataset's own size
+        raise ValueError(f"{flag('coarse_to_fine')} (objective.coarse_to_fine) must reach full resolution by "
+                         f"--iterations ({cfg.iterations}), got {' '.join(map(str, c2f))}")
+    return cfg
 
 
 # The flat names: every field of FitConfig's components addressed by its own name (the flags' names, unique
