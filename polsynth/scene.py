@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import assets
+from . import RenderError, assets
 
 # BSDFs whose polarization Mitsuba keeps (docs/conventions.md, "Mitsuba notes"); others are rendered but flagged.
 POLARIZING_BSDFS = {"pplastic", "conductor", "roughconductor", "dielectric", "measured_polarized",
@@ -23,7 +23,7 @@ _PLASTICS = {"pplastic", "plastic", "roughplastic"}
 _SPECULAR_ONLY = {"conductor", "roughconductor", "dielectric", "roughdielectric", "thindielectric"}
 
 
-class SceneError(RuntimeError):
+class SceneError(RenderError):
     """A scene cannot be used; the message is one line that says why."""
 
 

@@ -5,15 +5,14 @@ docs/suites.md is the spec (suite file, manifest.json, executors). In short: the
 render settings, and a `cross` or `list` combination rule. Expansion is deterministic: one entry per
 combination, named `<scene>__<material>__<environment>`, with its own scene XML under OUT/_scenes/
 (every file it references copied or generated next to it) and a seed derived from the suite seed and
-the entry's name. A work unit is (entry, view range), rendered by `polsynth render --views-range`, so
-resume, shards and finalize are the render command's own; a killed suite resumes where it stopped.
+the entry's name. A work unit is (entry, view range), rendered by `polsynth.pipeline.render_dataset` with
+that views_range (what `polsynth render --views-range` runs), so resume, shards and finalize are the
+render's own; a killed suite resumes where it stopped.
 """
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
-import io
 import json
 import re
 import shutil
@@ -25,10 +24,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from polgs.commandline import one_line
+from polgs.dataset import DatasetError
+from polgs.folderlock import LockError
 from polgs.manifest import MANIFEST, MANIFEST_FORMAT, MANIFEST_VERSION, read_manifest
 from polgs.names import NAME_MAX, safe_name
 
-from .cli import CONFIG_FILE, DEFAULT_VARIANT
+from . import RenderError
+from .pipeline import (CONFIG_FILE, ORBIT_SIZE, ORBIT_VIEWS, RenderSettings, check_config, parse_range,
+                       render_dataset)
 
 FAILURES = "failures.json"
 SCENES_DIR = "_scenes"
@@ -36,8 +40,10 @@ LOGS_DIR = "_logs"
 FAMILIES = ("blob", "knot", "vase")
 MATERIAL_TYPES = ("pplastic", "roughplastic", "conductor", "roughconductor")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9.-]*$")
-_RENDER_KEYS = {"width": 256, "height": 256, "spp": 256, "max_depth": 8, "variant": DEFAULT_VARIANT, "split": False}
-_RIG_KEYS = {"views": 24, "elevation": [-10.0, 60.0], "fov": 40.0}
+_D = RenderSettings()  # the suite's [render] and [rig] defaults are polsynth render's (an orbit rig)
+_RENDER_KEYS = {"width": ORBIT_SIZE, "height": ORBIT_SIZE, "spp": _D.spp, "max_depth": _D.max_depth,
+                "variant": _D.variant, "split": _D.split}
+_RIG_KEYS = {"views": ORBIT_VIEWS, "elevation": list(parse_range(_D.elevation, "--elevation")), "fov": _D.fov}
 
 
 class SuiteError(RuntimeError):
@@ -66,13 +72,13 @@ class Entry:
         return {"seed": self.seed, "scene": self.scene, "material": self.material, "environment": self.environment,
                 "render": self.render, "rig": self.rig, "scene_sha256": self.scene_sha256}
 
-    def render_argv(self, xml: Path, out: Path) -> list[str]:
+    def render_settings(self, views_range: tuple[int, int] | None = None) -> RenderSettings:
+        """The entry's render (views `views_range` of it: a work unit; None: all, which finalizes)."""
         r, g = self.render, self.rig
-        argv = ["render", str(xml), "-o", str(out), "--views", str(g["views"]), "--width", str(r["width"]),
-                "--height", str(r["height"]), "--spp", str(r["spp"]), "--variant", r["variant"],
-                "--seed", str(self.seed), "--max-depth", str(r["max_depth"]),
-                f"--elevation={g['elevation'][0]}:{g['elevation'][1]}", "--fov", str(g["fov"])]
-        return argv + (["--split"] if r["split"] else [])
+        return RenderSettings(views=g["views"], width=r["width"], height=r["height"], spp=r["spp"],
+                              variant=r["variant"], seed=self.seed, max_depth=r["max_depth"],
+                              elevation=(g["elevation"][0], g["elevation"][1]), fov=float(g["fov"]),
+                              split=r["split"], views_range=views_range)
 
     def to_json(self) -> dict:
         return {"name": self.name, "dataset": self.name, **self.settings(), "xml": f"{SCENES_DIR}/{self.xml}",
@@ -520,34 +526,23 @@ def write_manifest(out: Path, header: dict, suite_path: Path, entries: list[Entr
 
 # --- work units ----------------------------------------------------------------------------------------
 
-def _run_render(argv: list[str]) -> tuple[int, str]:
-    """`polsynth render argv` in this process; its exit status and everything it printed."""
-    from .cli import main
-
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(buf):
-        rc = main(argv)
-    return rc, buf.getvalue()
-
-
-def _last_error(log: str) -> str:
-    lines = [ln for ln in log.splitlines() if "error" in ln]
-    return (lines[-1] if lines else log.strip().splitlines()[-1] if log.strip() else "no output").strip()
+def _render(entry: Entry, xml: Path, out: Path, views_range: tuple[int, int] | None) -> str:
+    """render_dataset of the entry into `out`; the status lines it logged, as `polsynth render` prints them."""
+    lines = []
+    render_dataset(xml, out, entry.render_settings(views_range), log=lambda s: lines.append(f"polsynth: {s}"))
+    return "".join(ln + "\n" for ln in lines)
 
 
 def render_unit(entry: dict, a: int, b: int, out: str | None, payload: dict | None) -> dict:
     """One work unit: views a..b-1 of an entry (entry = Entry.to_json()).
 
-    In place (`out` given, a shared file system): `polsynth render --views-range a:b` into OUT/<entry>.
+    In place (`out` given, a shared file system): render_dataset of views a..b-1 into OUT/<entry>.
     Else the scene files come in `payload` (through the object store), the views are rendered into a
     temporary folder and returned as {relative path: bytes} for the driver to write.
     """
     if out is not None:
         out = Path(out)
-        argv = Entry(**_entry_fields(entry)).render_argv(out / entry["xml"], out / entry["name"])
-        rc, log = _run_render(argv + ["--views-range", f"{a}:{b}"])
-        if rc != 0:
-            raise RuntimeError(_last_error(log))
+        log = _render(Entry(**_entry_fields(entry)), out / entry["xml"], out / entry["name"], (a, b))
         return {"log": log, "files": None}
     with tempfile.TemporaryDirectory(prefix="polsynth-unit-") as tmp:
         tmp = Path(tmp)
@@ -555,10 +550,7 @@ def render_unit(entry: dict, a: int, b: int, out: str | None, payload: dict | No
 
         unpack_files(tmp / SCENES_DIR, payload)
         ds = tmp / "ds"
-        argv = Entry(**_entry_fields(entry)).render_argv(tmp / entry["xml"], ds)
-        rc, log = _run_render(argv + ["--views-range", f"{a}:{b}"])
-        if rc != 0:
-            raise RuntimeError(_last_error(log))
+        log = _render(Entry(**_entry_fields(entry)), tmp / entry["xml"], ds, (a, b))
         names = [CONFIG_FILE]
         for i in range(a, b):
             rec = json.loads((ds / "views" / f"{i:04d}.json").read_text())
@@ -576,14 +568,12 @@ def _entry_fields(d: dict) -> dict:
 
 def _store_returned(out: Path, entry: Entry, files: dict) -> None:
     """Write a unit's returned files into OUT/<entry>: its polsynth.json must agree with the folder's
-    (cli._check_config), the view markers go last."""
+    (pipeline.check_config), the view markers go last."""
     from polgs.executor import unpack_files
-
-    from .cli import _check_config
 
     ds = out / entry.name
     (ds / "views").mkdir(parents=True, exist_ok=True)
-    _check_config(ds, json.loads(files.pop(CONFIG_FILE)))
+    check_config(ds, json.loads(files.pop(CONFIG_FILE)))
     unpack_files(ds, files, last=lambda n: n.startswith("views/"))
 
 
@@ -660,11 +650,13 @@ def _run_suite_locked(suite_path, out: Path, executor, workers, threads, address
     for e in entries:
         st = entry_status(out, e)
         if st["status"] == "partial" and st["views_done"] == e.n_views:
-            rc, log = _run_render(e.render_argv(out / SCENES_DIR / e.xml, out / e.name))
-            (out / LOGS_DIR / f"{e.name}.finalize.log").write_text(log)
-            if rc != 0:
+            try:
+                log = _render(e, out / SCENES_DIR / e.xml, out / e.name, None)
+            except (RenderError, DatasetError, LockError, OSError) as ex:
+                log = f"polsynth: error: {one_line(ex)}\n"
                 failed.setdefault(e.name, [])
-                print(f"polsynth suite: finalizing {e.name} failed: {_last_error(log)}", file=sys.stderr)
+                print(f"polsynth suite: finalizing {e.name} failed: {one_line(ex)}", file=sys.stderr)
+            (out / LOGS_DIR / f"{e.name}.finalize.log").write_text(log)
     write_manifest(out, header, Path(suite_path), entries, failed)
     report = [{"unit": o.key, "entry": by_key[o.key].name, "attempts": o.attempts, "errors": o.errors}
               for o in outcomes if not o.ok]

@@ -221,7 +221,7 @@ def test_mixed_has_a_conductor_beside_a_dielectric(mixed_dataset):
 @pytest.mark.parametrize("conductor_first", [True, False])
 def test_dataset_ior_is_the_dielectrics_not_a_conductors(tmp_path, conductor_first):
     """A conductor's (real part of) eta is not the dataset's ior, whichever shape Mitsuba lists first."""
-    from polsynth.cli import DEFAULT_VARIANT
+    from polsynth.pipeline import DEFAULT_VARIANT
     from polsynth.scene import load_scene
 
     cond = ('<shape type="sphere" id="metal"><point name="center" x="2" y="0" z="0"/>'
