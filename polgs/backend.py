@@ -22,6 +22,20 @@ class BackendError(RuntimeError):
     """Raised when the requested Dr.Jit backend cannot run on this machine."""
 
 
+# how the LLVM backend lowers gathers (polgs/llvm_target.py applies it; set_backend checks the variable, so
+# a bad value fails when the backend is chosen, not mid-training: docs/raster.md "Gathers on the CPU")
+GATHERS_ENV = "POLGS_LLVM_GATHERS"
+GATHERS_MODES = ("auto", "vector", "scalar")
+
+
+def gathers_env_mode() -> str:
+    """The environment's POLGS_LLVM_GATHERS (default auto); ValueError naming the variable when unknown."""
+    mode = os.environ.get(GATHERS_ENV, "auto").strip().lower() or "auto"
+    if mode not in GATHERS_MODES:
+        raise ValueError(f"{GATHERS_ENV}={mode!r} is not one of {', '.join(GATHERS_MODES)}")
+    return mode
+
+
 def _llvm_candidates() -> list[str]:
     found = []
     for pattern in ("/usr/lib/llvm-*/lib/libLLVM*.so*", "/usr/lib/x86_64-linux-gnu/libLLVM*.so*",
@@ -79,10 +93,8 @@ def set_backend(name: Backend | Literal["auto"] = "auto") -> Backend:
         _init_llvm()
         if not dr.has_backend(dr.JitBackend.LLVM):
             raise BackendError("Dr.Jit reports no LLVM backend; check libLLVM >= 16 (DRJIT_LIBLLVM_PATH).")
-        from . import llvm_target
-
         try:  # a bad POLGS_LLVM_GATHERS fails here, not mid-training (docs/raster.md "Gathers on the CPU")
-            llvm_target.env_mode()
+            gathers_env_mode()
         except ValueError as e:
             raise BackendError(str(e)) from None
     elif name == "cuda":

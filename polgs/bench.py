@@ -2,7 +2,7 @@
 
 docs/bench.md ("polgs bench") is the spec. One unit per dataset (polgs.executor, local pool or Ray),
 each in a fresh worker process with its own thread budget, so its peak memory is its own. A unit is
-`polgs fit` (cli.cmd_fit, the same code path and config flags) followed by `polgs eval`'s `evaluate`;
+`polgs.fit` (polgs/api.py: what `polgs fit` runs, with the same config flags) followed by `polgs.evaluate`;
 its record (metrics, fit and eval seconds, peak RSS) is written last as runs/<name>/bench_record.json,
 so a rerun skips every dataset that has one. The bench folder gets results.csv, results.md and
 summary.html; bench.json pins the fit options, and a rerun with other options is refused.
@@ -10,7 +10,6 @@ summary.html; bench.json pins the fit options, and a rerun with other options is
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import html
 import io
@@ -65,33 +64,30 @@ def _peak_rss_mb() -> float:
 
 
 def fit_and_eval(dataset: str, run: str, fit_options: dict, points: int) -> dict:
-    """`polgs fit dataset -o run` with the config `fit_options` (FitConfig.to_json; resumed from a
-    checkpoint), then the evaluation; writes and returns the run's record."""
-    from .cli import Fit, cmd_fit
+    """polgs.fit of `dataset` into `run` with the config `fit_options` (FitConfig.to_json; resumed from a
+    checkpoint), then polgs.evaluate; writes and returns the run's record (the fit's status lines go to
+    run/bench.log)."""
+    from .api import evaluate, fit
     from .config import FitConfig
     from .dataset import load_dataset
-    from .evaluate import evaluate
 
     run_dir = Path(run)
     run_dir.mkdir(parents=True, exist_ok=True)
     resume = (run_dir / "checkpoint.npz").is_file()
-    # the bench owns its run folders: one without a checkpoint (a failed attempt) is emptied and refitted
-    ns = Fit(dataset=dataset, output=run, quiet=True, force=not resume,
-             config=FitConfig.from_json({**fit_options, "resume": resume}))
     log = io.StringIO()
     t0 = time.perf_counter()
-    with contextlib.redirect_stdout(log), contextlib.redirect_stderr(log):
-        cmd_fit(ns)
+    # the bench owns its run folders: one without a checkpoint (a failed attempt) is emptied and refitted
+    r = fit(dataset, run_dir, FitConfig.from_json({**fit_options, "resume": resume}), force=not resume,
+            log=lambda line: log.write(f"polgs fit: {line}\n"))
     t_fit = time.perf_counter() - t0
     t0 = time.perf_counter()
     ds = load_dataset(dataset)
-    m = evaluate(run_dir, ds, n_points=points)
+    m = evaluate(r, ds, points=points).values
     t_eval = time.perf_counter() - t0
-    fit = json.loads((run_dir / "fit_summary.json").read_text())
     rec = {"status": "done", "views": len(ds.views), "width": ds.width, "height": ds.height,
            **{k: m.get(k) for k in ("normal_mae_deg", "chamfer_rel", "chamfer", "psnr_s0", "aop_err_deg", "dop_err")},
            "fit_seconds": t_fit, "eval_seconds": t_eval, "peak_rss_mb": _peak_rss_mb(),
-           "iterations": fit.get("iterations"), "surfels": fit.get("surfels")}
+           "iterations": r.summary.get("iterations"), "surfels": r.summary.get("surfels")}
     (run_dir / "bench.log").write_text(log.getvalue())
     text = json.dumps(rec, indent=1)
     write_atomic(run_dir / RECORD, lambda tmp: tmp.write_text(text))

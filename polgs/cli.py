@@ -4,6 +4,8 @@ Each subcommand is a dataclass below that tyro turns into flags; `polgs fit` emb
 (polgs/config.py): one flag per field, DensifyConfig's under --densify.*, the help from the field comments,
 defaults shown. `--preset NAME` picks the config the other flags change; `--resume` starts from the config
 the checkpoint was trained with instead. Exit status and error lines: polgs/commandline.py.
+`fit`, `eval` (and `bench`'s units) are thin layers over the library calls `polgs.fit` and `polgs.evaluate`
+(polgs/api.py): argument parsing, the progress bar, the one-line error.
 """
 
 from __future__ import annotations
@@ -13,7 +15,6 @@ import json
 import math
 import shutil
 import sys
-import time
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Annotated, Literal, Optional
@@ -21,8 +22,8 @@ from typing import Annotated, Literal, Optional
 import tyro
 from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
 
-from . import __version__, limits
-from .atomic import clean_stale_parts, write_json_atomic
+from . import __version__
+from .api import check_resume_force, open_dataset, stderr_log
 from .commandline import UsageError, handle_signals, run, tyro_cli
 from .config import FLAG_NAMES, PRESETS, FitConfig, preset_config, validate
 from .dataset import DatasetError
@@ -175,98 +176,21 @@ def _parse(name: str, argv: list[str]):
 
 
 def _refuse_contradictions(args: Fit) -> None:
-    if args.config.resume and args.force:
-        raise UsageError("--resume and --force contradict each other (--force empties the run folder)")
+    check_resume_force(args.config.resume, args.force)
 
 
 def _required(f) -> bool:
     return f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
 
 
-def _check_optional_dependencies(cfg: FitConfig) -> None:
-    """Fail at the start, not after the whole schedule, when an output needs a missing package."""
-    if cfg.mesh != "none":
-        from .mesh import _o3d
-
-        try:
-            _o3d()
-        except RuntimeError as e:
-            raise UsageError(f"--mesh {cfg.mesh}: {e}; or pass --mesh none") from None
-
-
 def cmd_fit(args: Fit) -> int:
-    """`polgs fit` with args.config the FitConfig to train with (polgs.bench calls it too). Every input is
-    opened and checked before the run folder is locked (polgs/folderlock.py) and prepared (emptied by
-    --force): a mistyped dataset never costs the old run (docs/guarantees.md)."""
-    from .fit import TrainingInterrupted
-    from .folderlock import held
+    """`polgs fit` with args.config the FitConfig to train with: polgs.fit (polgs/api.py)."""
+    from .api import fit
 
-    out = Path(args.output)
-    cfg = args.config
-    _refuse_contradictions(args)
-    _check_optional_dependencies(cfg)
-    limits.check(limits.fit_needs(cfg))
-    ds = _open(args.dataset, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
-    with held(out, "polgs fit", what="run folder"):
-        try:
-            return _fit_locked(args, ds, out, cfg)
-        except KeyboardInterrupt:  # SIGINT/SIGTERM outside the training loop (which checkpoints itself)
-            ck = out / "checkpoint.npz"
-            raise TrainingInterrupted("interrupted; " + (
-                f"{ck} holds the last checkpoint: rerun with --resume to continue" if ck.is_file() else
-                "no checkpoint was written yet: rerun the same command with --force to start over")) from None
-
-
-def _fit_locked(args: Fit, ds, out: Path, cfg: FitConfig) -> int:
-    from . import runinfo
-    from .fit import Trainer
-    from .outputs import write_outputs
-
-    if not cfg.resume:
-        hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
-        runinfo.prepare_output(out, args.force, inputs=(args.dataset,), what="run folder", hint=hint)
-    t0 = time.perf_counter()
-    trainer = Trainer(ds, out, cfg, progress=not args.quiet)
-    if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
-        runinfo.trim_log(out / "log.jsonl", int(trainer.start_it))
-        clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
-    runinfo.write_run_record(out, trainer.dataset_fp)
-    write_json_atomic(out / "config.json", cfg.to_json())
-    print(f"polgs fit: {len(trainer.views)} views {trainer.views[0].camera.width}x"
-          f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
-          f"{f'from the checkpoint (iteration {trainer.start_it})' if cfg.resume else 'from the visual hull'}, "
-          f"Dr.Jit backend {trainer.backend}", file=sys.stderr)
-    trainer.run()
-    t_train = time.perf_counter() - t0
-    info = write_outputs(trainer, out, log=lambda s: print(s, file=sys.stderr))
-    runinfo.write_run_record(out, trainer.dataset_fp, runinfo.render_hashes(out, [v.name for v in trainer.views]))
-    import resource
-
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
-    info.update({"train_seconds": t_train, "iterations": trainer.iterations_done, "peak_rss_mb": peak_mb})
-    write_json_atomic(out / "fit_summary.json", info)
-    print(f"polgs fit: done in {t_train:.0f} s; {info['surfels']} surfels; outputs in {out}", file=sys.stderr)
+    fit(args.dataset, args.output, args.config, format=args.format, stokes_frame=args.stokes_frame,
+        demosaic=args.demosaic, force=args.force, verify=not args.no_verify, progress=not args.quiet,
+        log=stderr_log("polgs fit"))
     return 0
-
-
-FRAMED_LAYOUTS = ("nersp", "pandora")  # the layouts whose Stokes frame --stokes-frame names
-
-
-def _open(path: str, fmt: str | None, stokes_frame: str | None, demosaic: str | None = None, verify: bool = True):
-    """Any known layout; --stokes-frame only for the foreign layouts that store a frame, --demosaic for raw
-    mosaics only (a UsageError for any other layout, where the option would be ignored)."""
-    from .interop.detect import detect_layout, open_any
-
-    layout = fmt or detect_layout(path)
-    if stokes_frame and layout not in FRAMED_LAYOUTS:
-        raise UsageError(f"--stokes-frame {stokes_frame}: {path} is a {layout} dataset, whose Stokes are in a "
-                         f"known frame; the option applies to {' and '.join(FRAMED_LAYOUTS)} datasets only")
-    kw = {"frame": stokes_frame} if stokes_frame else {}
-    if demosaic is not None:
-        if layout != "raw":
-            raise UsageError(f"--demosaic applies to raw polarization mosaics; {path} is a {layout} dataset")
-        kw["demosaic_method"] = demosaic
-    return open_any(path, format=layout, verify=verify, **kw)
 
 
 def cmd_convert(args) -> int:
@@ -280,7 +204,7 @@ def cmd_convert(args) -> int:
         raise UsageError(f"the output folder {args.output} is the input folder; convert into a new folder")
     if args.flavor == "pandora" and args.to != "pandora":
         raise UsageError("--flavor pandora needs --to pandora")
-    ds = _open(args.input, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
+    ds = open_dataset(args.input, args.format, args.stokes_frame, args.demosaic, verify=not args.no_verify)
     d = pandora_downscale(ds) if args.flavor == "pandora" else 1  # the size rule, before the folder is made
     existed = Path(args.output).exists()
     out = prepare_output(args.output, args.force, inputs=(args.input,))
@@ -310,18 +234,12 @@ def cmd_convert(args) -> int:
 
 
 def cmd_eval(args) -> int:
-    from .dataset import load_dataset
-    from .evaluate import evaluate
-    from .runinfo import check_run_against
+    """`polgs eval`: polgs.evaluate (polgs/api.py); the headline metrics on stdout."""
+    from .api import evaluate
 
-    if args.points < 1:
-        raise UsageError(f"--points must be at least 1, got {args.points}")
-    gt = load_dataset(args.gt, verify=not args.no_verify)
-    check_run_against(args.run, gt)
-    m = evaluate(args.run, gt, n_points=args.points)
-    keys = ("normal_mae_deg", "chamfer", "chamfer_rel", "psnr_s0", "aop_err_deg", "dop_err")
-    print("  ".join(f"{k}={m[k]:.4g}" for k in keys if isinstance(m.get(k), float)))
-    print(f"polgs eval: wrote {Path(args.run) / 'metrics.json'}", file=sys.stderr)
+    m = evaluate(args.run, args.gt, points=args.points, verify=not args.no_verify)
+    print(m.line())
+    print(f"polgs eval: wrote {m.path}", file=sys.stderr)
     return 0
 
 

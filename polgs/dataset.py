@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .camera import Camera
+from .errors import DatasetError
 from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic
 from .exr import read_exr, stack_channels, write_exr
 from .names import safe_name, safe_relpath
@@ -32,10 +33,6 @@ STOKES_FRAME = (
 
 RGB = ("R", "G", "B")
 MONO = ("Y",)
-
-
-class DatasetError(ValueError):
-    """A dataset on disk is missing, malformed or inconsistent; the message says what and where."""
 
 
 def stokes_channel_names(colors: tuple[str, ...]) -> list[str]:

@@ -1,4 +1,5 @@
-"""`polgs eval run/ --gt dataset/`: compare a reconstruction with the dataset's ground truth.
+"""`polgs eval run/ --gt dataset/`: compare a reconstruction with the dataset's ground truth (from Python:
+`polgs.api.evaluate(run, gt)`, which checks first that the run was fitted on `gt`).
 
 Writes run/metrics.json (protocols in polgs.metrics), a normal-error heat map per view
 (run/eval/<view>_normal_err.png) and a one-page summary (run/eval/summary.html with summary.png: metrics,

@@ -31,8 +31,11 @@ import ctypes
 import os
 import time
 
-MODES = ("auto", "vector", "scalar")
-ENV = "POLGS_LLVM_GATHERS"
+from . import backend
+from .backend import GATHERS_ENV as ENV
+from .backend import GATHERS_MODES as MODES
+from .backend import gathers_env_mode as env_mode
+
 SCALAR_FEATURE = "+prefer-no-gather"
 # auto takes scalar loads when a pure gather kernel runs in at most this fraction of the vector time
 AUTO_RATIO = 0.6
@@ -133,14 +136,6 @@ def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
     return times[0], times[1]
 
 
-def env_mode() -> str:
-    """The environment's POLGS_LLVM_GATHERS (default auto); ValueError naming the variable when unknown."""
-    mode = os.environ.get(ENV, "auto").strip().lower() or "auto"
-    if mode not in MODES:
-        raise ValueError(f"{ENV}={mode!r} is not one of {', '.join(MODES)}")
-    return mode
-
-
 def configure(mode: str | None = None) -> str:
     """Set how kernels compiled inside :func:`gathers` lower gathers; returns "vector" or "scalar".
 
@@ -187,8 +182,6 @@ def gathers():
     chose them, else Dr.Jit's default. The first scope configures from the environment (off the LLVM
     backend: vector, no probe)."""
     if _mode is None:
-        from . import backend
-
         configure(None if backend.backend() == "llvm" else "vector")
     return _scope(_mode == "scalar")
 

@@ -94,7 +94,7 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
 
 
 def write_outputs(trainer, run_dir: Path, log=print) -> dict:
-    """Renders, environment, mesh and surfels of a finished Trainer."""
+    """Renders, environment, mesh and surfels of a finished Trainer; `log` gets the status lines (no prefix)."""
     from .rotation import quat_normals
     from .interop.outputs import (mitsuba_envmap_image, write_envmap_exr, write_mesh, write_mitsuba_scene,
                                   write_surfels_ply)
@@ -136,5 +136,5 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
                 write_mitsuba_scene(run_dir / "scene.xml", "mesh.ply", "envmap_mitsuba.exr", diffuse_rgb=diffuse,
                                     ior=trainer.eta, **extra)
         except ValueError as e:
-            log(f"polgs fit: warning: no mesh written: {e}")
+            log(f"warning: no mesh written: {e}")
     return info

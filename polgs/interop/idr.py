@@ -18,7 +18,7 @@ import numpy as np
 
 from ..atomic import save_npz_atomic
 from ..camera import Camera, decompose_projection
-from ..dataset import DatasetError
+from ..errors import DatasetError
 
 
 def _suffix_order(keys: list[str], prefix: str) -> list[str]:
