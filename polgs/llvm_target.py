@@ -32,7 +32,8 @@ import os
 import time
 
 from . import backend
-from .backend import GATHERS_ENV as ENV
+# the variable, its modes and its check live in polgs/backend.py (set_backend checks it; this module applies it)
+from .backend import GATHERS_ENV as ENV  # noqa: F401 (named here too: tests and bench/ set LT.ENV)
 from .backend import GATHERS_MODES as MODES
 from .backend import gathers_env_mode as env_mode
 
