@@ -1,10 +1,13 @@
-"""polgs as a library: `fit(dataset, out, config) -> Run` and `evaluate(run, gt) -> Metrics`.
+"""polgs as a library: `fit(dataset, out, config, settings) -> Run` and `evaluate(run, gt) -> Metrics`.
 
-`polgs fit`, `polgs eval` and `polgs bench` are thin layers over these two calls (argument parsing, the
-progress bar, the one-line error; polgs/cli.py, polgs/bench.py). A script needs only this module:
-`from polgs.api import FitConfig, fit, evaluate` (`polgs.fit` and `polgs.evaluate` are the modules of the
-trainer and of the evaluation, so the calls live here). What they write into the run folder:
-polgs/outputs.py; the guarantees (locks, refusals, interrupts) are the commands' own: docs/guarantees.md.
+`config` (FitConfig) is what a fit learns with (saved in config.json and checkpoints), `settings`
+(RunSettings) how this process runs it (backend, threads, resume, log and checkpoint intervals; never
+saved): polgs/config.py. `polgs fit`, `polgs eval` and `polgs bench` are thin layers over the two calls
+(argument parsing, the progress bar, the one-line error; polgs/cli.py, polgs/bench.py). A script needs
+only this module: `from polgs.api import FitConfig, RunSettings, replace, fit, evaluate` (`polgs.fit` and
+`polgs.evaluate` are the modules of the trainer and of the evaluation, so the calls live here). What they
+write into the run folder: polgs/outputs.py; the guarantees (locks, refusals, interrupts) are the
+commands' own: docs/guarantees.md.
 
 Errors, each a one-line message that names the file, key or flag:
   SettingsError     a bad or contradicting setting (a polgs UsageError: the commands exit 2)
@@ -26,10 +29,11 @@ from typing import Callable
 from . import limits
 from .atomic import clean_stale_parts, write_json_atomic
 from .commandline import UsageError
-from .config import FitConfig, validate
+from .config import FitConfig, RunSettings, replace, validate
 from .errors import DatasetError
 
-__all__ = ["fit", "evaluate", "Run", "Metrics", "FitConfig", "SettingsError", "DatasetError", "open_dataset"]
+__all__ = ["fit", "evaluate", "Run", "Metrics", "FitConfig", "RunSettings", "replace", "SettingsError", "DatasetError",
+           "open_dataset"]
 
 HEADLINE = ("normal_mae_deg", "chamfer", "chamfer_rel", "psnr_s0", "aop_err_deg", "dop_err")
 FRAMED_LAYOUTS = ("nersp", "pandora")  # the layouts whose Stokes frame --stokes-frame names
@@ -74,13 +78,13 @@ def check_resume_force(resume: bool, force: bool) -> None:
 
 def _check_optional_dependencies(cfg: FitConfig) -> None:
     """Fail at the start, not after the whole schedule, when an output needs a missing package."""
-    if cfg.mesh != "none":
+    if cfg.outputs.mesh != "none":
         from .mesh import _o3d
 
         try:
             _o3d()
         except RuntimeError as e:
-            raise SettingsError(f"--mesh {cfg.mesh}: {e}; or pass --mesh none") from None
+            raise SettingsError(f"--mesh {cfg.outputs.mesh}: {e}; or pass --mesh none") from None
 
 
 def open_dataset(path: str | os.PathLike, fmt: str | None = None, stokes_frame: str | None = None,
@@ -102,11 +106,13 @@ def open_dataset(path: str | os.PathLike, fmt: str | None = None, stokes_frame: 
     return open_any(path, format=layout, verify=verify, **kw)
 
 
-def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, *, format: str | None = None,
+def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, settings: RunSettings | None = None, *,
+        format: str | None = None,
         stokes_frame: str | None = None, demosaic: str | None = None, force: bool = False, verify: bool = True,
         progress: bool = False, log: Callable[[str], None] | None = None) -> Run:
     """Fit `dataset` (a folder of any known layout, or an opened polgs Dataset) into the run folder `out` with
-    `config` (default FitConfig(); config.resume continues out's checkpoint). Every input is opened and checked
+    `config` (default FitConfig()) and `settings` (default RunSettings(); settings.resume continues out's
+    checkpoint, whose own config then applies: pass the checkpoint's). Every input is opened and checked
     before the run folder is locked (polgs/folderlock.py) and prepared (emptied by force=True): a mistyped
     dataset never costs the old run (docs/guarantees.md). `log` gets the status lines (no program prefix),
     `progress` shows a progress bar on stderr. Errors: the module docstring."""
@@ -115,11 +121,13 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, *, for
 
     out = Path(out)
     cfg = FitConfig() if config is None else config
+    run = RunSettings() if settings is None else settings
     try:
         validate(cfg)
+        validate(run)
     except ValueError as e:
         raise SettingsError(str(e)) from None
-    check_resume_force(cfg.resume, force)
+    check_resume_force(run.resume, force)
     _check_optional_dependencies(cfg)
     try:
         limits.check(limits.fit_needs(cfg))
@@ -135,7 +143,7 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, *, for
     log = log or _quiet
     with held(out, "polgs fit", what="run folder"):
         try:
-            return _fit_locked(ds, out, cfg, inputs, force, progress, log)
+            return _fit_locked(ds, out, cfg, run, inputs, force, progress, log)
         except KeyboardInterrupt:  # SIGINT/SIGTERM outside the training loop (which checkpoints itself)
             ck = out / "checkpoint.npz"
             raise TrainingInterrupted("interrupted; " + (
@@ -143,24 +151,26 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, *, for
                 "no checkpoint was written yet: rerun the same command with --force to start over")) from None
 
 
-def _fit_locked(ds, out: Path, cfg: FitConfig, inputs: tuple, force: bool, progress: bool, log) -> Run:
+def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, force: bool, progress: bool,
+                log) -> Run:
     from . import runinfo
     from .fit import Trainer
     from .outputs import write_outputs
 
-    if not cfg.resume:
+    resume = run.resume
+    if not resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
         runinfo.prepare_output(out, force, inputs=inputs, what="run folder", hint=hint)
     t0 = time.perf_counter()
-    trainer = Trainer(ds, out, cfg, progress=progress)
-    if cfg.resume:  # the Trainer refused another dataset's checkpoint before anything here changed
+    trainer = Trainer(ds, out, cfg, run, progress=progress)
+    if resume:  # the Trainer refused another dataset's checkpoint before anything here changed
         runinfo.trim_log(out / "log.jsonl", int(trainer.start_it))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
     runinfo.write_run_record(out, trainer.dataset_fp)
     write_json_atomic(out / "config.json", cfg.to_json())
     log(f"{len(trainer.views)} views {trainer.views[0].camera.width}x"
         f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
-        f"{f'from the checkpoint (iteration {trainer.start_it})' if cfg.resume else 'from the visual hull'}, "
+        f"{f'from the checkpoint (iteration {trainer.start_it})' if resume else 'from the visual hull'}, "
         f"Dr.Jit backend {trainer.backend}")
     trainer.run()
     t_train = time.perf_counter() - t0

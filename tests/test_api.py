@@ -79,7 +79,7 @@ def test_render_into_a_foreign_folder_is_refused(tmp_path):
 
 def test_fit_missing_dataset_is_a_dataset_error_and_makes_no_run_folder(tmp_path):
     with pytest.raises(polgs.DatasetError, match="no dataset folder at"):
-        polgs.fit(tmp_path / "none", tmp_path / "run", polgs.FitConfig(iterations=1, mesh="none"))
+        polgs.fit(tmp_path / "none", tmp_path / "run", polgs.replace(polgs.FitConfig(), iterations=1, mesh="none"))
     assert not (tmp_path / "run").exists()
 
 
@@ -88,24 +88,26 @@ def test_fit_bad_dataset_names_the_file(tmp_path, sphere_dir):
     shutil.copytree(sphere_dir, ds)
     (ds / "dataset.json").write_text("{not json")
     with pytest.raises(polgs.DatasetError, match="dataset.json"):
-        polgs.fit(ds, tmp_path / "run", polgs.FitConfig(iterations=1, mesh="none"))
+        polgs.fit(ds, tmp_path / "run", polgs.replace(polgs.FitConfig(), iterations=1, mesh="none"))
     assert not (tmp_path / "run").exists()
 
 
-@pytest.mark.parametrize("cfg, kw, match", [
-    ({"n_init": 3}, {}, "--n-init"),
-    ({"resume": True}, {"force": True}, "--resume and --force contradict"),
-    ({}, {"stokes_frame": "camera"}, "--stokes-frame"),
+@pytest.mark.parametrize("cfg, run, kw, match", [
+    ({"n_init": 3}, {}, {}, "--n-init"),
+    ({}, {"threads": -1}, {}, "--threads"),
+    ({}, {"resume": True}, {"force": True}, "--resume and --force contradict"),
+    ({}, {}, {"stokes_frame": "camera"}, "--stokes-frame"),
 ])
-def test_fit_bad_settings_are_settings_errors(tmp_path, sphere_dir, cfg, kw, match):
+def test_fit_bad_settings_are_settings_errors(tmp_path, sphere_dir, cfg, run, kw, match):
+    config = polgs.replace(polgs.FitConfig(), mesh="none", **cfg)
     with pytest.raises(polgs.SettingsError, match=match):
-        polgs.fit(sphere_dir, tmp_path / "run", polgs.FitConfig(mesh="none", **cfg), **kw)
+        polgs.fit(sphere_dir, tmp_path / "run", config, polgs.RunSettings(**run), **kw)
     assert not (tmp_path / "run").exists()
 
 
 def test_fit_of_an_opened_dataset_refuses_layout_options(tmp_path, sphere):
     with pytest.raises(polgs.SettingsError, match="opened dataset"):
-        polgs.fit(sphere, tmp_path / "run", polgs.FitConfig(mesh="none"), format="polgs")
+        polgs.fit(sphere, tmp_path / "run", polgs.replace(polgs.FitConfig(), mesh="none"), format="polgs")
 
 
 def test_evaluate_refuses_a_folder_that_is_no_finished_run(tmp_path, sphere_dir):
