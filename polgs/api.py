@@ -12,6 +12,7 @@ commands' own: docs/guarantees.md.
 Errors, each a one-line message that names the file, key or flag:
   SettingsError     a bad or contradicting setting (a polgs UsageError: the commands exit 2)
   DatasetError      a missing, malformed or other dataset (polgs/errors.py), a run not fitted on `gt`
+  RunError          a run folder that cannot be used: not a finished fit, another run's (polgs/runfolder.py)
   TrainingError     the fit failed; TrainingInterrupted (a TrainingError): Ctrl-C / SIGTERM, with a checkpoint
   BackendError      the Dr.Jit backend cannot run here
   LockError         the run folder is in use by another command
@@ -31,9 +32,10 @@ from .atomic import clean_stale_parts, write_json_atomic
 from .commandline import UsageError
 from .config import FitConfig, RunSettings, replace, validate
 from .errors import DatasetError
+from .runfolder import RunError
 
 __all__ = ["fit", "evaluate", "Run", "Metrics", "FitConfig", "RunSettings", "replace", "SettingsError", "DatasetError",
-           "open_dataset"]
+           "RunError", "open_dataset"]
 
 HEADLINE = ("normal_mae_deg", "chamfer", "chamfer_rel", "psnr_s0", "aop_err_deg", "dop_err")
 FRAMED_LAYOUTS = ("nersp", "pandora")  # the layouts whose Stokes frame --stokes-frame names

@@ -112,7 +112,7 @@ def test_fit_of_an_opened_dataset_refuses_layout_options(tmp_path, sphere):
 
 def test_evaluate_refuses_a_folder_that_is_no_finished_run(tmp_path, sphere_dir):
     (tmp_path / "run").mkdir()
-    with pytest.raises(polgs.DatasetError, match="run"):
+    with pytest.raises(polgs.RunError, match="run.json: it is not the output folder"):
         polgs.evaluate(tmp_path / "run", sphere_dir)
     with pytest.raises(polgs.SettingsError, match="--points must be at least 1"):
         polgs.evaluate(tmp_path / "run", sphere_dir, points=0)
