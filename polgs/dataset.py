@@ -19,6 +19,7 @@ from .camera import Camera
 from .atomic import clean_stale_parts, read_json_object, save_json_atomic, save_png_atomic, writable_folder
 from .commandline import one_line
 from .digest import file_sha256
+from .errors import DatasetError
 from .exr import read_exr, stack_channels, write_exr
 from .names import safe_name, safe_relpath
 
@@ -34,10 +35,6 @@ STOKES_FRAME = (
 
 RGB = ("R", "G", "B")
 MONO = ("Y",)
-
-
-class DatasetError(ValueError):
-    """A dataset on disk is missing, malformed or inconsistent; the message says what and where."""
 
 
 def stokes_channel_names(colors: tuple[str, ...]) -> list[str]:

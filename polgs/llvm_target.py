@@ -33,8 +33,12 @@ import time
 
 import drjit as dr
 
-MODES = ("auto", "vector", "scalar")
-ENV = "POLGS_LLVM_GATHERS"
+from . import backend
+# the variable, its modes and its check live in polgs/backend.py (set_backend checks it; this module applies it)
+from .backend import GATHERS_ENV as ENV  # noqa: F401 (named here too: tests and bench/ set LT.ENV)
+from .backend import GATHERS_MODES as MODES
+from .backend import gathers_env_mode as env_mode
+
 SCALAR_FEATURE = "+prefer-no-gather"
 # auto takes scalar loads when a pure gather kernel runs in at most this fraction of the vector time
 AUTO_RATIO = 0.6
@@ -130,14 +134,6 @@ def probe(n: int = 1 << 20, reps: int = 5) -> tuple[float, float]:
     return times[0], times[1]
 
 
-def env_mode() -> str:
-    """The environment's POLGS_LLVM_GATHERS (default auto); ValueError naming the variable when unknown."""
-    mode = os.environ.get(ENV, "auto").strip().lower() or "auto"
-    if mode not in MODES:
-        raise ValueError(f"{ENV}={mode!r} is not one of {', '.join(MODES)}")
-    return mode
-
-
 def configure(mode: str | None = None) -> str:
     """Set how kernels compiled inside :func:`gathers` lower gathers; returns "vector" or "scalar".
 
@@ -184,8 +180,6 @@ def gathers():
     chose them, else Dr.Jit's default. The first scope configures from the environment (off the LLVM
     backend: vector, no probe)."""
     if _mode is None:
-        from . import backend
-
         configure(None if backend.backend() == "llvm" else "vector")
     return _scope(_mode == "scalar")
 

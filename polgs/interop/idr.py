@@ -19,7 +19,7 @@ import numpy as np
 from ..atomic import save_npz_atomic
 from ..camera import Camera, decompose_projection
 from ..commandline import one_line
-from ..dataset import DatasetError
+from ..errors import DatasetError
 
 
 def _suffix_order(keys: list[str], prefix: str) -> list[str]:
