@@ -162,20 +162,22 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, settin
 
 def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, force: bool, progress: bool,
                 log) -> Run:
-    from . import runinfo
+    from .checkpoint import trim_log
+    from .runfolder import prepare_output
+    from .runrecord import render_hashes, write_run_record
     from .fit import Trainer
     from .outputs import write_outputs
 
     resume = run.resume
     if not resume:
         hint = "pass --resume to continue its checkpoint, " if (out / "checkpoint.npz").is_file() else ""
-        runinfo.prepare_output(out, force, inputs=inputs, what="run folder", hint=hint)
+        prepare_output(out, force, inputs=inputs, what="run folder", hint=hint)
     t0 = time.perf_counter()
     trainer = Trainer(ds, out, cfg, run, progress=progress)
     if resume:  # the Trainer refused another dataset's checkpoint before anything here changed
-        runinfo.trim_log(out / "log.jsonl", int(trainer.start_it))
+        trim_log(out / "log.jsonl", int(trainer.start_it))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
-    runinfo.write_run_record(out, trainer.dataset_fp)
+    write_run_record(out, trainer.dataset_fp)
     write_json_atomic(out / "config.json", cfg.to_json())
     log(f"{len(trainer.views)} views {trainer.views[0].camera.width}x"
         f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
@@ -184,7 +186,7 @@ def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, 
     trainer.run()
     t_train = time.perf_counter() - t0
     info = write_outputs(trainer, out, log=log)
-    runinfo.write_run_record(out, trainer.dataset_fp, runinfo.render_hashes(out, [v.name for v in trainer.views]))
+    write_run_record(out, trainer.dataset_fp, render_hashes(out, [v.name for v in trainer.views]))
     import resource
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
@@ -200,7 +202,7 @@ def evaluate(run: Run | str | os.PathLike, gt, *, points: int = 100_000, verify:
     (polgs/evaluate.py). `points`: surface samples per mesh for Chamfer. Errors: the module docstring."""
     from .dataset import load_dataset
     from .evaluate import evaluate as evaluate_run
-    from .runinfo import check_run_against
+    from .runrecord import check_run_against
 
     if points < 1:
         raise SettingsError(f"--points must be at least 1, got {points}")

@@ -118,7 +118,7 @@ COMMANDS = {"fit": Fit, "convert": Convert, "eval": Eval, "bench": Bench}
 
 def _resume_config(out: Path) -> FitConfig:
     """The config the checkpoint in `out` was trained with (stored in the checkpoint itself)."""
-    from .runinfo import checkpoint_meta
+    from .checkpoint import checkpoint_meta
 
     ck = out / "checkpoint.npz"
     if not ck.is_file():
@@ -174,7 +174,7 @@ def cmd_fit(args: Fit) -> int:
 def cmd_convert(args) -> int:
     from .interop import save_as_polgs, write_nersp, write_pandora
     from .interop.pandora import pandora_downscale
-    from .runinfo import prepare_output
+    from .runfolder import prepare_output
 
     if args.exposure <= 0 or not math.isfinite(args.exposure):
         raise UsageError(f"--exposure must be a positive number, got {args.exposure}")

@@ -29,6 +29,7 @@ import numpy as np
 from polgs.camera import Camera
 from polgs.commandline import UsageError
 from polgs.dataset import Dataset, DatasetWriter
+from polgs.digest import camera_key, file_sha256
 
 from . import RenderError, __version__
 
@@ -195,11 +196,7 @@ def scene_files_sha256(loaded) -> dict[str, str]:
             continue
         p = Path(v) if Path(v).is_absolute() else loaded.path.parent / v
         if p.is_file():
-            h = hashlib.sha256()
-            with open(p, "rb") as f:
-                for chunk in iter(lambda: f.read(1 << 20), b""):
-                    h.update(chunk)
-            out[v] = h.hexdigest()
+            out[v] = file_sha256(p)
     return dict(sorted(out.items()))
 
 
@@ -259,8 +256,7 @@ def render_dataset(scene: str | Path, out: str | Path, settings: RenderSettings 
     if not (0 <= a < b <= n):
         raise SettingsError(f"--views-range {a}:{b} is outside 0:{n}")
     W, H = plan.cameras[0].width, plan.cameras[0].height
-    cam_hash = hashlib.sha256(np.concatenate([np.r_[c.K.ravel(), c.w2c.ravel()] for c in plan.cameras])
-                              .round(9).tobytes()).hexdigest()
+    cam_hash = hashlib.sha256(np.concatenate([camera_key(c) for c in plan.cameras]).tobytes()).hexdigest()
     config = {
         "scene": str(loaded.path), "scene_sha256": hashlib.sha256(loaded.path.read_bytes()).hexdigest(),
         "scene_files_sha256": scene_files_sha256(loaded),
