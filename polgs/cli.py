@@ -118,19 +118,19 @@ COMMANDS = {"fit": Fit, "convert": Convert, "eval": Eval, "bench": Bench}
 
 def _resume_config(out: Path) -> FitConfig:
     """The config the checkpoint in `out` was trained with (stored in the checkpoint itself)."""
-    from .checkpoint import checkpoint_meta
+    from .checkpoint import CheckpointError, checkpoint_meta
 
     ck = out / "checkpoint.npz"
     if not ck.is_file():
         raise FileNotFoundError(f"--resume: no checkpoint at {ck}")
     d = checkpoint_meta(ck).get("config")
     if not isinstance(d, dict):
-        raise DatasetError(f"{ck} holds no config (an older polgs wrote it): fit into a new folder, or "
+        raise CheckpointError(f"{ck} holds no config (an older polgs wrote it): fit into a new folder, or "
                            "start over with --force")
     try:
         return FitConfig.from_json(d)
     except (TypeError, ValueError) as e:
-        raise DatasetError(f"{ck}: {e}") from None
+        raise CheckpointError(f"{ck}: {e}") from None
 
 
 def _parse(name: str, argv: list[str]):
@@ -143,7 +143,7 @@ def _parse(name: str, argv: list[str]):
         return args
     base = None
     if name == "fit" and args.run.resume:
-        _refuse_contradictions(args)  # before reading the checkpoint
+        check_resume_force(args.run.resume, args.force)  # before reading the checkpoint
         base = _resume_config(Path(args.output))
     elif args.preset != "default":
         base = preset_config(args.preset)
@@ -151,10 +151,6 @@ def _parse(name: str, argv: list[str]):
         default = cls(**{f.name: tyro.MISSING for f in fields(cls) if _required(f)}, config=base)
         args = tyro_cli(cls, argv, prog, default=default, description=cls.__doc__)
     return dataclasses.replace(args, run=as_config(args.run), config=as_config(args.config))
-
-
-def _refuse_contradictions(args: Fit) -> None:
-    check_resume_force(args.run.resume, args.force)
 
 
 def _required(f) -> bool:
