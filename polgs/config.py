@@ -74,6 +74,10 @@ class ModelConfig:
     roughness: bool = True  # learned GGX roughness per surfel
     raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.3  # px² added to each projected covariance
     raster_antialiased: Hidden[bool] = False  # opacity × sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting): measured worse
+    occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
+    occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)
+    occlusion_every: Hidden[Annotated[int, Range(1, MAX_ITERATIONS)]] = 100  # iterations between grid rebuilds
+    occlusion_opacity: Hidden[Annotated[float, Range(0, MAX_COUNT, lo_open=True)]] = 0.5  # summed opacity: occupied
 
 
 @dataclass
@@ -95,6 +99,7 @@ class OptimConfig:
     lr_color: Hidden[Rate] = 0.0025
     lr_env: Hidden[Rate] = 0.05  # official cube-map learning rate
     lr_roughness: Hidden[Rate] = 0.01  # roughness logits (with --roughness)
+    lr_indirect: Hidden[Rate] = 0.02  # per-surfel indirect radiance (with --occlusion)
 
 
 @dataclass

@@ -197,6 +197,12 @@ def _latlong_layout(convention, to_world):
 
 
 # ---------------------------------------------------------------------------------- the activation
+def initial_raw_range(activation: Activation) -> tuple[float, float]:
+    """(lo, hi): a new cube map's raw texels are uniform in it. sigmoid: [-5, 5] (official); exp: radiance
+    in [e^-2, 1]."""
+    return (-2.0, 0.0) if activation == "exp" else (-5.0, 5.0)
+
+
 def activate(raw, activation: Activation):
     """The cube map's activation of raw texel values, numpy or Dr.Jit: "exp" (HDR radiance), "sigmoid"
     (radiance in (0, 1), official) or "none"."""
@@ -246,8 +252,8 @@ class EnvironmentCubemap:
         f64 = dtype == "float64"
         self._Float = m.Float64 if f64 else m.Float
         self._Vec = m.Array3f64 if f64 else m.Array3f
-        if texels is None:  # sigmoid: uniform in [-5, 5] (official); exp: radiance in [e^-2, 1]
-            lo, hi = (-5.0, 5.0) if activation != "exp" else (-2.0, 0.0)
+        if texels is None:
+            lo, hi = initial_raw_range(activation)
             texels = np.random.default_rng(seed).uniform(lo, hi, size=(6, R, R, 3))
         texels = np.asarray(texels, np.float64)
         if texels.shape != (6, R, R, 3):

@@ -32,6 +32,7 @@ from .config import FitConfig, RunSettings
 from .densify import Densifier
 from .fingerprint import fingerprint_views
 from .init_hull import HullInit, hull_points
+from .envmap import initial_raw_range
 from .model import GROUPS, SurfelModel
 from .optim import Adam, update_params
 from .pbrdf import shade
@@ -85,42 +86,86 @@ class ViewRender:
         return (pd[0] + pd[1] + pd[2]) < 0
 
 
-def surfel_features(act, roughness: bool):
-    """The rasterizer's feature channels per surfel, TensorXf [N, 3 or 4]: the diffuse colour, and with
-    `roughness` the GGX roughness as a fourth channel (blended like a colour)."""
+def surfel_features(act, roughness: bool, indirect: str | None = None):
+    """The rasterizer's feature channels per surfel, TensorXf [N, C]: the diffuse colour; with `roughness`
+    the GGX roughness as the next channel; with `indirect` (the environment's activation, --occlusion)
+    the activated indirect radiance as the last three (all blended like a colour)."""
     m = backend.ad()
     N = dr.width(act.opacities)
-    if roughness:
-        return m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
-    return m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+    if indirect is None:
+        if roughness:
+            return m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
+        return m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
+    from .envmap import activate
+
+    chans = [*act.colors, *([act.roughness] if roughness else []), *activate(act.indirect_raw, indirect)]
+    C = len(chans)
+    flat = dr.zeros(m.Float, N * C)
+    idx = dr.arange(m.UInt32, N) * C
+    for k, c in enumerate(chans):
+        dr.scatter(flat, c, idx + k)
+    return m.TensorXf(flat, shape=(N, C))
 
 
-def pixel_features(features, alpha, roughness: bool):
-    """(C Array3f, roughness Float or None) per pixel from the blended features (flat Float) and alpha:
-    the colour stays premultiplied (as the pBRDF takes it), the roughness is divided by alpha."""
+def pixel_features(features, alpha, roughness: bool, indirect: bool = False):
+    """(C Array3f, roughness Float or None, indirect Array3f or None) per pixel from the blended features
+    (flat Float, `surfel_features`' channels) and alpha: the colour and the indirect radiance stay
+    premultiplied (as the pBRDF takes them), the roughness is divided by alpha."""
     m = backend.ad()
-    if not roughness:
-        return dr.unravel(m.Array3f, features), None
-    f4 = dr.unravel(m.Array4f, features)
-    return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0)
+    if not indirect:
+        if not roughness:
+            return dr.unravel(m.Array3f, features), None, None
+        f4 = dr.unravel(m.Array4f, features)
+        return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0), None
+    nc = 6 + int(roughness)
+    idx = dr.arange(m.UInt32, dr.width(alpha)) * nc
+    f = [dr.gather(m.Float, features, idx + k) for k in range(nc)]
+    rough = dr.clip(f[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0) if roughness else None
+    return m.Array3f(f[0], f[1], f[2]), rough, m.Array3f(*f[nc - 3:])
 
 
-def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool):
+def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool,
+                 depth=None, tracer=None):
     """(pbrdf.Shading per pixel, roughness Float [H*W] or None) of view dv from the rasterized features
     (flat Float), alpha (Float [H*W]) and blended normal (Array3f [H*W]): the diffuse colour and roughness
     (`pixel_features`), the cube map's L_r along the reflection (after the warm-up: spec_on) and the pBRDF.
+    With a tracer (polgs.occlusion.GridTracer, --occlusion) and the rendered depth (Float [H*W],
+    alpha-weighted camera z), the mirror rays that the grid blocks see the blended indirect radiance
+    instead of the cube map (docs/method.md "Occlusion-aware specular").
 
     (Shading only the covered pixels, alpha > 0 compacted, was tried: on a trained blob at 256² it saved
     0.5 ms of ~11 ms, within the noise, for a host sync per step; docs/bench.md.)"""
     m = backend.ad()
-    C, roughness = pixel_features(features, alpha, cfg.model.roughness)
+    C, roughness, indirect = pixel_features(features, alpha, cfg.model.roughness, cfg.model.occlusion)
     if spec_on:
-        L = env.specular(dv.ray_d, safe_normalize(normal), roughness) * alpha
+        n_hat = safe_normalize(normal)
+        L = env.specular(dv.ray_d, n_hat, roughness) * alpha
+        if tracer is not None:
+            L = occluded_specular(tracer, dv, L, indirect, alpha, depth, n_hat)
     else:
         L = dr.zeros(m.Array3f, dr.width(alpha))
     sh = shade(normal, dv.ray_d, dv.up, C, L, eta=eta, detach_pol_colors=cfg.model.detach_pol_colors,
                fresnel_weights=cfg.model.lobe == "fresnel")
     return sh, roughness
+
+
+def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_hat):
+    """V L_env + (1 - V) L_ind per pixel (premultiplied by alpha, as both come in): V = 1 where the mirror
+    ray from the rendered surface point (camera z = depth / alpha along the pixel's ray) leaves the
+    occupancy grid unblocked (GridTracer.visible; no gradient), 0 where the object is in the way. Pixels
+    the surfels barely cover (alpha <= 0.5) keep the environment."""
+    from .envmap import reflect
+
+    m = backend.ad()
+    cam = dv.camera
+    opq = lambda v: m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v))  # noqa: E731  (no per-view kernel)
+    centre, forward = opq(cam.center), opq(cam.w2c[2, :3])
+    a, d = dr.detach(alpha), dv.ray_d
+    z = dr.detach(depth) / dr.maximum(a, 1e-6)
+    n = dr.detach(n_hat)
+    x = centre + d * (z / dr.maximum(dr.dot(d, forward), 1e-6))
+    V = tracer.visible(x, reflect(d, n), a > 0.5, n)
+    return L_env * V + indirect * (1.0 - V)
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
@@ -173,7 +218,8 @@ class Trainer:
                                                      seed=cfg.seed))
             colors = self._initial_colors(pts)
             self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed,
-                                                 opacity=cfg.model.init_opacity)
+                                                 opacity=cfg.model.init_opacity,
+                                                 indirect_raw=float(np.mean(initial_raw_range(self.env_activation))))
         self.env = EnvironmentCubemap(cfg.environment.env_resolution, activation=self.env_activation,
                                       seed=cfg.seed)
         self.aop_targets = None
@@ -184,10 +230,12 @@ class Trainer:
         o = cfg.optim
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": o.lr_quats, "log_scales": o.lr_scales,
                "opacity_logit": o.lr_opacity, "color_dc": o.lr_color, "envmap": o.lr_env,
-               "roughness_logit": o.lr_roughness}
+               "roughness_logit": o.lr_roughness, "indirect_raw": o.lr_indirect}
         self.opt = Adam(self.params, lrs, {**GROUPS, "envmap": 3})
         self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
         self.levels = self._coarse_to_fine()
+        self.tracer = None  # polgs.occlusion.GridTracer of the surfels (--occlusion), rebuilt in `step`
+        self.tracer_it = self._final_tracer = None
         if states is not None:
             self._from_checkpoint(lambda: self.load_state_dict(states))
         self.log_path = self.out / "log.jsonl"
@@ -244,7 +292,8 @@ class Trainer:
         from .raster import render
 
         act = self.model.activated()
-        feats = surfel_features(act, self.cfg.model.roughness)
+        feats = surfel_features(act, self.cfg.model.roughness,
+                                self.env_activation if self.cfg.model.occlusion else None)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
                            lowpass=self.cfg.model.raster_lowpass,
                            depth2=self.cfg.objective.lambda_distortion > 0,
@@ -258,7 +307,7 @@ class Trainer:
         nrm = dr.unravel(m.Array3f, out.normal.array)
         spec_on = (it is None or it >= self.cfg.objective.warmup) and self.cfg.model.lobe != "diffuse"
         sh, roughness = shade_pixels(self.cfg, self.env, self.eta, dv, out.features.array, out.alpha.array, nrm,
-                                     spec_on)
+                                     spec_on, out.depth.array, self.occlusion_tracer(it))
         T = m.TensorXf
         img = lambda v: T(dr.ravel(v), shape=(H, W, 3))  # noqa: E731
         return ViewRender(img(sh.s0), img(sh.s1), img(sh.s2), out, img(sh.specular), img(sh.diffuse), act, nrm,
@@ -267,6 +316,32 @@ class Trainer:
     def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
         """Forward pass of one view: the "render" and "shade" stages (it as in `shade_view`)."""
         return self.shade_view(dv, *self.rasterize_view(dv), it)
+
+    def occlusion_tracer(self, it: int | None):
+        """The GridTracer that shading at iteration it uses (None: no occlusion, or before the warm-up; it
+        None, after training: the current surfels'). With --occlusion the grid is rebuilt from the surfels
+        at the end of the warm-up and every model.occlusion_every iterations after it; checkpoints keep
+        it, so a resumed fit traces the same grid."""
+        c = self.cfg.model
+        if not c.occlusion:
+            return None
+        if it is None:  # after training: the final surfels' grid, built once
+            if self._final_tracer is None:
+                self._final_tracer = self._build_tracer()
+            return self._final_tracer
+        if it < self.cfg.objective.warmup:
+            return None
+        if self.tracer is None or (it - self.cfg.objective.warmup) % c.occlusion_every == 0:
+            if self.tracer is None or self.tracer_it != it:
+                self.tracer, self.tracer_it = self._build_tracer(), it
+        return self.tracer
+
+    def _build_tracer(self):
+        from .occlusion import GridTracer, OccupancyGrid
+
+        c = self.cfg.model
+        return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), c.occlusion_grid,
+                                                     c.occlusion_opacity))
 
     def objective(self, it: int, r: ViewRender, idx: int):
         """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (polgs.objective)."""
@@ -343,8 +418,11 @@ class Trainer:
 
     def state_dict(self) -> dict[str, dict]:
         """Every component's state: surfels, environment, optimizer, density control, view sampler."""
-        return {"model": self.model.state_dict(), "env": self.env.state_dict(), "opt": self.opt.state_dict(),
-                "dens": self.densifier.state_dict(), "views": self.sampler.state_dict()}
+        states = {"model": self.model.state_dict(), "env": self.env.state_dict(), "opt": self.opt.state_dict(),
+                  "dens": self.densifier.state_dict(), "views": self.sampler.state_dict()}
+        if self.tracer is not None:
+            states["occlusion"] = {**self.tracer.grid.state_dict(), "built_at": self.tracer_it}
+        return states
 
     def load_state_dict(self, states: dict[str, dict]) -> None:
         """ValueError when a component is missing or its state does not fit this configuration."""
@@ -359,6 +437,12 @@ class Trainer:
             raise ValueError(f"its density-control state covers {len(self.densifier.state.count)} surfels, "
                              f"the model {self.model.n}")
         self.sampler.load_state_dict(states["views"])
+        self.tracer = None
+        if self.cfg.model.occlusion and "occlusion" in states:
+            from .occlusion import GridTracer, OccupancyGrid
+
+            st = states["occlusion"]
+            self.tracer, self.tracer_it = GridTracer(OccupancyGrid.from_state(st)), int(st["built_at"])
 
     def save_checkpoint(self, it: int) -> Path:
         """Everything needed to continue exactly (state_dict), written atomically to run/checkpoint.npz."""

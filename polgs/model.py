@@ -8,6 +8,9 @@ Raw parameters (what the optimizer moves) and their activations:
   color_dc [N, 3]       -> diffuse colour = max(SH_C0 * x + 0.5, 0) (polgs.activation.dc_to_color)
   roughness_logit [N]   -> GGX roughness = sigmoid(x) (used with `--roughness`: picks the cube map's
                            pre-filtered level, docs/method.md "Roughness"; unused, without gradient, otherwise)
+  indirect_raw [N, 3]   -> the radiance a surfel's mirror ray sees where the object itself blocks the
+                           environment, in the environment's activation (used with `--occlusion`,
+                           docs/method.md "Occlusion-aware specular"; unused, without gradient, otherwise)
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from . import backend
 from .activation import color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoid
 
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
-                          "roughness_logit": 1}
+                          "roughness_logit": 1, "indirect_raw": 3}
 ROUGHNESS_INIT = 0.1  # initial GGX roughness of every surfel (mid-range for glossy dielectrics)
 
 
@@ -42,6 +45,7 @@ class Activated:
     opacities: object  # Float [N]
     colors: object  # Array3f [N]
     roughness: object  # Float [N]
+    indirect_raw: object  # Array3f [N], raw (the trainer applies the environment's activation)
 
 
 class SurfelModel:
@@ -54,7 +58,8 @@ class SurfelModel:
 
     @staticmethod
     def from_points(points: np.ndarray, normals: np.ndarray, spacing: float, colors: np.ndarray | None = None,
-                    opacity: float = 0.1, seed: int = 0, roughness: float = ROUGHNESS_INIT) -> "SurfelModel":
+                    opacity: float = 0.1, seed: int = 0, roughness: float = ROUGHNESS_INIT,
+                    indirect_raw: float = 0.0) -> "SurfelModel":
         """Round surfels of radius ~spacing at points, oriented by normals."""
         from .rotation import quat_from_normals
 
@@ -68,6 +73,7 @@ class SurfelModel:
             "opacity_logit": np.full((n, 1), inverse_sigmoid(np.array(opacity))),
             "color_dc": color_to_dc(colors),
             "roughness_logit": np.full((n, 1), inverse_sigmoid(np.array(roughness))),
+            "indirect_raw": np.full((n, 3), float(indirect_raw)),
         }
         return SurfelModel(host)
 
@@ -118,7 +124,8 @@ class SurfelModel:
         scales = dr.exp(dr.unravel(m.Array2f, p["log_scales"]))
         opac = sigmoid(p["opacity_logit"])
         colors = dr.maximum(dc_to_color(dr.unravel(m.Array3f, p["color_dc"])), 0.0)
-        return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]))
+        return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]),
+                         dr.unravel(m.Array3f, p["indirect_raw"]))
 
     def host_activated(self) -> dict[str, np.ndarray]:
         """Activated values on the host (for export and meshing)."""
@@ -130,4 +137,5 @@ class SurfelModel:
             "opacities": expit(h["opacity_logit"][:, 0]),
             "colors": np.maximum(dc_to_color(h["color_dc"]), 0),
             "roughness": expit(h["roughness_logit"][:, 0]),
+            "indirect_raw": h["indirect_raw"],
         }

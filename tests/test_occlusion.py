@@ -1,0 +1,175 @@
+"""Occlusion-aware specular (polgs/occlusion.py, docs/method.md "Occlusion-aware specular"): the voxel
+traversal against the slow fixed-step reference, the occluded fraction of a two-object scene against its
+closed form, the voxelization of surfels, and the trainer: blocked mirror rays see the learned indirect
+radiance through the same pBRDF, the indirect radiance learns only with --occlusion, and a resumed fit
+traces the same grid as the uninterrupted one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from fit_settings import settings
+from polgs import backend
+from polgs.fit import Trainer
+from polgs.occlusion import GridTracer, OccupancyGrid, march_reference
+
+
+def _visible(grid, o, d):
+    m = backend.ad()
+    f = lambda a: m.Array3f(*np.asarray(a, np.float32).T)  # noqa: E731
+    return np.asarray(GridTracer(grid).visible(f(o), f(d)))
+
+
+def _hemisphere(n, rng):
+    d = rng.normal(size=(n, 3))
+    d[:, 2] = np.abs(d[:, 2])
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _plane_and_sphere(r, h, rng):
+    """Points of the plane z = 0 over [-1, 1]² and of the sphere of radius r centred at (0, 0, h)."""
+    g = np.stack(np.meshgrid(np.linspace(-1, 1, 240), np.linspace(-1, 1, 240)), -1).reshape(-1, 2)
+    u = rng.normal(size=(80000, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    return np.c_[g, np.zeros(len(g))], np.array([0, 0, h]) + r * u
+
+
+def _cap(r, h):
+    """Fraction of the hemisphere's directions (uniform in solid angle) from the origin that meet a sphere of
+    radius r centred at height h above it: its cap's solid angle 2π(1 - cos α), sin α = r / h, over 2π."""
+    return 1 - np.sqrt(1 - (r / h) ** 2)
+
+
+def test_traversal_matches_the_fixed_step_reference(restore_threads):
+    rng = np.random.default_rng(1)
+    occ = rng.random((24, 24, 24)) < 0.04  # scattered blockers
+    grid = OccupancyGrid(occ, np.array([-1.0, -1.0, -1.0]), 2.0 / 24)
+    o = rng.uniform(-1.3, 1.3, size=(3000, 3))  # inside and outside the grid
+    d = rng.normal(size=(3000, 3))
+    fast, ref = _visible(grid, o, d), march_reference(grid, o, d, substeps=256)
+    assert 0.2 < fast.mean() < 0.8  # both outcomes are frequent
+    # the reference samples every 1/256 voxel and can miss a corner that a ray only clips by less (at
+    # 1/16 voxel it disagrees on 0.7 % of these rays, at 1/64 on 0.03 %); nothing else differs
+    assert (fast == ref).mean() >= 0.999
+    assert (fast[ref == 0] == 0).all()  # every block the reference sees, the traversal sees too
+
+
+def test_two_objects_occluded_fraction_against_the_closed_form(restore_threads):
+    """Rays from the plane point under a sphere: the blocked fraction is the sphere's cap (closed form),
+    up to the voxelization: a surface point's voxel reaches √3 voxels beyond it and the dilation one more
+    voxel's diagonal, so the voxelized sphere lies inside radius r + 2√3 voxels; finer voxels, closer;
+    the plane the rays start on blocks none of them, grazing ones included."""
+    rng = np.random.default_rng(0)
+    r, h = 0.3, 0.6
+    plane, sphere = _plane_and_sphere(r, h, rng)
+    d = _hemisphere(20000, rng)
+    o = np.zeros((len(d), 3))
+    errors = []
+    for res in (64, 128):
+        pts = np.r_[plane, sphere]
+        only_plane = OccupancyGrid.from_points(pts, np.r_[np.ones(len(plane)), np.zeros(len(sphere))], res)
+        assert _visible(only_plane, o, d).min() == 1.0
+        grid = OccupancyGrid.from_points(pts, np.ones(len(pts)), res)
+        frac = 1 - _visible(grid, o, d).mean()
+        assert _cap(r, h) - 0.01 <= frac <= _cap(r + 2 * np.sqrt(3) * grid.voxel, h), (res, frac, _cap(r, h))
+        errors.append(frac - _cap(r, h))
+    assert errors[1] < errors[0] * 0.7  # finer voxels, closer to the closed form
+
+
+def test_surfels_occupy_their_discs_and_translucent_ones_only_in_stacks():
+    n = np.array([[1.0, 0, 0, 0]])  # identity rotation: the disc spans x and y
+    big = {"means": np.zeros((1, 3)), "quats": n, "scales": np.array([[0.5, 0.5]]), "opacities": np.array([0.9])}
+    anchor = {k: np.r_[v, v] for k, v in big.items()}
+    anchor["means"] = np.array([[0, 0, 0], [1.0, 1.0, 1.0]])  # fixes the grid's extent
+    anchor["opacities"] = np.array([0.9, 0.0])
+    g = OccupancyGrid.from_surfels(anchor, 24)
+    centre = lambda p: tuple(np.floor((np.asarray(p) - g.lo) / g.voxel).astype(int))  # noqa: E731
+    for p in ([0, 0, 0], [0.5, 0, 0], [-0.5, 0, 0], [0, 0.5, 0], [0, -0.5, 0]):
+        assert g.occupied[centre(p)], p  # the centre and the rim points of the disc
+    assert not g.occupied[centre([0, 0, 0.4])]  # off the disc's plane
+    faint = dict(anchor, opacities=np.array([0.2, 0.0]))
+    assert not OccupancyGrid.from_surfels(faint, 24).occupied.any()  # one translucent surfel: nothing
+    stack = {k: np.concatenate([v[:1]] * 3 + [v[1:]]) for k, v in faint.items()}
+    assert OccupancyGrid.from_surfels(stack, 24).occupied.any()  # three in one voxel: 0.6 >= 0.5
+    st = g.state_dict()
+    back = OccupancyGrid.from_state(st)
+    assert np.array_equal(back.occupied, g.occupied) and back.voxel == g.voxel and np.array_equal(back.lo, g.lo)
+
+
+class _Blocked(GridTracer):
+    """A tracer that blocks every ray (the blending is what is tested, not the grid)."""
+
+    def __init__(self):
+        super().__init__(OccupancyGrid(np.zeros((8, 8, 8), bool), np.zeros(3), 1.0))
+
+    def visible(self, origin, direction, active=True, normal=None, clearance=2.0):
+        import drjit as dr
+
+        return dr.zeros(backend.ad().Float, dr.width(origin[0]))
+
+
+def _cfg(**kw):
+    base = dict(iterations=6, n_init=500, hull_grid=32, warmup=2, env_resolution=8, log_every=1,
+                checkpoint_every=1000, mesh="none", threads=1, occlusion=True, occlusion_every=2,
+                occlusion_grid=24)
+    base.update(kw)
+    return settings(**base)
+
+
+def test_blocked_rays_see_the_indirect_radiance_through_the_same_pbrdf(sphere, tmp_path, restore_threads):
+    tr = Trainer(sphere, tmp_path / "run", *_cfg(), progress=False)
+    k = -0.7  # one raw radiance for the whole cube map and every surfel's indirect radiance
+    tr.env.load_state_dict({**tr.env.state_dict(), "texels": np.full_like(tr.env.state_dict()["texels"], k)})
+    h = tr.model.to_host()
+    h["indirect_raw"][:] = k
+    tr.model.load_host(h)
+    dv = tr.dev[0]
+    tr._final_tracer = None
+    open_sky = tr.render_view(dv, None)  # the sphere is convex: its grid blocks nothing...
+    tr._final_tracer = _Blocked()
+    blocked = tr.render_view(dv, None)  # ...here every mirror ray sees the indirect radiance instead
+    cov = np.asarray(open_sky.raster.alpha.array) > 0.5
+    assert cov.sum() > 50 and np.asarray(open_sky.specular.array).reshape(-1, 3)[cov].max() > 1e-3
+    for name in ("s0", "s1", "s2", "specular"):
+        a = np.asarray(getattr(open_sky, name).array).reshape(-1, 3)[cov]
+        b = np.asarray(getattr(blocked, name).array).reshape(-1, 3)[cov]
+        np.testing.assert_allclose(b, a, rtol=1e-4, atol=1e-6, err_msg=name)
+    h["indirect_raw"][:] = k + 1.0  # and it is that radiance: a brighter one, a brighter specular lobe
+    tr.model.load_host(h)
+    brighter = np.asarray(tr.render_view(dv, None).specular.array).reshape(-1, 3)[cov]
+    np.testing.assert_allclose(brighter, np.asarray(blocked.specular.array).reshape(-1, 3)[cov] * np.e,
+                               rtol=1e-3, atol=1e-6)
+
+
+def test_the_indirect_radiance_learns_only_where_rays_are_blocked(sphere, tmp_path, restore_threads):
+    off = Trainer(sphere, tmp_path / "off", *_cfg(occlusion=False), progress=False)
+    start = off.model.to_host()["indirect_raw"].copy()
+    off.run()
+    assert np.array_equal(off.model.to_host()["indirect_raw"], start)  # no gradient reached it
+    on = Trainer(sphere, tmp_path / "on", *_cfg(), progress=False)
+    on.run(until=2)
+    on.tracer, on.tracer_it = _Blocked(), 2  # every ray blocked from here on (rebuilt at 4: blocked until then)
+    on.run(until=3)
+    assert np.abs(on.model.to_host()["indirect_raw"] - start[0, 0]).max() > 1e-4
+
+
+def test_a_resumed_fit_traces_the_same_grid(sphere, tmp_path, restore_threads):
+    a = Trainer(sphere, tmp_path / "a", *_cfg(), progress=False).run()
+    b = Trainer(sphere, tmp_path / "b", *_cfg(), progress=False).run(until=3)
+    assert b.tracer is not None and "occlusion" in b.state_dict()
+    r = Trainer(sphere, tmp_path / "b", *_cfg(resume=True), progress=False)
+    assert r.tracer_it == 2 and np.array_equal(r.tracer.grid.occupied, b.tracer.grid.occupied)
+    r.run()
+    sa, sr = a.state_dict(), r.state_dict()
+    for comp in ("model", "occlusion"):
+        for key, v in sa[comp].items():
+            assert np.array_equal(np.asarray(v), np.asarray(sr[comp][key])), f"{comp}.{key}"
+
+
+@pytest.mark.parametrize("bad", [{"occlusion_grid": 4}, {"occlusion_every": 0}, {"occlusion_opacity": 0.0}])
+def test_bad_occlusion_settings_are_refused(bad):
+    from polgs.config import validate
+
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        validate(settings(**bad)[0])
