@@ -343,12 +343,12 @@ class Trainer:
         return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), c.occlusion_grid,
                                                      c.occlusion_opacity))
 
-    def objective(self, it: int, r: ViewRender, idx: int):
-        """Stage "objective": (total loss, {name: weighted term}) of view idx's render r (polgs.objective)."""
+    def objective(self, it: int, r: ViewRender, dv: DeviceView, aop_target=None):
+        """Stage "objective": (total loss, {name: weighted term}) of render r of view dv, with that view's
+        AoP target (None: no AoP term; polgs.objective)."""
         from .objective import objective
 
-        dev, aops = self.train_views(it)
-        loss, terms = objective(self.cfg, it, r, dev[idx], aops[idx] if aops is not None else None)
+        loss, terms = objective(self.cfg, it, r, dv, aop_target)
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 
@@ -396,11 +396,12 @@ class Trainer:
     def _step(self, it: int) -> StepStats:
         stage = self._stage
         idx = self.sampler.next()
-        dv = self.train_views(it)[0][idx]
+        dev, aops = self.train_views(it)
+        dv, aop = dev[idx], (aops[idx] if aops is not None else None)
         act, out = stage("render", self.rasterize_view, dv,
                          evaluate=lambda r: [r[1].features, r[1].alpha, r[1].depth, r[1].normal])
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
-        loss, terms = stage("objective", self.objective, it, r, idx, evaluate=lambda t: [t[0], *t[1].values()])
+        loss, terms = stage("objective", self.objective, it, r, dv, aop, evaluate=lambda t: [t[0], *t[1].values()])
         stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.params.values()])
         lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, evaluate=lambda _: None)
         stage("optimizer", self.optimize, it, evaluate=lambda _: None)
