@@ -3,6 +3,7 @@
     python bench/step.py DATASET                         # 20k and 100k surfels, 20 timed steps each
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
     python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
+    python bench/step.py DATASET --occlusion              # each count also with --occlusion, and the ratio
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -111,9 +112,10 @@ def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
     return it0
 
 
-def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None):
-    """(trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile."""
-    tr = make_trainer(dataset_dir, n, out_dir)
+def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, **cfg_kw):
+    """(trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
+    cfg_kw: config fields by flat name (polgs.config.replace), e.g. occlusion=True."""
+    tr = make_trainer(dataset_dir, n, out_dir, **cfg_kw)
     it0 = start_iteration(tr, steps, max(warmup_steps, 2 * len(tr.dev)), checkpoint)
     S = StageTimer()
     real = []
@@ -142,6 +144,9 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/polgs-bench-step", help="scratch run directory")
     ap.add_argument("--checkpoint", default=None, help="a fit's checkpoint.npz of this dataset (default config): "
                     "profile its trained surfels instead of --surfels seeds")
+    ap.add_argument("--occlusion", action="store_true",
+                    help="profile each count twice, the default and --occlusion (its grid is built in the first "
+                    "warm-up step; the rebuild every model.occlusion_every iterations is timed on its own)")
     args = ap.parse_args()
     if not os.path.isdir(args.dataset):
         sys.exit(f"bench/step.py: no dataset directory at {args.dataset}")
@@ -157,25 +162,42 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+    variants = [{}, {"occlusion": True}] if args.occlusion else [{}]
     for n in counts:
-        tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint)
-        v = tr.views[0].camera
-        print(f"\nN={tr.model.n} surfels, {len(tr.views)} views of {v.width}x{v.height}, {args.steps} steps "
-              f"(medians; load_avg={os.getloadavg()[0]:.2f})")
-        print(f"{'stage':<42} {'wall ms':>8} {'kernel ms':>9} {'other ms':>8} {'launches':>8} {'compiles':>8}")
-        tot = np.zeros(4)
-        for name in S.order:
-            r = np.array(S.rec[name])
-            med = np.median(r, 0)
-            tot += r.mean(0)
-            print(f"{name:<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} {r[:, 3].max():8.0f}")
-        print(f"{'staged total (sum of means)':<42} {tot[0]:8.2f} {tot[1]:9.2f} {tot[0] - tot[1]:8.2f} {tot[2]:8.0f}")
-        med = np.median(real, 0)
-        print(f"{'real Trainer.step (median)':<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} "
-              f"{real[:, 3].max():8.0f}")
+        real_ms = []
+        for kw in variants:
+            tr, real = report(args, n, kw)
+            real_ms.append(float(np.median(real[:, 0])))
+        if args.occlusion:
+            t0 = time.perf_counter()
+            tr._build_tracer()
+            print(f"\n--occlusion / default, real step: {real_ms[1] / real_ms[0]:.3f} ({real_ms[1]:.1f} / "
+                  f"{real_ms[0]:.1f} ms); one grid rebuild {1e3 * (time.perf_counter() - t0):.1f} ms "
+                  f"(every {tr.cfg.model.occlusion_every} iterations)")
     print(f"\nload_avg at end={os.getloadavg()[0]:.2f}. kernel ms = sum of Dr.Jit's per-kernel execution_time; "
           "other = wall - kernel\n(Python, tracing, scheduling, host syncs); compiles = kernel-cache misses "
           "after the warm-up (max over steps).")
+
+
+def report(args, n: int, cfg_kw: dict):
+    """Profile one count (and config variant) and print its table; (trainer, real steps)."""
+    tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, **cfg_kw)
+    v = tr.views[0].camera
+    what = " ".join(f"{k}={v_}" for k, v_ in cfg_kw.items()) or "default config"
+    print(f"\nN={tr.model.n} surfels, {len(tr.views)} views of {v.width}x{v.height}, {args.steps} steps, {what} "
+          f"(medians; load_avg={os.getloadavg()[0]:.2f})")
+    print(f"{'stage':<42} {'wall ms':>8} {'kernel ms':>9} {'other ms':>8} {'launches':>8} {'compiles':>8}")
+    tot = np.zeros(4)
+    for name in S.order:
+        r = np.array(S.rec[name])
+        med = np.median(r, 0)
+        tot += r.mean(0)
+        print(f"{name:<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} {r[:, 3].max():8.0f}")
+    print(f"{'staged total (sum of means)':<42} {tot[0]:8.2f} {tot[1]:9.2f} {tot[0] - tot[1]:8.2f} {tot[2]:8.0f}")
+    med = np.median(real, 0)
+    print(f"{'real Trainer.step (median)':<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} "
+          f"{real[:, 3].max():8.0f}")
+    return tr, real
 
 
 if __name__ == "__main__":

@@ -41,3 +41,17 @@ def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--checkpoint",
                         str(tmp_path / "none.npz")], capture_output=True, text=True)
     assert r.returncode != 0 and "no checkpoint file" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
+    """--occlusion: each count twice, the default and --occlusion, and their ratio; the occlusion trainer
+    traces a grid in its timed steps."""
+    bs = load("step")
+    tr, S, real = bs.profile(sphere, 500, steps=1, warmup_steps=1, out_dir=tmp_path / "p", occlusion=True)
+    assert tr.cfg.model.occlusion and tr.tracer is not None and len(real) == 1
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", "--occlusion", "--out", str(tmp_path / "q")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "default config" in r.stdout and "occlusion=True" in r.stdout
+    assert "--occlusion / default, real step:" in r.stdout and "one grid rebuild" in r.stdout
