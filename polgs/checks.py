@@ -8,7 +8,8 @@ field out of the command line and its --help: a knob nobody moves from its defau
 "Configuration and hidden settings"). tyro reads the same annotations to make the flags, so a field, its flag, its help
 (the comment after it) and its check are written once.
 
-`validate(obj)` checks a dataclass and its components; a bad value is one ValueError naming the flag and
+`parse(text, leaf)` reads a command-line text as a field's value (`polgs fit --set KEY=VALUE` for the hidden
+fields, polgs/config.py `set_hidden`). `validate(obj)` checks a dataclass and its components; a bad value is one ValueError naming the flag and
 the config.json key (`--lambda-dssim (objective.lambda_dssim) must be at most 1, got 2.0`), or the key
 alone for a hidden field.
 """
@@ -149,6 +150,29 @@ def _check(v, leaf: Leaf) -> None:
         raise ValueError(f"{where} must be {'greater than' if r.lo_open else 'at least'} {r.lo}, got {v}")
     if r.hi is not None and v > r.hi:
         raise ValueError(f"{where} must be at most {r.hi}, got {v}")
+
+
+def parse(text: str, leaf: Leaf):
+    """The value `text` (a command line's `--set KEY=VALUE`) stands for in `leaf`'s type, checked as a field
+    is: true/false for a bool, one of the values of a Literal, an integer, a finite number, none for an
+    optional field, integers separated by commas or spaces for a tuple; ValueError naming the key (`_check`'s
+    message: a text that is none of these is reported as the value it is)."""
+    t, s = leaf.kind, text.strip()
+    v: object = s
+    if leaf.optional and s.lower() == "none":
+        v = None
+    elif t is bool and s.lower() in ("true", "false"):
+        v = s.lower() == "true"
+    elif get_origin(t) is Literal:
+        v = next((a for a in get_args(t) if str(a) == s), s)
+    elif t in (int, float) or get_origin(t) is tuple:
+        num = int if t is not float else float
+        try:
+            v = tuple(map(int, s.replace(",", " ").split())) if get_origin(t) is tuple else num(s)
+        except ValueError:
+            pass
+    _check(v, leaf)
+    return v
 
 
 def _check_increasing(v, r: Increasing, where: str) -> None:

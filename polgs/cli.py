@@ -4,7 +4,8 @@ Each subcommand is a dataclass below that tyro turns into flags; `polgs fit` emb
 the FitConfig (polgs/config.py): one flag per field that is not hidden, DensifyConfig's under --densify.*,
 the help from the field comments, defaults shown, each value checked by its field (polgs/checks.py).
 `--preset NAME` picks the config the other flags change; `--resume` starts from the config the checkpoint
-was trained with instead. Exit status and error lines: polgs/commandline.py.
+was trained with instead; `--set KEY=VALUE` then changes a hidden field (polgs/config.py `set_hidden`).
+Exit status and error lines: polgs/commandline.py.
 `fit`, `eval` (and `bench`'s units) are thin layers over the library calls `polgs.api.fit` and
 `polgs.api.evaluate`: argument parsing, the progress bar, the one-line error.
 """
@@ -20,12 +21,12 @@ from pathlib import Path
 from typing import Annotated, Literal, Optional
 
 import tyro
-from tyro.conf import FlagCreatePairsOff, Positional, Suppress, arg
+from tyro.conf import FlagCreatePairsOff, Positional, Suppress, UseAppendAction, arg
 
 from . import __version__
 from .api import check_resume_force, open_dataset, stderr_log
 from .commandline import UsageError, handle_signals, run, tyro_cli
-from .config import PRESETS, FitConfig, RunSettings, preset_config, validate
+from .config import PRESETS, FitConfig, RunSettings, preset_config, set_hidden, validate
 from .dataset import DatasetError
 
 Layout = Optional[Literal["polgs", "nersp", "pandora", "raw"]]
@@ -33,6 +34,7 @@ StokesFrame = Optional[Literal["world_z", "camera", "ours"]]
 DemosaicOpt = Optional[Literal["bilinear", "guided", "bin"]]  # polgs.interop.raw.DEMOSAIC_METHODS
 Preset = Literal[tuple(PRESETS)]
 Switch = Annotated[bool, FlagCreatePairsOff]  # a flag that turns something on (--force), no --no-force
+Sets = Annotated[tuple[str, ...], UseAppendAction, arg(name="set", metavar="KEY=VALUE")]  # config.set_hidden
 
 
 @dataclass
@@ -65,6 +67,7 @@ class Fit:
     force: Switch = False  # empty a non-empty run folder first
     quiet: Switch = False  # no progress bar
     no_verify: Switch = False  # skip the SHA-256 check of the data
+    sets: Sets = ()  # a hidden config key (docs/method.md)
     run: Annotated[RunSettings, arg(name="")] = field(default_factory=RunSettings)
     config: Annotated[FitConfig, arg(name="")] = field(default_factory=FitConfig)
 
@@ -109,6 +112,7 @@ class Bench:
     retries: int = 1  # retries of a failed fit before it is reported
     points: int = 100_000  # surface samples per mesh for Chamfer
     preset: Preset = "default"  # the config the other flags change (as `polgs fit --preset`)
+    sets: Sets = ()  # a hidden config key (as `polgs fit --set`)
     run: Annotated[BenchRun, arg(name="")] = field(default_factory=BenchRun)
     config: Annotated[FitConfig, arg(name="")] = field(default_factory=FitConfig)
 
@@ -150,7 +154,13 @@ def _parse(name: str, argv: list[str]):
     if base is not None:  # the same flags again, on top of that config
         default = cls(**{f.name: tyro.MISSING for f in fields(cls) if _required(f)}, config=base)
         args = tyro_cli(cls, argv, prog, default=default, description=cls.__doc__)
-    return dataclasses.replace(args, run=as_config(args.run), config=as_config(args.config))
+    cfg = args.config
+    for assignment in args.sets:  # the hidden keys, after the flags (their own flags are refused)
+        try:
+            cfg = set_hidden(cfg, assignment)
+        except ValueError as e:
+            raise UsageError(str(e)) from None
+    return dataclasses.replace(args, run=as_config(args.run), config=as_config(cfg))
 
 
 def _required(f) -> bool:

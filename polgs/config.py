@@ -230,3 +230,36 @@ def flag(name: str, group: str = "") -> str:
     with group="densify"): '--n-init', '--densify.start'; a hidden field's config key ('optim.lr_quats')."""
     key = f"{group}.{name}" if group else (f"{FLAT_NAMES[name]}.{name}" if name in FLAT_NAMES else name)
     return _FLAGS[key] or key
+
+
+_LEAVES = {leaf.key: leaf for leaf in checks.leaves(FitConfig)}
+
+
+def set_hidden(cfg: FitConfig, assignment: str) -> FitConfig:
+    """`cfg` with `KEY=VALUE` applied (`polgs fit --set`): KEY the config key of a hidden field
+    ('optim.lr_env'; docs/method.md, "Configuration and hidden settings"), VALUE read as its type and checked
+    (polgs/checks.py `parse`). ValueError naming --set and the key: no '=', an unknown key, a key with a flag of
+    its own (the flag named), a bad value."""
+    key, eq, text = assignment.partition("=")
+    key = key.strip()
+    if not eq:
+        raise ValueError(f"--set {assignment}: expected KEY=VALUE, e.g. --set optim.lr_env=0.1")
+    same = [k for k in _FLAGS if k == key or k.rsplit(".", 1)[-1] == key]  # the key, or its field's name
+    if key not in _LEAVES or _FLAGS[key]:
+        if len(same) == 1 and _FLAGS[same[0]]:
+            raise ValueError(f"--set {key}: {'it' if same[0] == key else same[0]} has its own flag, "
+                             f"{_FLAGS[same[0]]}; --set takes the hidden keys only")
+        hint = (f"perhaps {same[0]}" if len(same) == 1 else
+                "the hidden keys: docs/method.md, 'Configuration and hidden settings'")
+        raise ValueError(f"--set {key}: unknown config key ({hint})")
+    try:
+        value = checks.parse(text, _LEAVES[key])
+    except ValueError as e:
+        raise ValueError(f"--set {e}") from None
+    return _with(cfg, key, value)
+
+
+def _with(obj, key: str, value):
+    """`obj` with the field at the dotted `key` replaced (a new dataclass at each level)."""
+    head, _, rest = key.partition(".")
+    return dataclasses.replace(obj, **{head: _with(getattr(obj, head), rest, value) if rest else value})

@@ -125,13 +125,15 @@ def test_resume_uses_the_checkpoint_config_and_log_has_no_repeats(data, run_a, t
         f.write(json.dumps({"iteration": 3, "loss": 1.0}) + "\n" + '{"iteration": 4, "lo')
     debris = run / ".checkpoint.x1y2.npz.part"  # a checkpoint write the kill cut short
     debris.write_bytes(b"PK")
-    # the run settings are not in the checkpoint: --log-every is given again (the default would log at 4 only)
-    r = polgs("fit", data / "A", "-o", run, "--iterations", "4", "--quiet", "--resume", "--log-every", "1")
+    # the run settings are not in the checkpoint: --log-every is given again (the default would log at 4 only);
+    # a config flag (--iterations) and a hidden key (--set) change the checkpoint's config, as on a new fit
+    r = polgs("fit", data / "A", "-o", run, "--iterations", "4", "--quiet", "--resume", "--log-every", "1",
+              "--set", "objective.lambda_curv=0.004")
     assert r.returncode == 0, r.stderr
     assert not debris.exists()
     cfg = strict_json(run / "config.json")
     assert cfg["objective"]["lambda_pol"] == 0.3 and cfg["model"]["n_init"] == 500
-    assert cfg["outputs"]["mesh"] == "none" and cfg["iterations"] == 4
+    assert cfg["outputs"]["mesh"] == "none" and cfg["iterations"] == 4 and cfg["objective"]["lambda_curv"] == 0.004
     assert set(cfg) == {f.name for f in fields(FitConfig)}  # the model config only: no run settings
     its = [json.loads(ln)["iteration"] for ln in (run / "log.jsonl").read_text().splitlines()]
     assert its == [1, 2, 3, 4]

@@ -50,8 +50,8 @@ def test_every_field_but_the_hidden_is_a_flag_with_its_default_and_help():
 
 
 def test_fit_help_is_short():
-    """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~77 lines
-    (168 before the config was split per component; 75 before --coarse-to-fine)."""
+    """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~78 lines
+    (168 before the config was split per component; 75 before --coarse-to-fine, 77 before --set)."""
     import os
     import subprocess
     import sys
@@ -60,7 +60,7 @@ def test_fit_help_is_short():
     r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", "--help"], capture_output=True, text=True,
                        cwd=Path(__file__).resolve().parents[1], env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
-    assert len(r.stdout.splitlines()) <= 77, len(r.stdout.splitlines())
+    assert len(r.stdout.splitlines()) <= 78, len(r.stdout.splitlines())
 
 
 def test_flat_names_are_unique_and_replace_reaches_every_component():
@@ -198,3 +198,45 @@ def test_a_bad_value_is_one_line_naming_the_option_exit_2(argv, needle, capsys):
     assert cli.main(["fit", "ds", "-o", "run", *argv]) == 2
     err = capsys.readouterr().err
     assert err == f"polgs fit: error: {needle}\n"
+
+
+def test_set_changes_hidden_keys_on_fit_and_bench():
+    """`--set KEY=VALUE` (repeatable) sets a hidden field by its config key, the value read as the field's
+    type (float, bool, Literal), after the preset and the flags; bench takes it as fit does."""
+    cfg = fit_config("--set", "objective.lambda_curv=0.01", "--set", "model.raster_antialiased=true",
+                     "--set", "outputs.mesh_depth=median", "--set", "densify.percent_dense=2e-2",
+                     "--set", "objective.lambda_curv=0.02", "--preset", "official", "--lambda-aop", "0.3")
+    assert cfg.objective.lambda_curv == 0.02  # the last of a key wins
+    assert cfg.model.raster_antialiased is True and cfg.outputs.mesh_depth == "median"
+    assert cfg.densify.percent_dense == 0.02 and cfg.model.lobe == "official" and cfg.objective.lambda_aop == 0.3
+    assert fit_config("--set", "model.raster_antialiased=False").model.raster_antialiased is False
+    assert FitConfig.from_json(cfg.to_json()) == cfg  # config.json holds them as any field
+    bench = _parse("bench", ["root", "--set", "optim.lr_env=0.1", "--set", "environment.env_activation=exp"])
+    assert bench.config.optim.lr_env == 0.1 and bench.config.environment.env_activation == "exp"
+    assert fit_config() == FitConfig()
+
+
+@pytest.mark.parametrize("assignment, needle", [
+    ("objective.lambda_curv=-1", "--set objective.lambda_curv must be at least 0, got -1.0"),
+    ("densify.opacity_reset_factor=0", "--set densify.opacity_reset_factor must be greater than 0, got 0.0"),
+    ("objective.lambda_curv=abc", "--set objective.lambda_curv must be a finite number, got 'abc'"),
+    ("objective.lambda_curv=nan", "--set objective.lambda_curv must be a finite number, got nan"),
+    ("model.raster_antialiased=yes", "--set model.raster_antialiased must be true or false, got 'yes'"),
+    ("outputs.mesh_depth=max", "--set outputs.mesh_depth must be one of mean, median, got 'max'"),
+    ("objective.lambda_curv", "--set objective.lambda_curv: expected KEY=VALUE, e.g. --set optim.lr_env=0.1"),
+    ("objective.bogus=1", "--set objective.bogus: unknown config key (the hidden keys: docs/method.md, "
+                          "'Configuration and hidden settings')"),
+    ("lambda_curv=0.01", "--set lambda_curv: unknown config key (perhaps objective.lambda_curv)"),
+    ("objective.lambda_pol=0.3", "--set objective.lambda_pol: it has its own flag, --lambda-pol; --set takes "
+                                 "the hidden keys only"),
+    ("n_init=500", "--set n_init: model.n_init has its own flag, --n-init; --set takes the hidden keys only"),
+    ("densify.start=3", "--set densify.start: it has its own flag, --densify.start; --set takes the hidden keys only"),
+    ("threads=2", "--set threads: it has its own flag, --threads; --set takes the hidden keys only"),
+])
+@pytest.mark.parametrize("command", ["fit", "bench"])
+def test_a_bad_set_is_one_line_naming_set_and_the_key_exit_2(command, assignment, needle, capsys):
+    from polgs import cli
+
+    argv = ["fit", "ds", "-o", "run"] if command == "fit" else ["bench", "root"]
+    assert cli.main([*argv, "--set", "optim.lr_env=0.1", "--set", assignment]) == 2
+    assert capsys.readouterr().err == f"polgs {command}: error: {needle}\n"
