@@ -1,5 +1,6 @@
 """Atomic file writes: write a temporary sibling, then rename it over the target; JSON files both ways;
-`writable_folder`, the one check that a folder can be written before anything goes into it.
+`writable_folder`, the one check that a folder can be written before anything goes into it, and
+`cannot_write`, the one message when it cannot.
 
 A crash or a kill never leaves a half-written file that a resumed run would take for finished.
 """
@@ -46,6 +47,12 @@ def write_atomic(path: str | os.PathLike, write: Callable[[Path], None]) -> None
             tmp.unlink()
 
 
+def cannot_write(error: type[Exception], what: str, folder: str | os.PathLike, e: OSError) -> Exception:
+    """error("cannot write to WHAT FOLDER: REASON") for the OSError `e` of creating or writing `folder`: the one
+    wording of an unwritable folder (this module, polgs/folderlock.py, polgs/bench.py, polsynth/suite.py)."""
+    return error(f"cannot write to {what} {folder}: {e.strerror or e}")
+
+
 def writable_folder(folder: str | os.PathLike, error: type[Exception] = OSError, what: str = "output folder") -> Path:
     """Create `folder` (and its parents) and prove it writable by writing and removing a probe file;
     error("cannot write to WHAT FOLDER: REASON") when it cannot be (read-only, a file in the way, ...)."""
@@ -56,7 +63,7 @@ def writable_folder(folder: str | os.PathLike, error: type[Exception] = OSError,
         probe.write_text("")
         probe.unlink()
     except OSError as e:
-        raise error(f"cannot write to {what} {folder}: {e.strerror or e}") from None
+        raise cannot_write(error, what, folder, e) from None
     return folder
 
 

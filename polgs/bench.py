@@ -20,7 +20,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from .atomic import read_json_object, write_atomic
+from .atomic import cannot_write, read_json_object, write_atomic
 from .manifest import MANIFEST, read_manifest
 
 RECORD = "bench_record.json"
@@ -193,7 +193,7 @@ def _bench_locked(args, root: Path, out: Path, datasets, fit_options: dict, chan
     try:
         (out / "runs").mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise BenchError(f"cannot write to the bench folder {out}: {e.strerror or e}") from None
+        raise cannot_write(BenchError, "the bench folder", out, e) from None
     pin = out / BENCH_JSON
     if pin.is_file():
         old = read_json_object(pin, BenchError).get("fit_options")

@@ -22,6 +22,8 @@ import time
 from pathlib import Path
 from typing import Callable, Iterator
 
+from .atomic import cannot_write
+
 LOCK = ".polgs-lock"  # the whole folder; a span's lock is LOCK + ".views-A-B"
 _GUARD = LOCK + ".takeover"  # serializes the takeover of stale locks (fcntl.flock)
 _YOUNG_S = 10.0  # an unreadable lock file younger than this is being written by its holder
@@ -148,7 +150,7 @@ def acquire(folder: str | os.PathLike, prog: str, span: tuple[int, int] | None =
     try:
         folder.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise LockError(f"cannot write to {what} {folder}: {e.strerror or e}") from None
+        raise cannot_write(LockError, what, folder, e) from None
     name = LOCK if span is None else f"{LOCK}.views-{span[0]}-{span[1]}"
     path = folder / name
     data = json.dumps(_record())
@@ -163,7 +165,7 @@ def acquire(folder: str | os.PathLike, prog: str, span: tuple[int, int] | None =
             except FileNotFoundError:  # released meanwhile
                 continue
         except OSError as e:  # a read-only folder, ...
-            raise LockError(f"cannot write to {what} {folder}: {e.strerror or e}") from None
+            raise cannot_write(LockError, what, folder, e) from None
         try:
             with os.fdopen(fd, "w") as f:
                 f.write(data)

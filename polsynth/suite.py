@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from polgs.atomic import cannot_write
 from polgs.commandline import one_line
 from polgs.dataset import DatasetError
 from polgs.folderlock import LockError
@@ -458,7 +459,7 @@ def expand(suite_path: str | Path, out: str | Path) -> tuple[dict, list[Entry]]:
     try:
         scenes_dir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise SuiteError(f"cannot write to output folder {out}: {e.strerror or e}") from None
+        raise cannot_write(SuiteError, "output folder", out, e) from None
     old = read_manifest(out, SuiteError) if (out / MANIFEST).is_file() else None
     entries = []
     for spec in specs:

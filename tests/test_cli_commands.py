@@ -142,3 +142,40 @@ def test_tyro_error_box_becomes_one_line():
     ascii_box = (" Value error \n ---------- \n  Error parsing --iterations: bad 'x'  \n  ----------\n"
                  "  Argument helptext:\n      --iterations INT\n  ----------\n  For full helptext, see - --help\n")
     assert _tyro_message(ascii_box) == "Error parsing --iterations: bad 'x'"
+
+
+def test_an_unwritable_folder_is_one_wording_for_every_writer(tmp_path, capsys, monkeypatch):
+    """"cannot write to WHAT FOLDER: REASON" (polgs/atomic.py cannot_write) from each place that makes a
+    folder: writable_folder, the folder lock (its mkdir and its lock file), `polgs bench`, `polsynth suite`."""
+    import os
+
+    from polgs.atomic import writable_folder
+    from polgs.folderlock import LockError, acquire
+    from test_suite import write_suite
+
+    (tmp_path / "afile").write_text("x")
+    blocked = tmp_path / "afile" / "sub"
+    with pytest.raises(DatasetError, match=f"^cannot write to output folder {blocked}: Not a directory$"):
+        writable_folder(blocked, DatasetError)
+    with pytest.raises(LockError, match=f"^cannot write to run folder {blocked}: Not a directory$"):
+        acquire(blocked, "polgs fit", what="run folder")
+
+    def no_create(*a, **kw):
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    with monkeypatch.context() as m:  # root writes into read-only folders: the refusal is simulated
+        m.setattr(os, "open", no_create)
+        with pytest.raises(LockError, match=f"^cannot write to run folder {tmp_path}: Permission denied$"):
+            acquire(tmp_path, "polgs fit", what="run folder")
+    (tmp_path / "data" / "d").mkdir(parents=True)
+    (tmp_path / "data" / "d" / "dataset.json").write_text("{}")
+    (tmp_path / "bench").mkdir()
+    (tmp_path / "bench" / "runs").write_text("x")  # runs/ cannot be made
+    assert polgs_cli.main(["bench", str(tmp_path / "data"), "-o", str(tmp_path / "bench")]) == 1
+    _one_error_line(capsys.readouterr().err, "polgs bench",
+                    f"cannot write to the bench folder {tmp_path / 'bench'}: File exists")
+    suite = write_suite(tmp_path / "suite")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "_scenes").write_text("x")  # _scenes/ cannot be made
+    assert polsynth_cli.main(["suite", str(suite), "-o", str(tmp_path / "out")]) == 1
+    _one_error_line(capsys.readouterr().err, "polsynth", f"cannot write to output folder {tmp_path / 'out'}: File exists")
