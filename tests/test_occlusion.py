@@ -173,3 +173,14 @@ def test_bad_occlusion_settings_are_refused(bad):
 
     with pytest.raises(ValueError, match=next(iter(bad))):
         validate(settings(**bad)[0])
+
+
+def test_the_grid_against_an_exact_ray_cast_on_ground_truth(sphere_dir, restore_threads):
+    """bench/occlusion.py on the analytic sphere: Mitsuba's exact cast finds no mirror ray blocked (convex),
+    and the grid of the GT mesh agrees on nearly every ray (docs/method.md quotes it on the built-in scenes)."""
+    pytest.importorskip("mitsuba")
+    from bench_scripts import load
+
+    r = load("occlusion").measure(sphere_dir, grid=32, pixels=200, every=1)
+    assert r["rays"] > 300 and r["exact_blocked"] == 0.0
+    assert r["agreement"] >= 0.99 and r["grid_blocked"] <= 0.01

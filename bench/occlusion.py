@@ -1,0 +1,101 @@
+"""How well the occupancy grid of --occlusion tells blocked mirror rays, on a dataset's ground truth.
+
+    python bench/occlusion.py DATASET [--grid 64] [--dilate 0] [--clearance 2] [--pixels 800] [--every 4]
+
+For every `every`-th view, `pixels` random mask pixels: the GT surface point (GT camera z along the pixel's
+ray) and the mirror ray about the GT normal. The GT mesh, sampled densely (200k points), is voxelized the
+way the trainer voxelizes its surfels (polgs.occlusion.OccupancyGrid.from_points, one unit of weight per
+point) and the rays are traced through it (GridTracer.visible, with the GT normal for the tangent-plane
+rule); Mitsuba's exact ray cast against the same mesh is the reference. Prints, over the sampled rays, the
+blocked fraction of each and the share of rays on which they agree (docs/method.md "Occlusion-aware
+specular" quotes these on the built-in scenes). Needs Mitsuba (the `test` / `synth` extras).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+
+def gt_rays(ds, pixels: int, every: int, seed: int = 0):
+    """(origins, mirror directions, normals) [M, 3] of sampled mask pixels of ds's GT depth and normals."""
+    from polgs.envmap import reflect
+
+    rng = np.random.default_rng(seed)
+    out = [], [], []
+    for i in range(0, len(ds.views), every):
+        cam = ds.views[i].camera
+        c, d = cam.pixel_rays()
+        sel = np.nonzero(ds.mask(i).reshape(-1))[0]
+        sel = rng.choice(sel, min(pixels, len(sel)), replace=False)
+        d = d.reshape(-1, 3)[sel]
+        n = ds.normal(i).reshape(-1, 3)[sel]
+        n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+        z = ds.depth(i).reshape(-1)[sel]
+        x = c + d * (z / (d @ cam.w2c[2, :3]))[:, None]
+        for lst, v in zip(out, (x, reflect(d, n), n)):
+            lst.append(v)
+    return tuple(np.concatenate(v) for v in out)
+
+
+def exact_blocked(mesh_path: Path, origins: np.ndarray, dirs: np.ndarray, offset: float) -> np.ndarray:
+    """[M] bool: the ray origin + offset dir + t dir (t > 0) meets the mesh (Mitsuba, llvm_ad_rgb)."""
+    import mitsuba as mi
+
+    mi.set_variant("llvm_ad_rgb")
+    scene = mi.load_dict({"type": "scene", "mesh": {"type": "ply", "filename": str(mesh_path)}})
+    o = (origins + dirs * offset).astype(np.float32)
+    d = dirs.astype(np.float32)
+    si = scene.ray_intersect(mi.Ray3f(mi.Point3f(*o.T), mi.Vector3f(*d.T)))
+    return np.asarray(si.is_valid(), bool)
+
+
+def measure(dataset, grid: int = 64, dilate: int = 0, clearance: float = 2.0, pixels: int = 800,
+            every: int = 4) -> dict:
+    """{"rays", "grid_blocked", "exact_blocked", "agreement"} of the dataset's GT geometry."""
+    import trimesh
+
+    from polgs import backend
+    from polgs.dataset import load_dataset
+    from polgs.occlusion import GridTracer, OccupancyGrid
+
+    ds = load_dataset(dataset)
+    if ds.mesh_path is None or not Path(ds.mesh_path).is_file():
+        raise SystemExit(f"bench/occlusion.py: {dataset} has no GT mesh")
+    mesh = trimesh.load(ds.mesh_path, force="mesh")
+    pts, _ = trimesh.sample.sample_surface(mesh, 200_000, seed=0)
+    g = OccupancyGrid.from_points(pts, np.ones(len(pts)), grid, dilate=dilate)
+    x, r, n = gt_rays(ds, pixels, every)
+    m = backend.ad()
+    f = lambda a: m.Array3f(*np.asarray(a, np.float32).T)  # noqa: E731
+    vis = np.asarray(GridTracer(g).visible(f(x), f(r), True, f(n), clearance)) > 0.5
+    hit = exact_blocked(ds.mesh_path, x, r, 1e-3 * float(mesh.scale))
+    return {"rays": int(len(x)), "grid_blocked": float((~vis).mean()), "exact_blocked": float(hit.mean()),
+            "agreement": float((vis == ~hit).mean())}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("dataset")
+    ap.add_argument("--grid", type=int, default=64, help="voxels per side (model.occlusion_grid)")
+    ap.add_argument("--dilate", type=int, default=0, help="dilations of the grid (the trainer's: 0)")
+    ap.add_argument("--clearance", type=float, default=2.0, help="tangent-plane clearance in voxels (the trainer's: 2)")
+    ap.add_argument("--pixels", type=int, default=800, help="mask pixels per sampled view")
+    ap.add_argument("--every", type=int, default=4, help="every k-th view is sampled")
+    a = ap.parse_args()
+    if not os.path.isdir(a.dataset):
+        sys.exit(f"bench/occlusion.py: no dataset directory at {a.dataset}")
+    r = measure(a.dataset, a.grid, a.dilate, a.clearance, a.pixels, a.every)
+    print(f"{a.dataset}: grid {a.grid}, dilate {a.dilate}, clearance {a.clearance}: {r['rays']} rays, blocked "
+          f"grid {100 * r['grid_blocked']:.1f} % / exact {100 * r['exact_blocked']:.1f} %, agreement "
+          f"{100 * r['agreement']:.1f} %")
+
+
+if __name__ == "__main__":
+    main()
