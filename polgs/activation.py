@@ -11,9 +11,23 @@ arrays (the model clamps it at 0; a PLY reader does not).
 from __future__ import annotations
 
 import numpy as np
-from scipy.special import expit, logit
 
 __all__ = ["sigmoid", "expit", "logit", "inverse_sigmoid", "SH_C0", "color_to_dc", "dc_to_color"]
+
+def expit(x):
+    """scipy.special.expit (imported on first use: scipy.special costs ~0.4 s to import, and a command
+    that stops at its arguments never needs it)."""
+    from scipy.special import expit as f
+
+    return f(x)
+
+
+def logit(x):
+    """scipy.special.logit (imported on first use, as `expit`)."""
+    from scipy.special import logit as f
+
+    return f(x)
+
 
 SH_C0 = 0.28209479177387814  # the zero-order real spherical harmonic, 1 / (2 sqrt(pi))
 

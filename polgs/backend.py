@@ -15,13 +15,11 @@ from typing import Literal
 
 import drjit as dr
 
+from .errors import BackendError
+
 Backend = Literal["llvm", "cuda"]
 
 _current: Backend | None = None
-
-
-class BackendError(RuntimeError):
-    """Raised when the requested Dr.Jit backend cannot run on this machine."""
 
 
 # how the LLVM backend lowers gathers (polgs/llvm_target.py applies it; set_backend checks the variable, so

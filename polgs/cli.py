@@ -259,8 +259,7 @@ def _dispatch(argv: list[str]) -> int:
 def main(argv=None) -> int:
     """polgs's exit status and error lines follow polgs/commandline.py (POLGS_DEBUG=1 shows tracebacks)."""
     handle_signals()
-    from .backend import BackendError
-    from .fit import TrainingError, TrainingInterrupted
+    from .errors import BackendError, TrainingError, TrainingInterrupted
     from .folderlock import LockError
 
     argv = list(sys.argv[1:] if argv is None else argv)

@@ -24,38 +24,15 @@ control").
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Annotated
 
 import numpy as np
-from tyro.conf import FlagCreatePairsOff, arg
 
 from .activation import expit, inverse_sigmoid
-from .checks import MAX_COUNT, MAX_ITERATIONS, Hidden, Range
+from .config import DensifyConfig
 from .init_hull import grow_mask, mask_lookup
 from .model import SurfelModel
 from .rotation import quat_to_matrix
 from .optim import Adam, update_params
-
-
-@dataclass
-class DensifyConfig:
-    """density control (docs/method.md; defaults: the official PolGS code's)"""
-
-    start: Annotated[int, Range(0, MAX_ITERATIONS), arg(metavar="ITERATION")] = 200  # first iteration that may densify
-    stop: Annotated[int | None, Range(0, MAX_ITERATIONS), arg(metavar="ITERATION")] = None  # none from here on (None: T/2)
-    interval: Annotated[int, Range(1, MAX_ITERATIONS), arg(metavar="ITERATIONS")] = 100  # iterations between densifications
-    grad_threshold: Annotated[float, Range(0)] = 1e-4  # screen-space gradient that densifies
-    percent_dense: Hidden[Annotated[float, Range(0, lo_open=True)]] = 0.01  # surfels larger than this fraction of the scene extent are split
-    min_opacity: Hidden[Annotated[float, Range(0, 1)]] = 0.05  # prune below this opacity
-    max_screen_radius: Hidden[Annotated[float, Range(0, lo_open=True)]] = 20.0  # prune surfels larger than this many pixels (after the first reset)
-    max_world_scale: Hidden[Annotated[float, Range(0, lo_open=True)]] = 0.1  # prune surfels larger than this fraction of the scene extent
-    opacity_reset_every: Annotated[int, Range(1, MAX_ITERATIONS), arg(metavar="ITERATIONS")] = 1000  # iterations between opacity resets
-    opacity_reset_factor: Hidden[Annotated[float, Range(0, 1, lo_open=True)]] = 0.12  # the reset multiplies the opacities by this
-    max_surfels: Annotated[int, Range(1, MAX_COUNT), arg(metavar="SURFELS")] = 300000  # never more surfels than this
-    budget_per_pixel: Hidden[Annotated[float, Range(0)]] = 0.5  # never more surfels than this per mask pixel, summed over the views (0: off)
-    grad_threshold_res: Hidden[Annotated[float, Range(0)]] = 256.0  # image size sqrt(W*H) at which grad_threshold holds; scaled by this/size (0: off)
-    mask_prune: Annotated[bool, FlagCreatePairsOff] = False  # prune/split surfels off the masks
-    mask_prune_px: Hidden[Annotated[float, Range(0)]] = 1.5  # pixels off a mask still on it
 
 
 @dataclass

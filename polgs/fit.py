@@ -33,19 +33,12 @@ from .densify import Densifier
 from .fingerprint import fingerprint_views
 from .init_hull import HullInit, hull_points
 from .envmap import initial_raw_range
+from .errors import TrainingError, TrainingInterrupted
 from .model import GROUPS, SurfelModel
 from .optim import Adam, update_params
 from .pbrdf import shade
 from .sampler import ViewSampler
 from .views import DeviceView, load_views, scene_extent, to_device
-
-
-class TrainingError(RuntimeError):
-    """Training cannot go on (NaN loss, empty model); the message names the iteration."""
-
-
-class TrainingInterrupted(TrainingError):
-    """Ctrl-C / SIGTERM: the checkpoint was written; the message says how to resume."""
 
 
 @dataclass
