@@ -76,7 +76,6 @@ class ModelConfig:
     occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
     occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)
     occlusion_every: Hidden[Annotated[int, Range(1, MAX_ITERATIONS)]] = 100  # iterations between grid rebuilds
-    occlusion_opacity: Hidden[Annotated[float, Range(0, MAX_COUNT, lo_open=True)]] = 0.5  # summed opacity: occupied
 
 
 @dataclass

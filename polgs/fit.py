@@ -143,10 +143,10 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
 
 
 def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_hat):
-    """V L_env + (1 - V) L_ind per pixel (premultiplied by alpha, as both come in): V = 1 where the mirror
-    ray from the rendered surface point (camera z = depth / alpha along the pixel's ray) leaves the
-    occupancy grid unblocked (GridTracer.visible; no gradient), 0 where the object is in the way. Pixels
-    the surfels barely cover (alpha <= 0.5) keep the environment."""
+    """V L_env + (1 - V) L_ind per pixel (premultiplied by alpha, as both come in): V, the transmittance of
+    the mirror ray from the rendered surface point (camera z = depth / alpha along the pixel's ray) through
+    the occupancy grid (GridTracer.visible; no gradient): 1 where it leaves unblocked, 0 where the object
+    is in the way. Pixels the surfels barely cover (alpha <= 0.5) keep the environment."""
     from .envmap import reflect
 
     m = backend.ad()
@@ -333,8 +333,7 @@ class Trainer:
         from .occlusion import GridTracer, OccupancyGrid
 
         c = self.cfg.model
-        return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), c.occlusion_grid,
-                                                     c.occlusion_opacity))
+        return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), c.occlusion_grid))
 
     def objective(self, it: int, r: ViewRender, dv: DeviceView, aop_target=None):
         """Stage "objective": (total loss, {name: weighted term}) of render r of view dv, with that view's

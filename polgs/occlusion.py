@@ -2,15 +2,15 @@
 
 Where a pixel's mirror ray hits the object itself (the inside of a bowl, one tube of a knot seen in
 another) the cube map is the wrong incident radiance. `OccupancyGrid.from_surfels` voxelizes the current
-surfels (their opacity deposited at the centre and four points on the rim of each disc, summed per voxel,
-thresholded); `GridTracer.visible` walks rays through it
-voxel by voxel (Amanatides & Woo's traversal: every voxel a ray passes through is visited once, none is
-skipped) and says which reach the grid's boundary unblocked. The trainer uses it in the shading stage
-(polgs/fit.py `shade_pixels`): L = V · L_env + (1 - V) · L_ind, with L_ind a learned per-surfel
-radiance blended like the colour. The derivation, the choices and the measurements: docs/method.md
+surfels into voxel opacities (each surfel's opacity at the centre and four rim points of its disc; the
+surfels in a voxel composite: 1 - prod(1 - opacity)); `GridTracer.visible` walks rays through it voxel by
+voxel (Amanatides & Woo's traversal: every voxel a ray passes through is visited once, none is skipped)
+and returns their transmittance V. The trainer uses it in the shading stage (polgs/fit.py
+`occluded_specular`): L = V · L_env + (1 - V) · L_ind, with L_ind a learned per-surfel radiance blended
+like the colour. The derivation, the choices and the measurements: docs/method.md
 "Occlusion-aware specular".
 
-`march_reference` is the slow, obviously-correct counterpart (numpy, fixed steps of 1/16 voxel) that
+`march_reference` is the slow, obviously-correct counterpart (numpy, fixed sub-voxel steps) that
 tests/test_occlusion.py compares the traversal with.
 """
 
@@ -24,51 +24,69 @@ import numpy as np
 from . import backend
 
 RIM = ((1.0, 0.0), (-1.0, 0.0), (0.0, 1.0), (0.0, -1.0))  # disc points (in scale units) besides the centre
+SHELL = 0.5  # voxels at least this opaque make up the shell a ray starts in (GridTracer.visible)
+T_MIN = 1e-3  # transmittance below this is 0 (the traversal stops)
 
 
 @dataclass
 class OccupancyGrid:
-    """Cubic voxels: occupied[i, j, k] covers lo + voxel * ([i, i+1] x [j, j+1] x [k, k+1])."""
+    """Cubic voxels: alpha[i, j, k], the opacity of the voxel lo + voxel * ([i, i+1] x [j, j+1] x [k, k+1])
+    (0: empty, 1: opaque)."""
 
-    occupied: np.ndarray  # [R, R, R] bool
+    alpha: np.ndarray  # [R, R, R] float32 in [0, 1]
     lo: np.ndarray  # [3] float64, the grid's corner
     voxel: float  # edge length
 
     @property
     def resolution(self) -> int:
-        return int(self.occupied.shape[0])
+        return int(self.alpha.shape[0])
+
+    @property
+    def occupied(self) -> np.ndarray:
+        """[R, R, R] bool: alpha >= SHELL (the voxels a ray's own shell is made of)."""
+        return self.alpha >= SHELL
 
     @staticmethod
-    def from_points(points: np.ndarray, weights: np.ndarray, resolution: int, threshold: float = 0.5,
+    def from_points(points: np.ndarray, weights: np.ndarray, resolution: int, ids: np.ndarray | None = None,
                     dilate: int = 0, pad: int = 2) -> "OccupancyGrid":
-        """Voxels whose summed weight reaches `threshold`, dilated `dilate` times (26-neighbourhood), in a
-        cube of `resolution`³ voxels around the points (`pad` voxels of margin on every side)."""
-        from scipy.ndimage import binary_dilation
-
+        """The voxels' opacity from points carrying an opacity each (weights in [0, 1]): 1 - prod(1 - w) over
+        the distinct ids in a voxel (points of one id, the samples of one surfel, count once: their
+        largest weight; ids None: every point its own), so voxels composite like the surfels in them.
+        dilate: that many 26-neighbourhood max filters. The cube holds resolution³ voxels around the
+        points, `pad` voxels of margin on every side."""
         R = int(resolution)
         if R < 2 * pad + 2:
             raise ValueError(f"occupancy grid resolution must be >= {2 * pad + 2}, got {R}")
         p = np.asarray(points, np.float64).reshape(-1, 3)
-        w = np.asarray(weights, np.float64).reshape(-1)
+        w = np.clip(np.asarray(weights, np.float64).reshape(-1), 0.0, 1.0 - 1e-7)
         if len(p) == 0:
-            return OccupancyGrid(np.zeros((R, R, R), bool), np.zeros(3), 1.0)
+            return OccupancyGrid(np.zeros((R, R, R), np.float32), np.zeros(3), 1.0)
         lo, hi = p.min(0), p.max(0)
         size = max(float((hi - lo).max()), 1e-9)
         voxel = size / (R - 2 * pad)
         lo = (lo + hi) / 2 - voxel * R / 2  # the points centred in the cube
         ijk = np.clip(np.floor((p - lo) / voxel).astype(np.int64), 0, R - 1)
         flat = (ijk[:, 0] * R + ijk[:, 1]) * R + ijk[:, 2]
-        acc = np.bincount(flat, weights=w, minlength=R ** 3).reshape(R, R, R)
-        occ = acc >= threshold
-        if dilate > 0 and occ.any():
-            occ = binary_dilation(occ, structure=np.ones((3, 3, 3), bool), iterations=dilate)
-        return OccupancyGrid(occ, lo, voxel)
+        if ids is not None:  # one entry per (id, voxel): its largest weight
+            key = np.asarray(ids, np.int64).reshape(-1) * R ** 3 + flat
+            order = np.lexsort((-w, key))
+            first = np.ones(len(order), bool)
+            first[1:] = key[order][1:] != key[order][:-1]
+            flat, w = flat[order][first], w[order][first]
+        log_t = np.bincount(flat, weights=np.log1p(-w), minlength=R ** 3).reshape(R, R, R)
+        alpha = -np.expm1(log_t)
+        if dilate > 0:
+            from scipy.ndimage import maximum_filter
+
+            for _ in range(dilate):
+                alpha = maximum_filter(alpha, size=3, mode="constant")
+        return OccupancyGrid(alpha.astype(np.float32), lo, voxel)
 
     @staticmethod
-    def from_surfels(host: dict, resolution: int, threshold: float = 0.5) -> "OccupancyGrid":
+    def from_surfels(host: dict, resolution: int) -> "OccupancyGrid":
         """The grid of activated surfels (SurfelModel.host_activated: means, quats (w, x, y, z), scales,
-        opacities): each deposits its opacity at its centre and at the four rim points ±scale along its
-        tangent axes."""
+        opacities): each puts its opacity into the voxels of its centre and of the four rim points ±scale
+        along its tangent axes (once per voxel)."""
         from .rotation import quat_to_matrix
 
         means = np.asarray(host["means"], np.float64)
@@ -78,18 +96,19 @@ class OccupancyGrid:
         pts = [means]
         for a, b in RIM:
             pts.append(means + R[:, :, 0] * (a * s[:, :1]) + R[:, :, 1] * (b * s[:, 1:2]))
-        return OccupancyGrid.from_points(np.concatenate(pts), np.tile(o, len(pts)), resolution, threshold)
+        ids = np.tile(np.arange(len(means)), len(pts))
+        return OccupancyGrid.from_points(np.concatenate(pts), np.tile(o, len(pts)), resolution, ids=ids)
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        return {"occupied": self.occupied.astype(np.uint8), "lo": self.lo.astype(np.float64),
+        return {"alpha": self.alpha.astype(np.float32), "lo": self.lo.astype(np.float64),
                 "voxel": np.array([self.voxel], np.float64)}
 
     @staticmethod
     def from_state(state: dict) -> "OccupancyGrid":
-        occ = np.asarray(state["occupied"]).astype(bool)
-        if occ.ndim != 3 or len(set(occ.shape)) != 1:
-            raise ValueError(f"the occupancy grid is {occ.shape}, not a cube")
-        return OccupancyGrid(occ, np.asarray(state["lo"], np.float64).reshape(3),
+        a = np.asarray(state["alpha"], np.float32)
+        if a.ndim != 3 or len(set(a.shape)) != 1:
+            raise ValueError(f"the occupancy grid is {a.shape}, not a cube")
+        return OccupancyGrid(a, np.asarray(state["lo"], np.float64).reshape(3),
                              float(np.asarray(state["voxel"]).reshape(-1)[0]))
 
 
@@ -100,22 +119,23 @@ class GridTracer:
         m = backend.ad()
         self.grid = grid
         self.R = grid.resolution
-        self._occ = m.Float(np.ascontiguousarray(grid.occupied.reshape(-1), np.float32))
+        self._alpha = m.Float(np.ascontiguousarray(grid.alpha.reshape(-1), np.float32))
         self._lo = m.Array3f(*(dr.opaque(m.Float, float(c)) for c in grid.lo))
         self._voxel = dr.opaque(m.Float, float(grid.voxel))
 
     def visible(self, origin, direction, active=True, normal=None, clearance: float = 2.0):
-        """Float [N]: 0 where the ray origin + t direction (t > 0) enters an occupied voxel after it has
-        passed through a free one, else 1 (it leaves the grid unblocked). The voxels a ray starts in, up to
-        its first free one, are its own surface's shell: a ray from a surface point must first leave the
-        surface it starts on (so neither the shell's thickness nor a surface rendered a little off its
-        surfels blocks it; a grazing ray that stays inside its own shell until it leaves the grid counts
-        as visible). With `normal` (Array3f [N], unit: the surface's at the origin) an occupied voxel
-        blocks only where the ray has risen `clearance` voxels above the origin's tangent plane when it
-        enters it: the shell of a curved or bumpy surface reaches above its tangent plane by about its
-        thickness (the voxel diagonal plus the dilation), and rays must not hit their own surface there.
-        origin, direction: Array3f [N] (direction any non-zero length); active: Bool [N] (inactive rays
-        count as visible)."""
+        """Float [N] in [0, 1]: the transmittance of the ray origin + t direction (t > 0) through the grid,
+        the product of (1 - alpha) over the voxels it passes (a ray that leaves the grid through empty
+        voxels: 1; one that meets an opaque voxel: 0; below T_MIN it counts as 0).
+
+        Two rules keep a surface from blocking its own reflections. The voxels a ray starts in, up to its
+        first one below SHELL, are its own surface's shell and do not count (a surface rendered a little
+        behind its surfels, or a thick shell, does not block its rays; a grazing ray that stays inside
+        its own shell until it leaves the grid is visible). With `normal` (Array3f [N], unit: the
+        surface's at the origin) a voxel counts only where the ray has risen `clearance` voxels above the
+        origin's tangent plane when it enters it: a curved or bumpy surface's voxels reach above its
+        tangent plane by about the voxel diagonal. origin, direction: Array3f [N] (direction any non-zero
+        length); active: Bool [N] (inactive rays: 1)."""
         m = backend.ad()
         Float, Int = m.Float, m.Int32
         o = dr.detach(m.Array3f(origin))
@@ -138,21 +158,19 @@ class GridTracer:
                             (lo[i] + vox * Float(cell[i] + dr.select(d[i] > 0, Int(1), Int(0))) - o[i]) * inv[i],
                             big) for i in range(3)]
         t_delta = [dr.select(dr.abs(d[i]) > 1e-12, vox * dr.abs(inv[i]), big) for i in range(3)]
-        hit, left = m.Bool(False), m.Bool(False)
-        occ = self._occ
+        alpha = self._alpha
         if normal is None:
-            rise, need = Float(1.0), Float(-1.0)  # no clearance: every t > 0 qualifies
+            rise, need = Float(1.0), Float(-1.0)  # no clearance: every t >= 0 qualifies
         else:
             rise, need = dr.dot(d, dr.detach(m.Array3f(normal))), vox * clearance
 
-        def cond(t, cx, cy, cz, tx, ty, tz, hit, left, live):
-            return live & ~hit
+        def cond(t, cx, cy, cz, tx, ty, tz, trans, left, live):
+            return live & (trans > T_MIN)
 
-        def body(t, cx, cy, cz, tx, ty, tz, hit, left, live):
-            flat = m.UInt32((cx * R + cy) * R + cz)
-            o_here = dr.gather(Float, occ, flat, live) > 0.5
-            hit = hit | (left & o_here & (t * rise > need))
-            left = left | ~o_here
+        def body(t, cx, cy, cz, tx, ty, tz, trans, left, live):
+            a = dr.gather(Float, alpha, m.UInt32((cx * R + cy) * R + cz), live)
+            trans = dr.select(left & (t * rise > need), trans * (1.0 - a), trans)
+            left = left | (a < SHELL)
             ax = (tx <= ty) & (tx <= tz)  # the axis whose boundary comes first
             ay = ~ax & (ty <= tz)
             az = ~ax & ~ay
@@ -164,24 +182,26 @@ class GridTracer:
             ty = dr.select(ay, ty + t_delta[1], ty)
             tz = dr.select(az, tz + t_delta[2], tz)
             inside = (cx >= 0) & (cx < R) & (cy >= 0) & (cy < R) & (cz >= 0) & (cz < R)
-            return t, cx, cy, cz, tx, ty, tz, hit, left, live & inside
+            return t, cx, cy, cz, tx, ty, tz, trans, left, live & inside
 
-        state = dr.while_loop((Float(t_in), cell[0], cell[1], cell[2], t_next[0], t_next[1], t_next[2], hit, left,
-                               live), cond, body,
-                              labels=("t", "cx", "cy", "cz", "tx", "ty", "tz", "hit", "left", "live"),
+        state = dr.while_loop((Float(t_in), cell[0], cell[1], cell[2], t_next[0], t_next[1], t_next[2], Float(1.0),
+                               m.Bool(False), live), cond, body,
+                              labels=("t", "cx", "cy", "cz", "tx", "ty", "tz", "trans", "left", "live"),
                               label="occlusion")
-        return dr.select(state[7], Float(0.0), Float(1.0))
+        trans = state[7]
+        return dr.select(trans > T_MIN, trans, 0.0)
 
 
-def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarray,
-                    substeps: int = 16) -> np.ndarray:
-    """The slow reference of GridTracer.visible (numpy, float64): samples every voxel/substeps along each
-    ray from its entry into the grid to its exit; [N] float, 1 visible, 0 blocked (an occupied sample
-    after a free one, as in GridTracer.visible). It can miss a voxel that a ray clips by less than a step
-    (tests allow for that)."""
+def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarray, normal=None,
+                    clearance: float = 2.0, substeps: int = 16) -> np.ndarray:
+    """The slow reference of GridTracer.visible (numpy, float64), [N]: samples every voxel/substeps along
+    each ray from its entry into the grid to its exit, takes the voxels in the order the samples meet
+    them (a voxel's entry t: its first sample's, less half a step) and applies visible's rules to that
+    list. It can miss a voxel that a ray clips by less than a step (tests allow for that)."""
     o = np.asarray(origin, np.float64).reshape(-1, 3)
     d = np.asarray(direction, np.float64).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
+    nrm = None if normal is None else np.asarray(normal, np.float64).reshape(-1, 3)
     R, vox = grid.resolution, grid.voxel
     lo, hi = grid.lo, grid.lo + vox * R
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -196,9 +216,20 @@ def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarr
             continue
         t = np.arange(t_in[n] + dt / 2, t_out[n], dt)
         ijk = np.floor((o[n] + t[:, None] * d[n] - lo) / vox).astype(np.int64)
-        ijk = ijk[((ijk >= 0) & (ijk < R)).all(1)]
-        occ = grid.occupied[ijk[:, 0], ijk[:, 1], ijk[:, 2]]
-        free = np.nonzero(~occ)[0]
-        if len(free) and occ[free[0]:].any():
-            out[n] = 0.0
+        ok = ((ijk >= 0) & (ijk < R)).all(1)
+        ijk, t = ijk[ok], t[ok]
+        new = np.ones(len(ijk), bool)
+        new[1:] = (ijk[1:] != ijk[:-1]).any(1)
+        rise = 1.0 if nrm is None else float(d[n] @ nrm[n])
+        need = -1.0 if nrm is None else vox * clearance
+        trans, left = 1.0, False
+        for (i, j, k), te in zip(ijk[new], np.maximum(t[new] - dt / 2, t_in[n])):
+            a = float(grid.alpha[i, j, k])
+            if left and te * rise > need:
+                trans *= 1.0 - a
+            left = left or a < SHELL
+            if trans <= T_MIN:
+                trans = 0.0
+                break
+        out[n] = trans
     return out

@@ -41,9 +41,15 @@ def _cap(r, h):
     return 1 - np.sqrt(1 - (r / h) ** 2)
 
 
+def _visible_n(grid, o, d, n):
+    m = backend.ad()
+    f = lambda a: m.Array3f(*np.asarray(a, np.float32).T)  # noqa: E731
+    return np.asarray(GridTracer(grid).visible(f(o), f(d), True, f(n)))
+
+
 def test_traversal_matches_the_fixed_step_reference(restore_threads):
     rng = np.random.default_rng(1)
-    occ = rng.random((24, 24, 24)) < 0.04  # scattered blockers
+    occ = (rng.random((24, 24, 24)) < 0.04).astype(np.float32)  # scattered opaque blockers
     grid = OccupancyGrid(occ, np.array([-1.0, -1.0, -1.0]), 2.0 / 24)
     o = rng.uniform(-1.3, 1.3, size=(3000, 3))  # inside and outside the grid
     d = rng.normal(size=(3000, 3))
@@ -52,6 +58,18 @@ def test_traversal_matches_the_fixed_step_reference(restore_threads):
     # the reference samples every 1/256 voxel and can miss a corner that a ray only clips by less (at
     # 1/16 voxel it disagrees on 0.7 % of these rays, at 1/64 on 0.03 %); nothing else differs
     assert (fast == ref).mean() >= 0.999
+    # translucent voxels: the transmittance is the product over the voxels passed, and the shell and
+    # tangent-plane rules apply as the reference applies them
+    soft = OccupancyGrid(np.where(rng.random((24, 24, 24)) < 0.15, rng.uniform(0.1, 0.9, (24, 24, 24)), 0.0)
+                         .astype(np.float32), grid.lo, grid.voxel)
+    n = rng.normal(size=(3000, 3))
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    d = np.where((np.sum(d * n, 1) < 0)[:, None], -d, d)  # rays leave their surface
+    fast, ref = _visible_n(soft, o[:600], d[:600], n[:600]), march_reference(soft, o[:600], d[:600], n[:600],
+                                                                             substeps=256)
+    assert 0.05 < np.mean((fast > 0.01) & (fast < 0.99))  # partial transmittance is common
+    close = np.abs(fast - ref) < 1e-4
+    assert close.mean() >= 0.99, np.abs(fast - ref).max()
     assert (fast[ref == 0] == 0).all()  # every block the reference sees, the traversal sees too
 
 
@@ -86,22 +104,24 @@ def test_surfels_occupy_their_discs_and_translucent_ones_only_in_stacks():
     g = OccupancyGrid.from_surfels(anchor, 24)
     centre = lambda p: tuple(np.floor((np.asarray(p) - g.lo) / g.voxel).astype(int))  # noqa: E731
     for p in ([0, 0, 0], [0.5, 0, 0], [-0.5, 0, 0], [0, 0.5, 0], [0, -0.5, 0]):
-        assert g.occupied[centre(p)], p  # the centre and the rim points of the disc
-    assert not g.occupied[centre([0, 0, 0.4])]  # off the disc's plane
+        assert g.alpha[centre(p)] == pytest.approx(0.9, abs=1e-6), p  # the centre and the rim points of the disc
+    assert g.alpha[centre([0, 0, 0.4])] == 0  # off the disc's plane
+    assert np.isclose(g.alpha, 0.9, atol=1e-6).sum() == 5  # each voxel once per surfel, not once per sample
     faint = dict(anchor, opacities=np.array([0.2, 0.0]))
-    assert not OccupancyGrid.from_surfels(faint, 24).occupied.any()  # one translucent surfel: nothing
-    stack = {k: np.concatenate([v[:1]] * 3 + [v[1:]]) for k, v in faint.items()}
-    assert OccupancyGrid.from_surfels(stack, 24).occupied.any()  # three in one voxel: 0.6 >= 0.5
+    assert g.occupied.sum() == 5 and not OccupancyGrid.from_surfels(faint, 24).occupied.any()
+    stack = {k: np.concatenate([v[:1]] * 3 + [v[1:]]) for k, v in faint.items()}  # three surfels of 0.2 in one place
+    a = OccupancyGrid.from_surfels(stack, 24).alpha[centre([0, 0, 0])]
+    assert a == pytest.approx(1 - 0.8 ** 3, abs=1e-6)  # they composite
     st = g.state_dict()
     back = OccupancyGrid.from_state(st)
-    assert np.array_equal(back.occupied, g.occupied) and back.voxel == g.voxel and np.array_equal(back.lo, g.lo)
+    assert np.array_equal(back.alpha, g.alpha) and back.voxel == g.voxel and np.array_equal(back.lo, g.lo)
 
 
 class _Blocked(GridTracer):
     """A tracer that blocks every ray (the blending is what is tested, not the grid)."""
 
     def __init__(self):
-        super().__init__(OccupancyGrid(np.zeros((8, 8, 8), bool), np.zeros(3), 1.0))
+        super().__init__(OccupancyGrid(np.zeros((8, 8, 8), np.float32), np.zeros(3), 1.0))
 
     def visible(self, origin, direction, active=True, normal=None, clearance=2.0):
         import drjit as dr
@@ -159,7 +179,7 @@ def test_a_resumed_fit_traces_the_same_grid(sphere, tmp_path, restore_threads):
     b = Trainer(sphere, tmp_path / "b", *_cfg(), progress=False).run(until=3)
     assert b.tracer is not None and "occlusion" in b.state_dict()
     r = Trainer(sphere, tmp_path / "b", *_cfg(resume=True), progress=False)
-    assert r.tracer_it == 2 and np.array_equal(r.tracer.grid.occupied, b.tracer.grid.occupied)
+    assert r.tracer_it == 2 and np.array_equal(r.tracer.grid.alpha, b.tracer.grid.alpha)
     r.run()
     sa, sr = a.state_dict(), r.state_dict()
     for comp in ("model", "occlusion"):
@@ -167,7 +187,7 @@ def test_a_resumed_fit_traces_the_same_grid(sphere, tmp_path, restore_threads):
             assert np.array_equal(np.asarray(v), np.asarray(sr[comp][key])), f"{comp}.{key}"
 
 
-@pytest.mark.parametrize("bad", [{"occlusion_grid": 4}, {"occlusion_every": 0}, {"occlusion_opacity": 0.0}])
+@pytest.mark.parametrize("bad", [{"occlusion_grid": 4}, {"occlusion_every": 0}, {"lr_indirect": -1.0}])
 def test_bad_occlusion_settings_are_refused(bad):
     from polgs.config import validate
 
