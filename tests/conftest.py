@@ -1,3 +1,4 @@
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -6,6 +7,31 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 ROOT = Path(__file__).resolve().parents[1]
+
+# README's test command runs the suite on pytest-xdist workers, whole files per worker
+# (-n auto --dist loadfile --no-loadscope-reorder). These files take the longest (module fixtures that
+# fit or render for minutes); handed out first, the short files fill the other workers beside them
+# instead of one of these running alone at the end. Longest first; the rest keep their collection order.
+LONGEST_FIRST = (
+    "test_roundtrip.py",
+    "test_roundtrip_mono.py",
+    "test_run_guards.py",
+    "test_suite.py",
+    "test_bench_profile.py",
+    "test_fit.py",
+    "test_occlusion.py",
+    "test_interop_pandora.py",
+    "test_readme_example.py",
+    "test_coarse.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    """On an xdist worker, LONGEST_FIRST's files go first (a serial run keeps the collection order)."""
+    if not os.environ.get("PYTEST_XDIST_WORKER"):
+        return
+    rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: tests keep their order in a file
 
 
 @pytest.fixture(scope="session")

@@ -102,3 +102,18 @@ def test_ownership_table_says_what_the_code_does():
     new = opt.step({**model.params, **env.params})
     assert set(new) == set(GROUPS) | {"envmap"} and all(s[0] is None for s in opt.state.values())
     assert isinstance(new["means"], backend.ad().Float)
+
+
+def test_readme_test_command_is_what_ci_runs():
+    """README's one test command is the one .ci/run runs after scripts/setup.sh, and the files that
+    tests/conftest.py hands to the xdist workers first are test files (a renamed file fails here)."""
+    import conftest
+
+    readme = (ROOT / "README.md").read_text(encoding="utf-8")
+    commands = re.findall(r"^bash scripts/setup.sh && (python3 -m pytest .*)$", readme, re.M)
+    assert len(commands) == 1, commands
+    ci = [line for line in (ROOT / ".ci" / "run").read_text().splitlines() if line and not line.startswith("#")]
+    assert ci[-2:] == ["bash scripts/setup.sh", commands[0]]
+    assert "-n auto --dist loadfile --no-loadscope-reorder" in commands[0]
+    names = conftest.LONGEST_FIRST
+    assert len(set(names)) == len(names) and all((ROOT / "tests" / n).is_file() for n in names), names
