@@ -12,17 +12,20 @@ ROOT = Path(__file__).resolve().parents[1]
 # (-n auto --dist loadfile --no-loadscope-reorder). These files take the longest (module fixtures that
 # fit or render for minutes); handed out first, the short files fill the other workers beside them
 # instead of one of these running alone at the end. Longest first; the rest keep their collection order.
-LONGEST_FIRST = (
+LONGEST_FIRST = (  # by a serial run's --durations (the round trips fit several runs at once: they count double)
     "test_roundtrip.py",
+    "test_cli_io.py",
     "test_roundtrip_mono.py",
     "test_run_guards.py",
+    "test_hostile_data.py",
     "test_suite.py",
-    "test_bench_profile.py",
-    "test_fit.py",
-    "test_occlusion.py",
-    "test_interop_pandora.py",
-    "test_readme_example.py",
     "test_coarse.py",
+    "test_fit.py",
+    "test_bench_profile.py",
+    "test_readme_example.py",
+    "test_interop_pandora.py",
+    "test_polsynth_io.py",
+    "test_densify_budget.py",
 )
 
 
