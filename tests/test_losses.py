@@ -266,15 +266,27 @@ def test_depth_normal_loss(name):
     nr = normal + 0.3 * r.normal(size=normal.shape)
     mask = np.ones((H, W, 1))
     mask[:3, :4] = 0
-    grads = []
-    for _ in range(4):  # repeated AD passes must agree (guards against launch races, see losses.py)
+    def grad_pass():
         args = [T(m, dep, True), T(m, nr, True)]
         dr.enable_grad(*args)
         loss = L.depth_normal_loss(args[0], args[1], K, T(m, mask, True), denominator="mask")
         dr.backward_from(loss)
-        grads.append((dr.grad(args[0]).numpy(), dr.grad(args[1]).numpy()))
+        return dr.grad(args[0]).numpy(), dr.grad(args[1]).numpy()
+
+    # repeated AD passes agree: bit for bit on one thread (what --threads 1 promises, docs/method.md
+    # "Determinism"); on the thread pool up to the order of the parallel sums (~1e-17 here), far below
+    # what a wrong gradient (a launch race) would change
+    threads = dr.thread_count()
+    try:
+        dr.set_thread_count(1)
+        grads = [grad_pass() for _ in range(4)]
+    finally:
+        dr.set_thread_count(threads)
     gd, gn = grads[0]
     assert all(np.array_equal(gd, a) and np.array_equal(gn, b) for a, b in grads)
+    for a, b in [grad_pass() for _ in range(4)]:
+        np.testing.assert_allclose(a, gd, rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(b, gn, rtol=1e-9, atol=1e-14)
     assert np.all(np.isfinite(gd)) and np.all(np.isfinite(gn))
 
     def f(dd, nn):
