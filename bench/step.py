@@ -3,7 +3,7 @@
     python bench/step.py DATASET                         # 20k and 100k surfels, 20 timed steps each
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
     python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
-    python bench/step.py DATASET --occlusion              # each count also with --occlusion, and the ratio
+    python bench/step.py DATASET --occlusion [hit]        # each count also with --occlusion, and the ratio
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -144,9 +144,10 @@ def main() -> None:
     ap.add_argument("--out", default="/tmp/polgs-bench-step", help="scratch run directory")
     ap.add_argument("--checkpoint", default=None, help="a fit's checkpoint.npz of this dataset (default config): "
                     "profile its trained surfels instead of --surfels seeds")
-    ap.add_argument("--occlusion", action="store_true",
-                    help="profile each count twice, the default and --occlusion (its grid is built in the first "
-                    "warm-up step; the rebuild every model.occlusion_every iterations is timed on its own)")
+    ap.add_argument("--occlusion", nargs="?", const="learned", choices=("learned", "hit"), default=None,
+                    help="profile each count twice, the default and --occlusion with model.occlusion_indirect "
+                    "learned (the default) or hit (its grid is built in the first warm-up step; the rebuild "
+                    "every model.occlusion_every iterations is timed on its own)")
     args = ap.parse_args()
     if not os.path.isdir(args.dataset):
         sys.exit(f"bench/step.py: no dataset directory at {args.dataset}")
@@ -162,7 +163,7 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
-    variants = [{}, {"occlusion": True}] if args.occlusion else [{}]
+    variants = [{}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion else [{}]
     for n in counts:
         real_ms = []
         for kw in variants:

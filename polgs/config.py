@@ -76,6 +76,7 @@ class ModelConfig:
     occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
     occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)
     occlusion_every: Hidden[Annotated[int, Range(1, MAX_ITERATIONS)]] = 100  # iterations between grid rebuilds
+    occlusion_indirect: Hidden[Literal["learned", "hit"]] = "learned"  # blocked rays: per-surfel radiance, or the hit's colour
 
 
 @dataclass

@@ -129,7 +129,7 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
     (Shading only the covered pixels, alpha > 0 compacted, was tried: on a trained blob at 256² it saved
     0.5 ms of ~11 ms, within the noise, for a host sync per step; docs/bench.md.)"""
     m = backend.ad()
-    C, roughness, indirect = pixel_features(features, alpha, cfg.model.roughness, cfg.model.occlusion)
+    C, roughness, indirect = pixel_features(features, alpha, cfg.model.roughness, learned_indirect(cfg))
     if spec_on:
         n_hat = safe_normalize(normal)
         L = env.specular(dv.ray_d, n_hat, roughness) * alpha
@@ -142,11 +142,20 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
     return sh, roughness
 
 
+def learned_indirect(cfg: FitConfig) -> bool:
+    """Whether blocked mirror rays see a learned per-surfel radiance (--occlusion with
+    model.occlusion_indirect "learned": three more feature channels), not the grid's colours."""
+    return cfg.model.occlusion and cfg.model.occlusion_indirect == "learned"
+
+
 def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_hat):
-    """V L_env + (1 - V) L_ind per pixel (premultiplied by alpha, as both come in): V, the transmittance of
-    the mirror ray from the rendered surface point (camera z = depth / alpha along the pixel's ray) through
-    the occupancy grid (GridTracer.visible; no gradient): 1 where it leaves unblocked, 0 where the object
-    is in the way. Pixels the surfels barely cover (alpha <= 0.5) keep the environment."""
+    """V L_env + (1 - V) L_ind per pixel (premultiplied by alpha, as L_env comes in): V, the transmittance
+    of the mirror ray from the rendered surface point (camera z = depth / alpha along the pixel's ray)
+    through the occupancy grid (GridTracer.trace; no gradient): 1 where it leaves unblocked, 0 where the
+    object is in the way. L_ind: `indirect`, the blended learned radiance (premultiplied), or with
+    indirect None the surfels' diffuse colour where the ray meets them, composited along it (the grid's
+    `color`: a one-bounce diffuse inter-reflection, no parameter). Pixels the surfels barely cover
+    (alpha <= 0.5) keep the environment."""
     from .envmap import reflect
 
     m = backend.ad()
@@ -157,8 +166,11 @@ def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_h
     z = dr.detach(depth) / dr.maximum(a, 1e-6)
     n = dr.detach(n_hat)
     x = centre + d * (z / dr.maximum(dr.dot(d, forward), 1e-6))
-    V = tracer.visible(x, reflect(d, n), a > 0.5, n)
-    return L_env * V + indirect * (1.0 - V)
+    if indirect is not None:
+        V = tracer.visible(x, reflect(d, n), a > 0.5, n)
+        return L_env * V + indirect * (1.0 - V)
+    V, seen = tracer.trace(x, reflect(d, n), a > 0.5, n)
+    return L_env * V + seen * alpha
 
 
 def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
@@ -286,7 +298,7 @@ class Trainer:
 
         act = self.model.activated()
         feats = surfel_features(act, self.cfg.model.roughness,
-                                self.env_activation if self.cfg.model.occlusion else None)
+                                self.env_activation if learned_indirect(self.cfg) else None)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
                            lowpass=self.cfg.model.raster_lowpass,
                            depth2=self.cfg.objective.lambda_distortion > 0,

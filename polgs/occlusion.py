@@ -36,6 +36,7 @@ class OccupancyGrid:
     alpha: np.ndarray  # [R, R, R] float32 in [0, 1]
     lo: np.ndarray  # [3] float64, the grid's corner
     voxel: float  # edge length
+    color: np.ndarray | None = None  # [R, R, R, 3] float32: the opacity-weighted mean colour of the voxel's points
 
     @property
     def resolution(self) -> int:
@@ -48,12 +49,13 @@ class OccupancyGrid:
 
     @staticmethod
     def from_points(points: np.ndarray, weights: np.ndarray, resolution: int, ids: np.ndarray | None = None,
-                    dilate: int = 0, pad: int = 2) -> "OccupancyGrid":
+                    dilate: int = 0, pad: int = 2, colors: np.ndarray | None = None) -> "OccupancyGrid":
         """The voxels' opacity from points carrying an opacity each (weights in [0, 1]): 1 - prod(1 - w) over
         the distinct ids in a voxel (points of one id, the samples of one surfel, count once: their
         largest weight; ids None: every point its own), so voxels composite like the surfels in them.
         dilate: that many 26-neighbourhood max filters. The cube holds resolution³ voxels around the
-        points, `pad` voxels of margin on every side."""
+        points, `pad` voxels of margin on every side. colors ([n, 3], optional): each voxel also gets the
+        weight-averaged colour of its entries (`color`; 0 where empty)."""
         R = int(resolution)
         if R < 2 * pad + 2:
             raise ValueError(f"occupancy grid resolution must be >= {2 * pad + 2}, got {R}")
@@ -67,26 +69,33 @@ class OccupancyGrid:
         lo = (lo + hi) / 2 - voxel * R / 2  # the points centred in the cube
         ijk = np.clip(np.floor((p - lo) / voxel).astype(np.int64), 0, R - 1)
         flat = (ijk[:, 0] * R + ijk[:, 1]) * R + ijk[:, 2]
+        col = None if colors is None else np.asarray(colors, np.float64).reshape(-1, 3)
         if ids is not None:  # one entry per (id, voxel): its largest weight
             key = np.asarray(ids, np.int64).reshape(-1) * R ** 3 + flat
             order = np.lexsort((-w, key))
             first = np.ones(len(order), bool)
             first[1:] = key[order][1:] != key[order][:-1]
             flat, w = flat[order][first], w[order][first]
+            col = None if col is None else col[order][first]
         log_t = np.bincount(flat, weights=np.log1p(-w), minlength=R ** 3).reshape(R, R, R)
         alpha = -np.expm1(log_t)
+        color = None
+        if col is not None:
+            wsum = np.bincount(flat, weights=w, minlength=R ** 3)
+            color = np.stack([np.bincount(flat, weights=w * col[:, c], minlength=R ** 3) for c in range(3)], -1)
+            color = (color / np.maximum(wsum, 1e-12)[:, None]).reshape(R, R, R, 3).astype(np.float32)
         if dilate > 0:
             from scipy.ndimage import maximum_filter
 
             for _ in range(dilate):
                 alpha = maximum_filter(alpha, size=3, mode="constant")
-        return OccupancyGrid(alpha.astype(np.float32), lo, voxel)
+        return OccupancyGrid(alpha.astype(np.float32), lo, voxel, color)
 
     @staticmethod
     def from_surfels(host: dict, resolution: int) -> "OccupancyGrid":
         """The grid of activated surfels (SurfelModel.host_activated: means, quats (w, x, y, z), scales,
-        opacities): each puts its opacity into the voxels of its centre and of the four rim points ±scale
-        along its tangent axes (once per voxel)."""
+        opacities, colors): each puts its opacity (and its diffuse colour, `color`) into the voxels of its
+        centre and of the four rim points ±scale along its tangent axes (once per voxel)."""
         from .rotation import quat_to_matrix
 
         means = np.asarray(host["means"], np.float64)
@@ -97,19 +106,24 @@ class OccupancyGrid:
         for a, b in RIM:
             pts.append(means + R[:, :, 0] * (a * s[:, :1]) + R[:, :, 1] * (b * s[:, 1:2]))
         ids = np.tile(np.arange(len(means)), len(pts))
-        return OccupancyGrid.from_points(np.concatenate(pts), np.tile(o, len(pts)), resolution, ids=ids)
+        col = np.tile(np.asarray(host["colors"], np.float64), (len(pts), 1)) if "colors" in host else None
+        return OccupancyGrid.from_points(np.concatenate(pts), np.tile(o, len(pts)), resolution, ids=ids, colors=col)
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        return {"alpha": self.alpha.astype(np.float32), "lo": self.lo.astype(np.float64),
-                "voxel": np.array([self.voxel], np.float64)}
+        st = {"alpha": self.alpha.astype(np.float32), "lo": self.lo.astype(np.float64),
+              "voxel": np.array([self.voxel], np.float64)}
+        if self.color is not None:
+            st["color"] = self.color.astype(np.float32)
+        return st
 
     @staticmethod
     def from_state(state: dict) -> "OccupancyGrid":
         a = np.asarray(state["alpha"], np.float32)
         if a.ndim != 3 or len(set(a.shape)) != 1:
             raise ValueError(f"the occupancy grid is {a.shape}, not a cube")
+        color = None if "color" not in state else np.asarray(state["color"], np.float32).reshape(*a.shape, 3)
         return OccupancyGrid(a, np.asarray(state["lo"], np.float64).reshape(3),
-                             float(np.asarray(state["voxel"]).reshape(-1)[0]))
+                             float(np.asarray(state["voxel"]).reshape(-1)[0]), color)
 
 
 class GridTracer:
@@ -120,11 +134,16 @@ class GridTracer:
         self.grid = grid
         self.R = grid.resolution
         self._alpha = m.Float(np.ascontiguousarray(grid.alpha.reshape(-1), np.float32))
+        self._color = None if grid.color is None else m.Float(np.ascontiguousarray(grid.color.reshape(-1), np.float32))
         self._lo = m.Array3f(*(dr.opaque(m.Float, float(c)) for c in grid.lo))
         self._voxel = dr.opaque(m.Float, float(grid.voxel))
 
     def visible(self, origin, direction, active=True, normal=None, clearance: float = 2.0):
-        """Float [N] in [0, 1]: the transmittance of the ray origin + t direction (t > 0) through the grid,
+        """Float [N]: the transmittance of `trace` (its rules), without the colours."""
+        return self.trace(origin, direction, active, normal, clearance, colors=False)[0]
+
+    def trace(self, origin, direction, active=True, normal=None, clearance: float = 2.0, colors: bool = True):
+        """(T Float [N], C Array3f [N] or None). T in [0, 1]: the transmittance of the ray origin + t direction (t > 0) through the grid,
         the product of (1 - alpha) over the voxels it passes (a ray that leaves the grid through empty
         voxels: 1; one that meets an opaque voxel: 0; below T_MIN it counts as 0).
 
@@ -135,7 +154,9 @@ class GridTracer:
         surface's at the origin) a voxel counts only where the ray has risen `clearance` voxels above the
         origin's tangent plane when it enters it: a curved or bumpy surface's voxels reach above its
         tangent plane by about the voxel diagonal. origin, direction: Array3f [N] (direction any non-zero
-        length); active: Bool [N] (inactive rays: 1)."""
+        length); active: Bool [N] (inactive rays: 1). C (with colors; 0 where the grid has none): the
+        voxels' colours composited front to back along the ray with the same weights, sum T_before alpha
+        color (what the ray sees of the object; T + its weights sum to 1)."""
         m = backend.ad()
         Float, Int = m.Float, m.Int32
         o = dr.detach(m.Array3f(origin))
@@ -164,12 +185,20 @@ class GridTracer:
         else:
             rise, need = dr.dot(d, dr.detach(m.Array3f(normal))), vox * clearance
 
-        def cond(t, cx, cy, cz, tx, ty, tz, trans, left, live):
+        color = self._color if colors else None
+        zero3 = m.Array3f(0.0)
+
+        def cond(t, cx, cy, cz, tx, ty, tz, trans, seen, left, live):
             return live & (trans > T_MIN)
 
-        def body(t, cx, cy, cz, tx, ty, tz, trans, left, live):
-            a = dr.gather(Float, alpha, m.UInt32((cx * R + cy) * R + cz), live)
-            trans = dr.select(left & (t * rise > need), trans * (1.0 - a), trans)
+        def body(t, cx, cy, cz, tx, ty, tz, trans, seen, left, live):
+            flat = m.UInt32((cx * R + cy) * R + cz)
+            a = dr.gather(Float, alpha, flat, live)
+            counts = left & (t * rise > need)
+            if color is not None:
+                c = dr.gather(m.Array3f, color, flat, live & counts)
+                seen = dr.select(counts, seen + c * (trans * a), seen)
+            trans = dr.select(counts, trans * (1.0 - a), trans)
             left = left | (a < SHELL)
             ax = (tx <= ty) & (tx <= tz)  # the axis whose boundary comes first
             ay = ~ax & (ty <= tz)
@@ -182,22 +211,25 @@ class GridTracer:
             ty = dr.select(ay, ty + t_delta[1], ty)
             tz = dr.select(az, tz + t_delta[2], tz)
             inside = (cx >= 0) & (cx < R) & (cy >= 0) & (cy < R) & (cz >= 0) & (cz < R)
-            return t, cx, cy, cz, tx, ty, tz, trans, left, live & inside
+            return t, cx, cy, cz, tx, ty, tz, trans, seen, left, live & inside
 
         state = dr.while_loop((Float(t_in), cell[0], cell[1], cell[2], t_next[0], t_next[1], t_next[2], Float(1.0),
-                               m.Bool(False), live), cond, body,
-                              labels=("t", "cx", "cy", "cz", "tx", "ty", "tz", "trans", "left", "live"),
+                               m.Array3f(zero3), m.Bool(False), live), cond, body,
+                              labels=("t", "cx", "cy", "cz", "tx", "ty", "tz", "trans", "seen", "left", "live"),
                               label="occlusion")
         trans = state[7]
-        return dr.select(trans > T_MIN, trans, 0.0)
+        if not colors:
+            return dr.select(trans > T_MIN, trans, 0.0), None
+        return dr.select(trans > T_MIN, trans, 0.0), state[8]  # zeros where the grid has no colours
 
 
 def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarray, normal=None,
-                    clearance: float = 2.0, substeps: int = 16) -> np.ndarray:
+                    clearance: float = 2.0, substeps: int = 16, colors: bool = False):
     """The slow reference of GridTracer.visible (numpy, float64), [N]: samples every voxel/substeps along
     each ray from its entry into the grid to its exit, takes the voxels in the order the samples meet
     them (a voxel's entry t: its first sample's, less half a step) and applies visible's rules to that
-    list. It can miss a voxel that a ray clips by less than a step (tests allow for that)."""
+    list: [N] transmittances, or with colors (T [N], C [N, 3]) as GridTracer.trace. It can miss a voxel
+    that a ray clips by less than a step (tests allow for that)."""
     o = np.asarray(origin, np.float64).reshape(-1, 3)
     d = np.asarray(direction, np.float64).reshape(-1, 3)
     d = d / np.linalg.norm(d, axis=1, keepdims=True)
@@ -210,6 +242,7 @@ def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarr
     t_in = np.maximum(np.minimum(t_a, t_b).max(1), 0.0)
     t_out = np.maximum(t_a, t_b).min(1)
     out = np.ones(len(o))
+    seen = np.zeros((len(o), 3))
     dt = vox / substeps
     for n in range(len(o)):
         if t_in[n] >= t_out[n]:
@@ -226,10 +259,12 @@ def march_reference(grid: OccupancyGrid, origin: np.ndarray, direction: np.ndarr
         for (i, j, k), te in zip(ijk[new], np.maximum(t[new] - dt / 2, t_in[n])):
             a = float(grid.alpha[i, j, k])
             if left and te * rise > need:
+                if colors:
+                    seen[n] += trans * a * grid.color[i, j, k]
                 trans *= 1.0 - a
             left = left or a < SHELL
             if trans <= T_MIN:
                 trans = 0.0
                 break
         out[n] = trans
-    return out
+    return (out, seen) if colors else out

@@ -53,5 +53,5 @@ def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
                         "--steps", "1", "--warmup-steps", "1", "--occlusion", "--out", str(tmp_path / "q")],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "default config" in r.stdout and "occlusion=True" in r.stdout
+    assert "default config" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
     assert "--occlusion / default, real step:" in r.stdout and "one grid rebuild" in r.stdout

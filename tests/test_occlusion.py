@@ -70,6 +70,16 @@ def test_traversal_matches_the_fixed_step_reference(restore_threads):
     assert 0.05 < np.mean((fast > 0.01) & (fast < 0.99))  # partial transmittance is common
     close = np.abs(fast - ref) < 1e-4
     assert close.mean() >= 0.99, np.abs(fast - ref).max()
+    # and the colours seen along the way: composited front to back with the same weights
+    soft.color = rng.uniform(0, 1, (24, 24, 24, 3)).astype(np.float32)
+    m = backend.ad()
+    f = lambda a: m.Array3f(*np.asarray(a[:600], np.float32).T)  # noqa: E731
+    T, C = GridTracer(soft).trace(f(o), f(d), True, f(n))
+    T, C = np.asarray(T), np.asarray(C).T
+    T_ref, C_ref = march_reference(soft, o[:600], d[:600], n[:600], substeps=256, colors=True)
+    ok = np.abs(T - T_ref) < 1e-4
+    assert ok.mean() >= 0.99 and np.abs(C - C_ref)[ok].max() < 1e-4
+    assert C[ok].max() > 0.1 and np.all(C.sum(1) <= 3 * (1 - T) + 1e-5)  # the weights and T sum to 1
     assert (fast[ref == 0] == 0).all()  # every block the reference sees, the traversal sees too
 
 
@@ -118,15 +128,18 @@ def test_surfels_occupy_their_discs_and_translucent_ones_only_in_stacks():
 
 
 class _Blocked(GridTracer):
-    """A tracer that blocks every ray (the blending is what is tested, not the grid)."""
+    """A tracer that blocks every ray and sees `seen` there (the blending is what is tested, not the grid)."""
 
-    def __init__(self):
+    def __init__(self, seen=0.0):
         super().__init__(OccupancyGrid(np.zeros((8, 8, 8), np.float32), np.zeros(3), 1.0))
+        self.seen = seen
 
-    def visible(self, origin, direction, active=True, normal=None, clearance=2.0):
+    def trace(self, origin, direction, active=True, normal=None, clearance=2.0, colors=True):
         import drjit as dr
 
-        return dr.zeros(backend.ad().Float, dr.width(origin[0]))
+        m = backend.ad()
+        n = dr.width(origin[0])
+        return dr.zeros(m.Float, n), m.Array3f(*(dr.full(m.Float, self.seen, n) for _ in range(3)))
 
 
 def _cfg(**kw):
@@ -160,6 +173,26 @@ def test_blocked_rays_see_the_indirect_radiance_through_the_same_pbrdf(sphere, t
     brighter = np.asarray(tr.render_view(dv, None).specular.array).reshape(-1, 3)[cov]
     np.testing.assert_allclose(brighter, np.asarray(blocked.specular.array).reshape(-1, 3)[cov] * np.e,
                                rtol=1e-3, atol=1e-6)
+
+
+def test_hit_colours_enter_the_same_pbrdf_without_feature_channels(sphere, tmp_path, restore_threads):
+    """model.occlusion_indirect "hit": a blocked ray sees the colour the grid composites where it meets the
+    surfels, as incident radiance in the same pBRDF, and the rasterizer carries no indirect channels."""
+    tr = Trainer(sphere, tmp_path / "run", *_cfg(occlusion_indirect="hit"), progress=False)
+    act, out = tr.rasterize_view(tr.dev[0])
+    assert out.features.shape[-1] == 4  # colour + roughness, no indirect radiance
+    c = 0.37
+    tr.env.load_state_dict({**tr.env.state_dict(), "texels": np.full_like(tr.env.state_dict()["texels"], np.log(c))})
+    tr._final_tracer = GridTracer(OccupancyGrid(np.zeros((8, 8, 8), np.float32), np.zeros(3), 1.0))  # nothing
+    open_sky = tr.render_view(tr.dev[0], None)
+    tr._final_tracer = _Blocked(c)
+    hit = tr.render_view(tr.dev[0], None)
+    cov = np.asarray(open_sky.raster.alpha.array) > 0.5
+    assert np.asarray(open_sky.specular.array).reshape(-1, 3)[cov].max() > 1e-3
+    for name in ("s0", "s1", "s2", "specular"):
+        np.testing.assert_allclose(np.asarray(getattr(hit, name).array).reshape(-1, 3)[cov],
+                                   np.asarray(getattr(open_sky, name).array).reshape(-1, 3)[cov], rtol=1e-4,
+                                   atol=1e-6, err_msg=name)
 
 
 def test_the_indirect_radiance_learns_only_where_rays_are_blocked(sphere, tmp_path, restore_threads):
