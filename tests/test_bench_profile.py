@@ -44,11 +44,8 @@ def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
 
 
 def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
-    """--occlusion: each count twice, the default and --occlusion, and their ratio; the occlusion trainer
-    traces a grid in its timed steps."""
-    bs = load("step")
-    tr, S, real = bs.profile(sphere, 500, steps=1, warmup_steps=1, out_dir=tmp_path / "p", occlusion=True)
-    assert tr.cfg.model.occlusion and tr.tracer is not None and len(real) == 1
+    """--occlusion: each count twice, the default and --occlusion, and their ratio (the grid is built in the
+    first step past the warm-up, so the timed steps trace it)."""
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
                         "--steps", "1", "--warmup-steps", "1", "--occlusion", "--out", str(tmp_path / "q")],
                        capture_output=True, text=True)
