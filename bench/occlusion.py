@@ -1,6 +1,7 @@
 """How well the occupancy grid of --occlusion tells blocked mirror rays, on a dataset's ground truth.
 
     python bench/occlusion.py DATASET [--grid 64] [--dilate 0] [--clearance 2] [--pixels 800] [--every 4]
+    python bench/occlusion.py DATASET --run RUN     # and the blocked share of a fit's final surfels
 
 For every `every`-th view, `pixels` random mask pixels: the GT surface point (GT camera z along the pixel's
 ray) and the mirror ray about the GT normal. The GT mesh, sampled densely (200k points), is voxelized the
@@ -9,6 +10,11 @@ point) and the rays are traced through it (GridTracer.visible, with the GT norma
 rule); Mitsuba's exact ray cast against the same mesh is the reference. Prints, over the sampled rays, the
 blocked fraction of each and the share of rays on which they agree (docs/method.md "Occlusion-aware
 specular" quotes these on the built-in scenes). Needs Mitsuba (the `test` / `synth` extras).
+
+With --run (a fit of DATASET: its checkpoint.npz), also the blocked share the trainer itself sees: the
+run's final surfels voxelized as `--occlusion` voxelizes them, every `every`-th view rendered, and the mean
+1 - V over its covered pixels (alpha > 0.5) of the mirror rays about the rendered normals (docs/roundtrip.md
+"Occlusion" quotes these). A run fitted without --occlusion is measured the same way.
 """
 
 from __future__ import annotations
@@ -80,6 +86,47 @@ def measure(dataset, grid: int = 64, dilate: int = 0, clearance: float = 2.0, pi
             "agreement": float((vis == ~hit).mean())}
 
 
+def run_blocked_share(dataset, run, every: int = 4, grid: int | None = None) -> float:
+    """Mean over every `every`-th view of the mean 1 - V over its covered pixels, for the final surfels of
+    the fit in `run` (its checkpoint), traced as the trainer traces them (polgs.fit.occluded_specular)."""
+    import dataclasses
+
+    import drjit as dr
+
+    from polgs import backend
+    from polgs._xp import safe_normalize
+    from polgs.checkpoint import checkpoint_states, open_checkpoint
+    from polgs.config import FitConfig, RunSettings
+    from polgs.dataset import load_dataset
+    from polgs.fit import Trainer, occluded_specular
+    from polgs.occlusion import GridTracer, OccupancyGrid
+
+    ck = Path(run) / "checkpoint.npz"
+    arrays, meta = open_checkpoint(ck)
+    cfg = FitConfig.from_json(meta["config"])
+    cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, occlusion=False))  # only the surfels are read
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tr = Trainer(load_dataset(dataset), tmp, cfg, RunSettings(), progress=False)
+        state = checkpoint_states(ck, arrays, meta)["model"]
+        # a checkpoint from before --occlusion existed has no indirect radiance; only geometry and colour are read
+        state.setdefault("indirect_raw", np.zeros((len(state["means"]), 3), np.float32))
+        tr.model.load_host(state)
+        tracer = GridTracer(OccupancyGrid.from_surfels(tr.model.host_activated(),
+                                                       grid or cfg.model.occlusion_grid))
+        m = backend.ad()
+        shares = []
+        for dv in tr.dev[::every]:
+            _, out = tr.rasterize_view(dv)
+            n = safe_normalize(dr.unravel(m.Array3f, out.normal.array))
+            zero = dr.zeros(m.Array3f, dr.width(out.alpha.array))
+            V = occluded_specular(tracer, dv, zero + 1.0, zero, out.alpha.array, out.depth.array, n)
+            cov = np.asarray(out.alpha.array) > 0.5
+            shares.append(1.0 - float(np.asarray(V[0])[cov].mean()))
+    return float(np.mean(shares))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset")
@@ -88,6 +135,7 @@ def main() -> None:
     ap.add_argument("--clearance", type=float, default=2.0, help="tangent-plane clearance in voxels (the trainer's: 2)")
     ap.add_argument("--pixels", type=int, default=800, help="mask pixels per sampled view")
     ap.add_argument("--every", type=int, default=4, help="every k-th view is sampled")
+    ap.add_argument("--run", default=None, help="a fit of DATASET: also the blocked share of its final surfels")
     a = ap.parse_args()
     if not os.path.isdir(a.dataset):
         sys.exit(f"bench/occlusion.py: no dataset directory at {a.dataset}")
@@ -95,6 +143,11 @@ def main() -> None:
     print(f"{a.dataset}: grid {a.grid}, dilate {a.dilate}, clearance {a.clearance}: {r['rays']} rays, blocked "
           f"grid {100 * r['grid_blocked']:.1f} % / exact {100 * r['exact_blocked']:.1f} %, agreement "
           f"{100 * r['agreement']:.1f} %")
+    if a.run is not None:
+        if not (Path(a.run) / "checkpoint.npz").is_file():
+            sys.exit(f"bench/occlusion.py: no checkpoint.npz in {a.run}")
+        print(f"{a.run}: its final surfels block {100 * run_blocked_share(a.dataset, a.run, a.every):.1f} % of the "
+              "covered pixels' mirror rays")
 
 
 if __name__ == "__main__":

@@ -237,3 +237,17 @@ def test_the_grid_against_an_exact_ray_cast_on_ground_truth(sphere_dir, restore_
     r = load("occlusion").measure(sphere_dir, grid=32, pixels=200, every=1)
     assert r["rays"] > 300 and r["exact_blocked"] == 0.0
     assert r["agreement"] >= 0.99 and r["grid_blocked"] <= 0.01
+
+
+def test_the_blocked_share_of_a_fit(sphere_dir, tmp_path, restore_threads):
+    """bench/occlusion.py --run: the trainer's own tracing of a fit's final surfels, a fraction, the same on
+    a second call; a grid too coarse to hold a surface (every voxel a shell) blocks (almost) nothing. (A 3-iteration
+    fit of a 4-view hull is not a sphere: its lumpy surfels block some of their own rays.)"""
+    from bench_scripts import load
+    from polgs.dataset import load_dataset
+
+    Trainer(load_dataset(sphere_dir), tmp_path / "run", *_cfg(iterations=3), progress=False).run()
+    bench = load("occlusion")
+    share = bench.run_blocked_share(sphere_dir, tmp_path / "run", every=1, grid=24)
+    assert 0.0 < share < 1.0 and share == bench.run_blocked_share(sphere_dir, tmp_path / "run", every=1, grid=24)
+    assert bench.run_blocked_share(sphere_dir, tmp_path / "run", every=1, grid=6) < min(1e-3, share)
