@@ -32,19 +32,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 def gt_rays(ds, pixels: int, every: int, seed: int = 0):
     """(origins, mirror directions, normals) [M, 3] of sampled mask pixels of ds's GT depth and normals."""
     from polgs.envmap import reflect
+    from polgs.mesh import backproject
 
     rng = np.random.default_rng(seed)
     out = [], [], []
     for i in range(0, len(ds.views), every):
         cam = ds.views[i].camera
-        c, d = cam.pixel_rays()
-        sel = np.nonzero(ds.mask(i).reshape(-1))[0]
-        sel = rng.choice(sel, min(pixels, len(sel)), replace=False)
-        d = d.reshape(-1, 3)[sel]
+        depth = ds.depth(i)
+        sel = np.nonzero((ds.mask(i) & (depth > 0)).reshape(-1))[0]
+        sel = np.sort(rng.choice(sel, min(pixels, len(sel)), replace=False))  # backproject's pixel order
+        picked = np.zeros(depth.size, bool)
+        picked[sel] = True
+        x = backproject(depth, picked.reshape(depth.shape), cam)
+        d = cam.pixel_rays()[1].reshape(-1, 3)[sel]
         n = ds.normal(i).reshape(-1, 3)[sel]
         n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
-        z = ds.depth(i).reshape(-1)[sel]
-        x = c + d * (z / (d @ cam.w2c[2, :3]))[:, None]
         for lst, v in zip(out, (x, reflect(d, n), n)):
             lst.append(v)
     return tuple(np.concatenate(v) for v in out)

@@ -14,6 +14,7 @@ import numpy as np
 
 __all__ = ["sigmoid", "expit", "logit", "inverse_sigmoid", "SH_C0", "color_to_dc", "dc_to_color"]
 
+
 def expit(x):
     """scipy.special.expit (imported on first use: scipy.special costs ~0.4 s to import, and a command
     that stops at its arguments never needs it)."""

@@ -31,10 +31,11 @@ from .checkpoint import CheckpointError, checkpoint_states, open_checkpoint, pac
 from .config import FitConfig, RunSettings
 from .densify import Densifier
 from .fingerprint import fingerprint_views
-from .init_hull import HullInit, hull_points
-from .envmap import initial_raw_range
+from .envmap import activate, initial_raw_range, reflect
 from .errors import TrainingError, TrainingInterrupted
+from .init_hull import HullInit, hull_points
 from .model import GROUPS, SurfelModel
+from .occlusion import GridTracer, OccupancyGrid
 from .optim import Adam, update_params
 from .pbrdf import shade
 from .sampler import ViewSampler
@@ -84,20 +85,9 @@ def surfel_features(act, roughness: bool, indirect: str | None = None):
     the GGX roughness as the next channel; with `indirect` (the environment's activation, --occlusion)
     the activated indirect radiance as the last three (all blended like a colour)."""
     m = backend.ad()
-    N = dr.width(act.opacities)
-    if indirect is None:
-        if roughness:
-            return m.TensorXf(dr.ravel(m.Array4f(*act.colors, act.roughness)), shape=(N, 4))
-        return m.TensorXf(dr.ravel(act.colors), shape=(N, 3))
-    from .envmap import activate
-
-    chans = [*act.colors, *([act.roughness] if roughness else []), *activate(act.indirect_raw, indirect)]
-    C = len(chans)
-    flat = dr.zeros(m.Float, N * C)
-    idx = dr.arange(m.UInt32, N) * C
-    for k, c in enumerate(chans):
-        dr.scatter(flat, c, idx + k)
-    return m.TensorXf(flat, shape=(N, C))
+    chans = [*act.colors, *([act.roughness] if roughness else []),
+             *(activate(act.indirect_raw, indirect) if indirect is not None else [])]
+    return m.TensorXf(dr.ravel(m.ArrayXf(*chans)), shape=(dr.width(act.opacities), len(chans)))
 
 
 def pixel_features(features, alpha, roughness: bool, indirect: bool = False):
@@ -105,16 +95,12 @@ def pixel_features(features, alpha, roughness: bool, indirect: bool = False):
     (flat Float, `surfel_features`' channels) and alpha: the colour and the indirect radiance stay
     premultiplied (as the pBRDF takes them), the roughness is divided by alpha."""
     m = backend.ad()
-    if not indirect:
-        if not roughness:
-            return dr.unravel(m.Array3f, features), None, None
-        f4 = dr.unravel(m.Array4f, features)
-        return m.Array3f(f4[0], f4[1], f4[2]), dr.clip(f4[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0), None
-    nc = 6 + int(roughness)
-    idx = dr.arange(m.UInt32, dr.width(alpha)) * nc
-    f = [dr.gather(m.Float, features, idx + k) for k in range(nc)]
-    rough = dr.clip(f[3] / dr.maximum(alpha, 1e-4), 0.0, 1.0) if roughness else None
-    return m.Array3f(f[0], f[1], f[2]), rough, m.Array3f(*f[nc - 3:])
+    nc = 3 + int(roughness) + 3 * int(indirect)
+    f = m.TensorXf(features, shape=(dr.width(alpha), nc))
+    col = lambda k: f[:, k].array  # noqa: E731
+    rough = dr.clip(col(3) / dr.maximum(alpha, 1e-4), 0.0, 1.0) if roughness else None
+    ind = m.Array3f(col(nc - 3), col(nc - 2), col(nc - 1)) if indirect else None
+    return m.Array3f(col(0), col(1), col(2)), rough, ind
 
 
 def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alpha, normal, spec_on: bool,
@@ -156,8 +142,6 @@ def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_h
     indirect None the surfels' diffuse colour where the ray meets them, composited along it (the grid's
     `color`: a one-bounce diffuse inter-reflection, no parameter). Pixels the surfels barely cover
     (alpha <= 0.5) keep the environment."""
-    from .envmap import reflect
-
     m = backend.ad()
     cam = dv.camera
     opq = lambda v: m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v))  # noqa: E731  (no per-view kernel)
@@ -336,16 +320,13 @@ class Trainer:
             return self._final_tracer
         if it < self.cfg.objective.warmup:
             return None
-        if self.tracer is None or (it - self.cfg.objective.warmup) % c.occlusion_every == 0:
-            if self.tracer is None or self.tracer_it != it:
-                self.tracer, self.tracer_it = self._build_tracer(), it
+        due = (it - self.cfg.objective.warmup) % c.occlusion_every == 0 and self.tracer_it != it
+        if self.tracer is None or due:
+            self.tracer, self.tracer_it = self._build_tracer(), it
         return self.tracer
 
-    def _build_tracer(self):
-        from .occlusion import GridTracer, OccupancyGrid
-
-        c = self.cfg.model
-        return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), c.occlusion_grid))
+    def _build_tracer(self) -> GridTracer:
+        return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), self.cfg.model.occlusion_grid))
 
     def objective(self, it: int, r: ViewRender, dv: DeviceView, aop_target=None):
         """Stage "objective": (total loss, {name: weighted term}) of render r of view dv, with that view's
@@ -422,7 +403,8 @@ class Trainer:
         return {**self.model.params, **self.env.params}
 
     def state_dict(self) -> dict[str, dict]:
-        """Every component's state: surfels, environment, optimizer, density control, view sampler."""
+        """Every component's state: surfels, environment, optimizer, density control, view sampler, and
+        with --occlusion past the warm-up the occupancy grid and the iteration it was built at."""
         states = {"model": self.model.state_dict(), "env": self.env.state_dict(), "opt": self.opt.state_dict(),
                   "dens": self.densifier.state_dict(), "views": self.sampler.state_dict()}
         if self.tracer is not None:
@@ -444,8 +426,6 @@ class Trainer:
         self.sampler.load_state_dict(states["views"])
         self.tracer = None
         if self.cfg.model.occlusion and "occlusion" in states:
-            from .occlusion import GridTracer, OccupancyGrid
-
             st = states["occlusion"]
             self.tracer, self.tracer_it = GridTracer(OccupancyGrid.from_state(st)), int(st["built_at"])
 
