@@ -129,6 +129,7 @@ class DensifyConfig:
     grad_threshold_res: Hidden[Annotated[float, Range(0)]] = 256.0  # image size sqrt(W*H) at which grad_threshold holds; scaled by this/size (0: off)
     mask_prune: Annotated[bool, FlagCreatePairsOff] = False  # prune/split surfels off the masks
     mask_prune_px: Hidden[Annotated[float, Range(0)]] = 1.5  # pixels off a mask still on it
+    prune_weight: Hidden[Annotated[float, Range(0)]] = 0.0  # at the end: prune surfels below this blending weight in every view (0: off)
 
 
 @dataclass

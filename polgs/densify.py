@@ -65,8 +65,9 @@ class Densifier:
     :func:`surfel_budget` and the threshold scaled by :func:`scaled_grad_threshold` (mean image size);
     without them only max_surfels and the unscaled grad_threshold apply."""
 
-    def __init__(self, cfg: DensifyConfig, extent: float, n: int, seed: int = 0, views=None):
+    def __init__(self, cfg: DensifyConfig, extent: float, n: int, seed: int = 0, views=None, weigh=None):
         self.cfg = cfg
+        self.weigh = weigh  # model -> [N] blending weights (polgs.contribution); needed for prune_weight > 0
         self.extent = float(extent)
         self.rng = np.random.default_rng(seed)
         self.state = DensifyState(np.zeros(n), np.zeros(n), np.zeros(n))
@@ -150,7 +151,27 @@ class Densifier:
         if c.opacity_reset_every > 0 and it > 0 and it % c.opacity_reset_every == 0 and it < stop:
             self.reset_opacity(model, opt)
             info = dict(info or {}, opacity_reset=True)
+        if c.prune_weight > 0 and it == stop and it > 0:
+            info = dict(info or {}, **self.prune_hidden(model, opt))
         return info
+
+    def prune_hidden(self, model: SurfelModel, opt: Adam) -> dict:
+        """Prune the surfels whose blending weight (`weigh`: the largest over the training views of the
+        weight summed over a view's pixels, polgs.contribution) is below prune_weight pixels: those hidden
+        behind others in every view, or covering almost nothing (docs/method.md "Pruning by weight").
+        Never all of them."""
+        if self.weigh is None:
+            raise ValueError("densify.prune_weight needs the Densifier's weigh function")
+        weight = np.asarray(self.weigh(model), np.float64)
+        keep = weight >= self.cfg.prune_weight
+        if not keep.any():
+            keep[np.argmax(weight)] = True
+        idx = np.nonzero(keep)[0]
+        h = model.to_host()
+        update_params([model], {k: v[idx] for k, v in h.items()}, opt, idx)
+        s = self.state
+        self.state = DensifyState(s.grad_accum[idx], s.count[idx], s.max_radius[idx])
+        return {"pruned": int(len(keep) - len(idx)), "n": int(len(idx))}
 
     def densify_and_prune(self, model: SurfelModel, opt: Adam, prune_big: bool = True) -> dict:
         c, s = self.cfg, self.state

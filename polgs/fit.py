@@ -221,7 +221,8 @@ class Trainer:
                "opacity_logit": o.lr_opacity, "color_dc": o.lr_color, "envmap": o.lr_env,
                "roughness_logit": o.lr_roughness, "indirect_raw": o.lr_indirect}
         self.opt = Adam(self.params, lrs, {**GROUPS, "envmap": 3})
-        self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views)
+        self.densifier = Densifier(cfg.densify, self.extent, self.model.n, seed=cfg.seed, views=self.views,
+                                   weigh=self.blending_weights)
         self.levels = self._coarse_to_fine()
         self.tracer = None  # polgs.occlusion.GridTracer of the surfels (--occlusion), rebuilt in `step`
         self.tracer_it = self._final_tracer = None
@@ -324,6 +325,15 @@ class Trainer:
         if self.tracer is None or due:
             self.tracer, self.tracer_it = self._build_tracer(), it
         return self.tracer
+
+    def blending_weights(self, model: SurfelModel) -> np.ndarray:
+        """[N]: each surfel's largest blending weight over the full-size training views, in pixels
+        (polgs.contribution; density control's prune_weight)."""
+        from .contribution import contribution
+
+        with llvm_target.gathers():
+            return contribution([v.camera for v in self.views], model.host_activated(), self.cfg.model.raster_lowpass,
+                                self.cfg.model.raster_antialiased)
 
     def _build_tracer(self) -> GridTracer:
         return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), self.cfg.model.occlusion_grid))

@@ -1,0 +1,48 @@
+"""How much each surfel contributes to the training views: its blending weight summed over a view's pixels.
+
+A surfel's weight at pixel p is w_i(p) = alpha_i(p) T_i(p) (polgs/raster: what it adds to the pixel's
+colour, depth and alpha). Its contribution to one view is W_i = sum_p w_i(p), in pixels: 1 means "one
+pixel's worth of colour". The score of a surfel is its largest W_i over the training views; a surfel whose
+score is tiny is hidden behind others (deep in a translucent stack) or covers almost nothing in every view,
+and removing it changes no rendered pixel by more than its weight (docs/method.md, "Pruning by
+contribution").
+
+The weights come from the rasterizer's own reverse pass: render a constant feature channel f_i = 1 and
+backpropagate sum_p features(p): d/df_i = sum_p w_i(p) exactly, with the same compositing rules (the 1/255
+skip, the 0.99 clamp, the early stop) as training. tests/test_contribution.py checks it against the torch
+reference rasterizer and against removing the surfel.
+"""
+
+from __future__ import annotations
+
+import drjit as dr
+import numpy as np
+
+from . import backend
+
+
+def view_weights(camera, surfels: dict, lowpass: float, antialiased: bool = False):
+    """[N] float64: sum_p w_i(p) of every surfel in one camera (polgs.camera.Camera). surfels: the host
+    activations (SurfelModel.host_activated: means, quats, scales, opacities)."""
+    from .raster import render
+
+    m = backend.ad()
+    n = len(surfels["opacities"])
+    if n == 0:
+        return np.zeros(0)
+    dev = lambda k, cls: dr.unravel(cls, backend.device(surfels[k]))  # noqa: E731  (rows [N, k] -> ArraykF)
+    means, quats, scales = dev("means", m.Array3f), dev("quats", m.Array4f), dev("scales", m.Array2f)
+    opac = backend.device(surfels["opacities"])
+    ones = dr.full(m.TensorXf, 1.0, (n, 1))
+    dr.enable_grad(ones)
+    out = render(camera, means, quats, scales, opac, ones, lowpass=lowpass, antialiased=antialiased)
+    dr.backward(dr.sum(out.features.array))
+    return np.asarray(dr.grad(ones).array, np.float64)
+
+
+def contribution(cameras, surfels: dict, lowpass: float, antialiased: bool = False) -> np.ndarray:
+    """[N] float64: every surfel's largest `view_weights` over the cameras (pixels of blending weight)."""
+    best = np.zeros(len(surfels["opacities"]))
+    for cam in cameras:
+        np.maximum(best, view_weights(cam, surfels, lowpass, antialiased), out=best)
+    return best
