@@ -3,9 +3,8 @@
 A surfel's weight at pixel p is w_i(p) = alpha_i(p) T_i(p) (polgs/raster: what it adds to the pixel's
 colour, depth and alpha). Its contribution to one view is W_i = sum_p w_i(p), in pixels: 1 means "one
 pixel's worth of colour". The score of a surfel is its largest W_i over the training views; a surfel whose
-score is tiny is hidden behind others (deep in a translucent stack) or covers almost nothing in every view,
-and removing it changes no rendered pixel by more than its weight (docs/method.md, "Pruning by
-contribution").
+score is tiny is hidden behind others or covers almost nothing in every view, and removing it changes no
+rendered pixel by more than its weight (docs/method.md, "Pruning by weight").
 
 The weights come from the rasterizer's own reverse pass: render a constant feature channel f_i = 1 and
 backpropagate sum_p features(p): d/df_i = sum_p w_i(p) exactly, with the same compositing rules (the 1/255
