@@ -9,7 +9,7 @@ rendered pixel by more than its weight (docs/method.md, "Pruning by weight").
 The weights come from the rasterizer's own reverse pass: render a constant feature channel f_i = 1 and
 backpropagate sum_p features(p): d/df_i = sum_p w_i(p) exactly, with the same compositing rules (the 1/255
 skip, the 0.99 clamp, the early stop) as training. tests/test_contribution.py checks it against the torch
-reference rasterizer and against removing the surfel.
+reference rasterizer and against the closed form for stacks of discs.
 """
 
 from __future__ import annotations
