@@ -69,10 +69,11 @@ def sphere(sphere_dir):
     return load_dataset(sphere_dir)
 
 
-@pytest.fixture
+@pytest.fixture(autouse=True)
 def restore_threads():
-    """Dr.Jit's thread count taken before a Trainer sets one thread, restored after (a process left at one
-    thread hangs Mitsuba's scene loader)."""
+    """Dr.Jit's thread count taken before every test, restored after: a Trainer with threads=1 sets one
+    thread, and a process left at one thread hangs Mitsuba's scene loader in a later test of the same
+    worker (autouse, so that no test can forget it; the tests that name it get this same fixture)."""
     import drjit as dr
 
     old = dr.thread_count()
