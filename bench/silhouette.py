@@ -37,27 +37,22 @@ def surfels_on_mesh(mesh, n: int, seed: int = 0):
 
 
 def footprint(cameras) -> float:
-    """The median over the cameras of (distance of the camera centre to the origin) / focal length."""
-    return float(np.median([np.linalg.norm(c.center) / c.K[0, 0] for c in cameras]))
+    """The median over the cameras of (distance of the camera centre to the origin) / focal length (px),
+    `polgs eval`'s pixel footprint (polgs/metrics.py) at the object's centre."""
+    return float(np.median([np.linalg.norm(c.center) / c.focal_px for c in cameras]))
 
 
 def silhouette(cameras, masks, points, normals, spacing: float, delta: float, lowpass: float,
                opacity: float = 0.99) -> tuple[float, np.ndarray]:
     """(mean over the views of sum |alpha - mask| in pixels, the alphas [V, H, W]) of opaque round surfels
     at points + delta * normals (world units)."""
-    import drjit as dr
-
-    from polgs import backend
-    from polgs.raster import render
+    from polgs.contribution import render_constant
     from polgs.rotation import quat_from_normals
 
-    m = backend.ad()
-    dev = lambda a, cls: dr.unravel(cls, backend.device(a))  # noqa: E731
     n = len(points)
-    args = (dev(points + delta * normals, m.Array3f), dev(quat_from_normals(normals), m.Array4f),
-            dev(np.full((n, 2), spacing), m.Array2f), backend.device(np.full(n, opacity)))
-    ones = m.TensorXf(backend.device(np.ones(n)), shape=(n, 1))
-    alphas = np.stack([render(c, *args, ones, lowpass=lowpass).alpha.numpy() for c in cameras])
+    surfels = {"means": points + delta * normals, "quats": quat_from_normals(normals),
+               "scales": np.full((n, 2), spacing), "opacities": np.full(n, opacity)}
+    alphas = np.stack([render_constant(c, surfels, lowpass)[0].alpha.numpy() for c in cameras])
     err = float(np.mean([np.abs(a - mk).sum() for a, mk in zip(alphas, masks)]))
     return err, alphas
 

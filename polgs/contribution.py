@@ -20,21 +20,30 @@ import numpy as np
 from . import backend
 
 
-def view_weights(camera, surfels: dict, lowpass: float, antialiased: bool = False):
-    """[N] float64: sum_p w_i(p) of every surfel in one camera (polgs.camera.Camera). surfels: the host
-    activations (SurfelModel.host_activated: means, quats, scales, opacities)."""
+def render_constant(camera, surfels: dict, lowpass: float, antialiased: bool = False, grad: bool = False):
+    """(polgs.raster.RenderOutput, the feature TensorXf [N, 1] of ones) of host surfels (the activations of
+    SurfelModel.host_activated: means, quats, scales, opacities) rendered with one constant feature channel;
+    with `grad` the ones are an AD leaf (`view_weights`)."""
     from .raster import render
 
     m = backend.ad()
     n = len(surfels["opacities"])
-    if n == 0:
-        return np.zeros(0)
     dev = lambda k, cls: dr.unravel(cls, backend.device(surfels[k]))  # noqa: E731  (rows [N, k] -> ArraykF)
     means, quats, scales = dev("means", m.Array3f), dev("quats", m.Array4f), dev("scales", m.Array2f)
-    opac = backend.device(surfels["opacities"])
     ones = dr.full(m.TensorXf, 1.0, (n, 1))
-    dr.enable_grad(ones)
-    out = render(camera, means, quats, scales, opac, ones, lowpass=lowpass, antialiased=antialiased)
+    if grad:
+        dr.enable_grad(ones)
+    out = render(camera, means, quats, scales, backend.device(surfels["opacities"]), ones, lowpass=lowpass,
+                 antialiased=antialiased)
+    return out, ones
+
+
+def view_weights(camera, surfels: dict, lowpass: float, antialiased: bool = False):
+    """[N] float64: sum_p w_i(p) of every surfel in one camera (polgs.camera.Camera). surfels: the host
+    activations (SurfelModel.host_activated: means, quats, scales, opacities)."""
+    if len(surfels["opacities"]) == 0:
+        return np.zeros(0)
+    out, ones = render_constant(camera, surfels, lowpass, antialiased, grad=True)
     dr.backward(dr.sum(out.features.array))
     return np.asarray(dr.grad(ones).array, np.float64)
 

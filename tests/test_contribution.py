@@ -111,7 +111,7 @@ def test_prune_by_weight_never_empties_the_model():
     assert d.prune_hidden(m, opt)["n"] == 1 and m.n == 1
 
 
-def test_a_fit_prunes_its_hidden_surfels_once_densification_stops(tmp_path, restore_threads):
+def test_a_fit_prunes_its_hidden_surfels_once_densification_stops(tmp_path):
     """The trainer weighs its surfels in every training view (Trainer.blending_weights) at iteration T/2."""
     from analytic_scene import make_sphere_dataset
     from fit_settings import settings

@@ -166,10 +166,11 @@ def _render_and_grads():
 
 
 @needs_switch
-def test_scalar_and_vector_gathers_agree(restore_mode, restore_threads):
+def test_scalar_and_vector_gathers_agree(restore_mode):
     """Rasterizer (binning, forward, backward) and the fused SSIM: the same images and gradients, bit for bit
-    (the loads change, not the arithmetic), on one thread: on the pool the backward's float atomics add in
-    the threads' order (what `--threads 1` exists for), so two passes can differ in the last bits."""
+    (the loads change, not the arithmetic), on one thread (conftest restores the count): on the pool the
+    backward's float atomics add in the threads' order (what `--threads 1` exists for), so two passes can
+    differ in the last bits."""
     dr.set_thread_count(1)
     LT.configure("vector")
     with LT.gathers():
