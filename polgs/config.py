@@ -72,6 +72,9 @@ class ModelConfig:
     detach_pol_colors: bool = False  # L_pol moves geometry only (official)
     roughness: bool = True  # learned GGX roughness per surfel
     raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.3  # px² added to each projected covariance
+    raster_lowpass_final: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = None  # px² it decays to by raster_lowpass_to (None: constant): measured worse
+    raster_lowpass_from: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction of the iterations where the decay starts
+    raster_lowpass_to: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction where it reaches raster_lowpass_final (geometric between)
     raster_antialiased: Hidden[bool] = False  # opacity × sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting): measured worse
     occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
     occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)
@@ -199,6 +202,9 @@ def validate(cfg):
     if c2f and c2f[-1] > cfg.iterations:  # polgs/coarse.py: the last level is the dataset's own size
         raise ValueError(f"{flag('coarse_to_fine')} (objective.coarse_to_fine) must reach full resolution by "
                          f"--iterations ({cfg.iterations}), got {' '.join(map(str, c2f))}")
+    if isinstance(cfg, FitConfig) and cfg.model.raster_lowpass_from > cfg.model.raster_lowpass_to:
+        raise ValueError(f"model.raster_lowpass_from ({cfg.model.raster_lowpass_from}) must not exceed "
+                         f"model.raster_lowpass_to ({cfg.model.raster_lowpass_to})")
     return cfg
 
 

@@ -164,6 +164,24 @@ def _lr_means(cfg: FitConfig, extent: float, it: int) -> float:
     return float(math.exp(math.log(lr0) * (1 - t) + math.log(lr1) * t))
 
 
+def lowpass_at(cfg: FitConfig, it: int | None) -> float:
+    """The rasterizer's dilation (px²) at iteration it (None: after training, what the outputs render with):
+    model.raster_lowpass, or with model.raster_lowpass_final a geometric decay from it to the final value
+    between the fractions raster_lowpass_from and raster_lowpass_to of the iterations (a step at T/2 by
+    default; docs/method.md "The dilation schedule")."""
+    c = cfg.model
+    if c.raster_lowpass_final is None:
+        return c.raster_lowpass
+    T = max(cfg.iterations, 1)
+    t0, t1 = c.raster_lowpass_from * T, c.raster_lowpass_to * T
+    if it is None or it >= t1:
+        return c.raster_lowpass_final
+    if it < t0:
+        return c.raster_lowpass
+    u = (it - t0) / (t1 - t0)
+    return float(math.exp(math.log(c.raster_lowpass) * (1 - u) + math.log(c.raster_lowpass_final) * u))
+
+
 STAGES = ("render", "shade", "objective", "backward", "read", "optimizer", "density")
 """The stages of one training step (`Trainer.step`), in the order they run: rasterize the surfels into one
 view, shade them to Stokes with the pBRDF and the environment, the objective's terms, backpropagation, the
@@ -277,15 +295,19 @@ class Trainer:
         return self.levels.at(it, self.densifier)
 
     # ---------------------------------------------------------------------------------- stepping
-    def rasterize_view(self, dv: DeviceView):
-        """Stage "render": (surfel activations, polgs.raster.RenderOutput) of view dv."""
+    def rasterize_view(self, dv: DeviceView, it: int | None = None):
+        """Stage "render": (surfel activations, polgs.raster.RenderOutput) of view dv at iteration it (None:
+        after training; the dilation of `lowpass_at`)."""
         from .raster import render
 
         act = self.model.activated()
         feats = surfel_features(act, self.cfg.model.roughness,
                                 self.env_activation if learned_indirect(self.cfg) else None)
+        lowpass = lowpass_at(self.cfg, it)
+        if self.cfg.model.raster_lowpass_final is not None:  # one kernel for every value of the schedule
+            lowpass = dr.opaque(backend.ad().Float, lowpass)
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
-                           lowpass=self.cfg.model.raster_lowpass,
+                           lowpass=lowpass,
                            depth2=self.cfg.objective.lambda_distortion > 0,
                            antialiased=self.cfg.model.raster_antialiased)
 
@@ -305,7 +327,7 @@ class Trainer:
 
     def render_view(self, dv: DeviceView, it: int | None = None) -> ViewRender:
         """Forward pass of one view: the "render" and "shade" stages (it as in `shade_view`)."""
-        return self.shade_view(dv, *self.rasterize_view(dv), it)
+        return self.shade_view(dv, *self.rasterize_view(dv, it), it)
 
     def occlusion_tracer(self, it: int | None):
         """The GridTracer that shading at iteration it uses (None: no occlusion, or before the warm-up; it
@@ -332,7 +354,7 @@ class Trainer:
         from .contribution import contribution
 
         with llvm_target.gathers():
-            return contribution([v.camera for v in self.views], model.host_activated(), self.cfg.model.raster_lowpass,
+            return contribution([v.camera for v in self.views], model.host_activated(), lowpass_at(self.cfg, None),
                                 self.cfg.model.raster_antialiased)
 
     def _build_tracer(self) -> GridTracer:
@@ -393,7 +415,7 @@ class Trainer:
         idx = self.sampler.next()
         dev, aops = self.train_views(it)
         dv, aop = dev[idx], (aops[idx] if aops is not None else None)
-        act, out = stage("render", self.rasterize_view, dv,
+        act, out = stage("render", self.rasterize_view, dv, it,
                          evaluate=lambda r: [r[1].features, r[1].alpha, r[1].depth, r[1].normal])
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
         loss, terms = stage("objective", self.objective, it, r, dv, aop, evaluate=lambda t: [t[0], *t[1].values()])

@@ -3,6 +3,8 @@ dilation reaches the projected covariance and the fit; the opacity-entropy term 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -58,6 +60,48 @@ def test_the_trainer_renders_with_the_configured_lowpass(sphere, tmp_path):
         with dr.suspend_grad():
             cover.append(float(np.asarray(tr.render_view(tr.dev[0], 0).raster.alpha.array).sum()))
     assert cover[0] > cover[1] > 0
+
+
+def test_the_lowpass_schedule():
+    """lowpass_at: constant without raster_lowpass_final; with it a step at T/2 by default, a geometric decay
+    over [from, to] (its midpoint the geometric mean), the final value after training; from > to refused."""
+    from polgs.config import FitConfig, replace, validate
+    from polgs.fit import lowpass_at
+
+    cfg = FitConfig(iterations=1000)
+    assert {lowpass_at(cfg, it) for it in (0, 499, 500, 999, None)} == {0.3}
+    step = replace(cfg, raster_lowpass_final=0.01)
+    assert [lowpass_at(step, it) for it in (0, 499, 500, 999, None)] == [0.3, 0.3, 0.01, 0.01, 0.01]
+    ramp = replace(cfg, raster_lowpass=0.4, raster_lowpass_final=0.01, raster_lowpass_from=0.2, raster_lowpass_to=0.6)
+    assert lowpass_at(ramp, 199) == 0.4 and lowpass_at(ramp, 600) == 0.01
+    assert lowpass_at(ramp, 400) == pytest.approx(math.sqrt(0.4 * 0.01), rel=1e-12)
+    vals = [lowpass_at(ramp, it) for it in range(200, 601, 50)]
+    assert all(a > b for a, b in zip(vals, vals[1:]))
+    with pytest.raises(ValueError, match="raster_lowpass_from"):
+        validate(replace(cfg, raster_lowpass_from=0.7, raster_lowpass_to=0.6))
+    with pytest.raises(ValueError, match="raster_lowpass_final"):
+        validate(replace(cfg, raster_lowpass_final=0.0))
+
+
+def test_the_trainer_renders_with_the_scheduled_lowpass(sphere, tmp_path):
+    """With a schedule the trainer's render at iteration it is the render of a constant dilation of
+    lowpass_at(it) (before, inside and after the decay; None: the final value), to float precision."""
+    import drjit as dr
+
+    from polgs.config import FitConfig, replace
+    from polgs.fit import Trainer, lowpass_at
+
+    base = replace(FitConfig(iterations=100), n_init=300, hull_grid=32, env_resolution=8)
+    sched = replace(base, raster_lowpass_final=0.02, raster_lowpass_from=0.2, raster_lowpass_to=0.6)
+    tr = Trainer(sphere, tmp_path / "sched", sched, progress=False)
+    for it in (0, 40, 60, None):
+        lp = lowpass_at(sched, it)
+        ref = Trainer(sphere, tmp_path / f"c{it}", replace(base, raster_lowpass=lp), progress=False)
+        with dr.suspend_grad():
+            got = np.asarray(tr.rasterize_view(tr.dev[0], it)[1].alpha.array)
+            want = np.asarray(ref.rasterize_view(ref.dev[0])[1].alpha.array)
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-6)
+    assert lowpass_at(sched, 40) not in (0.3, 0.02)
 
 
 @pytest.mark.parametrize("seed", [0, 1])
