@@ -110,7 +110,7 @@ class OutputsConfig:
 
     mesh: Annotated[Literal["tsdf", "poisson", "none"], arg(metavar="NAME")] = "tsdf"  # mesh.ply: tsdf|poisson|none
     mesh_resolution: Annotated[int, Range(8, MAX_TSDF)] = 256  # TSDF voxels along the longest side
-    mesh_depth: Hidden[Literal["mean", "median"]] = "mean"  # depth fused: alpha-weighted mean, or median (worse)
+    mesh_depth: Hidden[Literal["mean", "median", "front"]] = "front"  # depth fused: the front (T < 0.9; polgs.outputs.FRONT_LEVEL), median, or alpha-weighted mean
 
 
 @dataclass
@@ -243,7 +243,7 @@ PRESETS: dict[str, dict] = {
     "fast": {"iterations": 3000},
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
-                 "lambda_aop": 0.0, "detach_pol_colors": True, "roughness": False},
+                 "lambda_aop": 0.0, "detach_pol_colors": True, "roughness": False, "mesh_depth": "mean"},
 }
 
 

@@ -52,7 +52,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     preds, gts, masks, per_view = [], [], [], []
     pol_stats, sil_stats, psnrs, diff_s0, spec_s0, gt_diff, gt_spec = [], [], [], [], [], [], []
     tiles = []
-    dd = {k: [] for k in ("depths", "median_depths", "first_opacities", "first_depths", "alphas", "gt_depths",
+    dd = {k: [] for k in ("depths", "median_depths", "front_depths", "first_opacities", "first_depths", "alphas", "gt_depths",
                           "cameras")}
     for i, v in enumerate(gt.views):
         r = read_render(run_dir, v.name)
@@ -71,6 +71,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         pv = M.pooled_polarization([st])
         sil_stats.append(M.silhouette_stats(r["alpha"], m))
         for k, val in (("depths", r["depth"]), ("median_depths", r.get("median_depth")),
+                       ("front_depths", r.get("front_depth")),
                        ("first_opacities", r.get("first_opacity")), ("first_depths", r.get("first_depth")),
                        ("alphas", r["alpha"]),
                        ("gt_depths", gt.depth(i)), ("cameras", v.camera)):

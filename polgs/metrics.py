@@ -23,7 +23,8 @@ The protocols are written here once, so every number in docs/ means the same thi
   pixel footprint at the GT depth, z_gt / sqrt(fx fy) (the world width of one pixel there), so the number
   reads in pixels at every image size. Pooled over the pixels of all views: mean, median, 10th and 90th
   percentile; for the alpha-weighted mean depth (`depth_bias_px_*`) and the median depth where T first
-  drops below 0.5 (`median_depth_bias_px_*`), and the depth of the first surfel each ray meets
+  drops below 0.5 (`median_depth_bias_px_*`), the front depth where it first drops below 0.9
+  (`front_depth_bias_px_*`, polgs.outputs.FRONT_LEVEL: what the mesh fuses), and the depth of the first surfel each ray meets
   (`first_hit_depth_bias_px_*`: near 0 with the others behind means a stack of layers that starts at the
   true surface and reaches inward; all three behind means the front itself is misplaced).
 - first-hit opacity: per GT-mask pixel, the opacity of the first surfel the ray meets (the first with
@@ -215,14 +216,16 @@ def pooled_quantiles(values: list[np.ndarray], prefix: str, quantiles=(10, 50, 9
 
 
 def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, first_depths: list,
-                      alphas: list, gt_depths: list, masks: list, cameras: list) -> dict:
+                      alphas: list, gt_depths: list, masks: list, cameras: list, front_depths: list | None = None) -> dict:
     """The depth-bias and first-hit metrics of the module docstring, pooled over views. median_depths /
-    first_opacities / first_depths entries may be None (a run written before they existed): those metrics
-    are then None."""
+    front_depths / first_opacities / first_depths entries (or front_depths itself) may be None, for a run
+    written before they existed: those metrics are then None."""
     cov = [np.asarray(a) > 0.5 for a in alphas]
     bias = [depth_bias_px(d, g, c & m, cam) for d, g, c, m, cam in zip(depths, gt_depths, cov, masks, cameras)]
     out = pooled_quantiles(bias, "depth_bias_px")
-    for probe, prefix in ((median_depths, "median_depth_bias_px"), (first_depths, "first_hit_depth_bias_px")):
+    front_depths = front_depths if front_depths is not None else [None] * len(depths)
+    for probe, prefix in ((median_depths, "median_depth_bias_px"), (front_depths, "front_depth_bias_px"),
+                          (first_depths, "first_hit_depth_bias_px")):
         # the probes are 0 where the ray never crosses / meets nothing
         b = [depth_bias_px(d, g, m & (d > 0), cam) for d, g, m, cam in zip(probe, gt_depths, masks, cameras)] \
             if all(d is not None for d in probe) else []

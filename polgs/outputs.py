@@ -8,13 +8,14 @@ run/
   surfels.ply            surfels in the 3DGS attribute layout at SH degree 3 (graphdeco, SIBR, SuperSplat)
   envmap.exr             the learned environment, lat-long in polgs.latlong's convention (as the dataset's)
   envmap_mitsuba.exr     the same environment in Mitsuba's lat-long layout (polgs.latlong), for scene.xml
-  mesh.ply               triangle mesh (TSDF fusion of the rendered depth, --mesh-depth mean|median; Poisson as an
+  mesh.ply               triangle mesh (TSDF fusion of the rendered depth, outputs.mesh_depth; Poisson as an
                          option), wound outward, with vertex normals (area-weighted face normals) and vertex colours
                          (the fitted diffuse of the 4 nearest surfels, opacity-weighted, linear, 8-bit; polgs.mesh);
                          with envmap_mitsuba.exr and scene.xml not written under --mesh none
   scene.xml              Mitsuba scene of the reconstruction (mesh, envmap_mitsuba.exr, pplastic), for polsynth
   renders/<view>.exr     per view: S0.R..S2.B, diffuse D.*, specular L.*, normal N.*, depth Z (alpha-weighted
-                         mean), median depth ZM (where T first drops below 0.5; 0 elsewhere), the opacity
+                         mean), median depth ZM (where T first drops below 0.5; 0 elsewhere), front depth ZF
+                         (where T first drops below FRONT_LEVEL, 0.9; 0 elsewhere), the opacity
                          O1 and depth Z1 of the first surfel each ray meets (0 where none), alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
   fit_summary.json       views, surfels, mesh_faces, train_seconds, iterations, peak_rss_mb (`polgs fit`)
@@ -34,6 +35,15 @@ import numpy as np
 
 from .atomic import save_png_atomic
 from .exr import read_exr, stack_channels, write_exr
+
+
+FRONT_LEVEL = 0.9
+"""The front depth (EXR channel ZF, the depth the mesh fuses by default): where the transmittance first falls
+below this, i.e. the first surfel at which the ray has gathered 10 % opacity: the front of a translucent
+stack, where the silhouettes put the surface (docs/roundtrip.md "Which depth the mesh fuses, and the dilation on a second seed")."""
+
+MESH_DEPTHS = {"mean": "depth", "median": "median_depth", "front": "front_depth"}
+"""outputs.mesh_depth -> the render_all key the TSDF fuses."""
 
 
 def _png(path: Path, img: np.ndarray) -> None:
@@ -58,6 +68,7 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
             nrm = np.asarray(out.normal.array).reshape(H, W, 3)
             depth = np.asarray(out.depth.array).reshape(H, W) / np.maximum(a, 1e-6)
             mdepth, first_op, first_d = (np.asarray(x.array).reshape(H, W) for x in out.surface_probe())
+            fdepth = np.asarray(out.surface_probe(FRONT_LEVEL)[0].array).reshape(H, W)
             nl = np.linalg.norm(nrm, axis=-1, keepdims=True)
             nunit = np.where(nl > 1e-8, nrm / np.maximum(nl, 1e-8), 0.0)
             S = [np.asarray(x.array).reshape(H, W, 3) for x in (s0, s1, s2)]
@@ -67,21 +78,21 @@ def render_all(trainer, out_dir: Path) -> list[dict]:
             ch.update({f"D.{c}": Ci[..., j] for j, c in enumerate("RGB")})
             ch.update({f"L.{c}": Li[..., j] for j, c in enumerate("RGB")})
             ch.update({f"N.{c}": nunit[..., j] for j, c in enumerate("XYZ")})
-            ch.update({"Z": np.where(a > 1e-6, depth, 0.0), "ZM": mdepth, "O1": first_op, "Z1": first_d, "A": a})
+            ch.update({"Z": np.where(a > 1e-6, depth, 0.0), "ZM": mdepth, "ZF": fdepth, "O1": first_op, "Z1": first_d, "A": a})
             write_exr(out_dir / f"{v.name}.exr", ch)
             _png(out_dir / f"{v.name}_s0.png", tonemap(S[0]))
             _png(out_dir / f"{v.name}_normal.png", nunit * 0.5 + 0.5)
             _png(out_dir / f"{v.name}_diffuse.png", tonemap(Ci))
             _png(out_dir / f"{v.name}_specular.png", tonemap(Li))
             results.append({"name": v.name, "camera": v.camera, "s": np.stack(S), "normal": nunit,
-                            "depth": depth, "median_depth": mdepth, "first_opacity": first_op,
+                            "depth": depth, "median_depth": mdepth, "front_depth": fdepth, "first_opacity": first_op,
                             "first_depth": first_d, "alpha": a, "diffuse": Ci, "specular": Li})
     return results
 
 
 def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
     """One view's render from run/renders/<name>.exr as arrays (s [3,H,W,3], normal, depth, alpha; and
-    median_depth, first_opacity and first_depth where the run wrote them)."""
+    median_depth, front_depth, first_opacity and first_depth where the run wrote them)."""
     path = run_dir / "renders" / f"{name}.exr"
     ch = read_exr(path)
     s = np.stack([stack_channels(ch, [f"S{k}.{c}" for c in "RGB"], str(path)) for k in range(3)])
@@ -89,6 +100,7 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
             "alpha": ch["A"], "diffuse": stack_channels(ch, ["D.R", "D.G", "D.B"], str(path)),
             "specular": stack_channels(ch, ["L.R", "L.G", "L.B"], str(path)),
             **({"median_depth": ch["ZM"]} if "ZM" in ch else {}),
+            **({"front_depth": ch["ZF"]} if "ZF" in ch else {}),
             **({"first_opacity": ch["O1"]} if "O1" in ch else {}),
             **({"first_depth": ch["Z1"]} if "Z1" in ch else {})}
 
@@ -110,9 +122,8 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
                       h["quats"])
     info = {"views": len(renders), "surfels": trainer.model.n}
     if cfg.outputs.mesh != "none":
-        median = cfg.outputs.mesh_depth == "median"
-        key = "median_depth" if median else "depth"
-        masks = [(r["alpha"] > 0.5) & ((r["median_depth"] > 0) if median else True) for r in renders]
+        key = MESH_DEPTHS[cfg.outputs.mesh_depth]  # the probes read 0 where the ray never crosses their level
+        masks = [(r["alpha"] > 0.5) & ((r[key] > 0) if key != "depth" else True) for r in renders]
         try:
             v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
                                    normals=[r["normal"] for r in renders], method=cfg.outputs.mesh,

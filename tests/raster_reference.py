@@ -40,8 +40,8 @@ class ReferenceOutput:
     radii: torch.Tensor  # [N] float pixels, 0 where invisible
     ambiguous: torch.Tensor  # [H, W] bool: a discrete decision (1/255, 0.99, T cut, depth clamp) is near its threshold
     stopped: torch.Tensor  # [H, W] bool: the pixel ended early on the T < 1e-4 rule
-    median_depth: torch.Tensor | None = None  # [H, W] depth where T first drops below 0.5 (0: never)
-    median_ambiguous: torch.Tensor | None = None  # [H, W] bool: some T is near 0.5 (the median could flip)
+    median_depth: torch.Tensor | None = None  # [H, W] depth where T first drops below `level` (0: never)
+    median_ambiguous: torch.Tensor | None = None  # [H, W] bool: some T is near `level` (the crossing could flip)
     depth2: torch.Tensor | None = None  # [H, W] sum_i w_i z_i² (the depth-distortion moment)
 
 
@@ -121,8 +121,9 @@ def project_reference(camera: Camera, means, quats, scales, opacities, near: flo
 
 
 def render_reference(camera: Camera, means, quats, scales, opacities, features, background=None,
-                     near: float = 0.2, band: float = 2e-3) -> ReferenceOutput:
-    """Dense float64 rendering; all inputs torch tensors ([N,3], [N,4], [N,2], [N], [N,C]).
+                     near: float = 0.2, band: float = 2e-3, level: float = 0.5) -> ReferenceOutput:
+    """Dense float64 rendering; all inputs torch tensors ([N,3], [N,4], [N,2], [N], [N,C]). ``level``: the
+    transmittance whose first crossing gives ``median_depth`` (0.5: the median depth).
 
     ``band`` is the relative width of the tolerance band around each discrete threshold used to build
     the ``ambiguous`` pixel mask (tests zero their cotangents there instead of loosening tolerances).
@@ -176,10 +177,10 @@ def render_reference(camera: Camera, means, quats, scales, opacities, features, 
         D2 = D2 + wk * depth * depth
         Nrm = Nrm + wk[..., None] * pr["normal"][i]
         with torch.no_grad():
-            cross = ok & ~crossed & (test_T < 0.5)
+            cross = ok & ~crossed & (test_T < level)
             MD = torch.where(cross, depth.detach(), MD)
             crossed |= cross
-            amb_md |= ok & ((test_T - 0.5).abs() < band * 0.5)
+            amb_md |= ok & ((test_T - level).abs() < band * level)
         T = torch.where(ok, test_T, T)
     if background is not None:
         bg = torch.as_tensor(np.asarray(background, dtype=np.float64), dtype=dt).reshape(C)

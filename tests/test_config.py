@@ -132,6 +132,7 @@ def test_presets_are_configs_and_flags_apply_on_top():
         preset_config(name)  # every field of every preset is a FitConfig field
     off = preset_config("official")
     assert off.model.lobe == "official" and off.model.detach_pol_colors and off.objective.lambda_aop == 0
+    assert off.outputs.mesh_depth == "mean"  # the official render.py meshes points resampled from the alpha-weighted depth
     assert off.iterations == 15000 and off.environment.env_resolution == 128 and off.objective.pol_loss == "l1"
     assert off.model.roughness is False
     assert preset_config("fast") == FitConfig(iterations=3000) and preset_config("default") == FitConfig()
@@ -223,7 +224,7 @@ def test_set_changes_hidden_keys_on_fit_and_bench():
     ("objective.lambda_curv=abc", "--set objective.lambda_curv must be a finite number, got 'abc'"),
     ("objective.lambda_curv=nan", "--set objective.lambda_curv must be a finite number, got nan"),
     ("model.raster_antialiased=yes", "--set model.raster_antialiased must be true or false, got 'yes'"),
-    ("outputs.mesh_depth=max", "--set outputs.mesh_depth must be one of mean, median, got 'max'"),
+    ("outputs.mesh_depth=max", "--set outputs.mesh_depth must be one of mean, median, front, got 'max'"),
     ("objective.lambda_curv", "--set objective.lambda_curv: expected KEY=VALUE, e.g. --set optim.lr_env=0.1"),
     ("objective.bogus=1", "--set objective.bogus: unknown config key (the hidden keys: docs/method.md, "
                           "'Configuration and hidden settings')"),

@@ -69,7 +69,7 @@ def test_the_lowpass_schedule():
     from polgs.fit import lowpass_at
 
     cfg = FitConfig(iterations=1000)
-    assert {lowpass_at(cfg, it) for it in (0, 499, 500, 999, None)} == {0.3}
+    assert {lowpass_at(cfg, it) for it in (0, 499, 500, 999, None)} == {cfg.model.raster_lowpass}
     step = replace(cfg, raster_lowpass_final=0.01)
     assert [lowpass_at(step, it) for it in (0, 499, 500, 999, None)] == [0.3, 0.3, 0.01, 0.01, 0.01]
     ramp = replace(cfg, raster_lowpass=0.4, raster_lowpass_final=0.01, raster_lowpass_from=0.2, raster_lowpass_to=0.6)

@@ -33,7 +33,7 @@ def _write_run(ds, run, flip_s2=False, spec_share=0.25, depth_shift_px=0.0, firs
         z = np.where(z > 0, z * (1 + depth_shift_px / v.camera.focal_px), 0)
         ch.update({"Z": z, "A": m.astype(np.float32)})
         if first_opacity is not None:
-            ch.update({"ZM": z, "Z1": z, "O1": np.where(m, first_opacity, 0.0).astype(np.float32)})
+            ch.update({"ZM": z, "ZF": z, "Z1": z, "O1": np.where(m, first_opacity, 0.0).astype(np.float32)})
         write_exr(run / "renders" / f"{v.name}.exr", ch)
     shutil.copy(ds.mesh_path, run / "mesh.ply")
 
@@ -58,6 +58,7 @@ def test_perfect_prediction_scores_zero(sphere_gt, tmp_path):
     assert m["silhouette_iou"] == 1.0 and m["hole_fill_frac"] == 0.0 and m["halo_frac"] == 0.0
     assert abs(m["depth_bias_px_median"]) < 1e-3 and abs(m["depth_bias_px_mean"]) < 1e-3
     assert m["median_depth_bias_px_median"] is None and m["first_hit_opacity_median"] is None  # not written
+    assert m["front_depth_bias_px_median"] is None
     json.loads((tmp_path / "run" / "metrics.json").read_text())
 
 
@@ -77,6 +78,7 @@ def test_depth_bias_reads_in_pixel_footprints(sphere_gt, tmp_path):
     for k in ("mean", "median", "p10", "p90"):
         assert m[f"depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
         assert m[f"median_depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
+        assert m[f"front_depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
         assert m[f"first_hit_depth_bias_px_{k}"] == pytest.approx(2.0, abs=1e-3)
     assert m["first_hit_opacity_median"] == pytest.approx(0.3, abs=1e-6)
     assert m["first_hit_translucent_frac"] == 1.0

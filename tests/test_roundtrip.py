@@ -51,9 +51,8 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     appearance and polarization: the honest baseline (the official-style opacity-0.1 seeds with an
     untrained environment are far weaker and would prove little)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
-    # measured (the default fit of 600 iterations, one thread): hull MAE 6.72°, chamfer_rel 0.0065, PSNR 16.2,
-    # AoP 47.5°; fit MAE 4.79°, chamfer_rel 0.0174, PSNR 26.5, AoP 6.9° (400 iterations, 2 threads: 5.2°, 0.018,
-    # 25.4, 7.9°)
+    # measured (the default fit of 600 iterations, one thread): hull MAE 6.72°, chamfer_rel 0.0062, PSNR 16.2,
+    # AoP 47.5°; fit MAE 4.79°, chamfer_rel 0.0109 (0.0174 with the mesh from the mean depth), PSNR 26.5, AoP 6.9°
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -62,7 +61,7 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
 
 
 @pytest.mark.xfail(strict=True, reason="known gap (docs/roundtrip.md): on convex objects the fitted surface's "
-                   "Chamfer distance is worse than the visual hull's (blob 64²: 0.017 vs 0.0065)")
+                   "Chamfer distance is worse than the visual hull's (blob 64²: 0.011 vs 0.0062)")
 def test_blob_fit_surface_is_no_worse_than_the_visual_hull(blob_fits):
     hull, fit = blob_fits["hull"], blob_fits["pol"]
     assert fit["chamfer_rel"] <= hull["chamfer_rel"]
