@@ -168,7 +168,8 @@ def lowpass_at(cfg: FitConfig, it: int | None) -> float:
     """The rasterizer's dilation (px²) at iteration it (None: after training, what the outputs render with):
     model.raster_lowpass, or with model.raster_lowpass_final a geometric decay from it to the final value
     between the fractions raster_lowpass_from and raster_lowpass_to of the iterations (a step at T/2 by
-    default; docs/method.md "The dilation schedule")."""
+    default; docs/method.md's hidden settings, measured in docs/roundtrip.md "Which depth the mesh fuses, and the
+    dilation on a second seed")."""
     c = cfg.model
     if c.raster_lowpass_final is None:
         return c.raster_lowpass

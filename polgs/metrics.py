@@ -215,15 +215,14 @@ def pooled_quantiles(values: list[np.ndarray], prefix: str, quantiles=(10, 50, 9
     return out
 
 
-def depth_diagnostics(depths: list, median_depths: list, first_opacities: list, first_depths: list,
-                      alphas: list, gt_depths: list, masks: list, cameras: list, front_depths: list | None = None) -> dict:
+def depth_diagnostics(depths: list, median_depths: list, front_depths: list, first_opacities: list,
+                      first_depths: list, alphas: list, gt_depths: list, masks: list, cameras: list) -> dict:
     """The depth-bias and first-hit metrics of the module docstring, pooled over views. median_depths /
-    front_depths / first_opacities / first_depths entries (or front_depths itself) may be None, for a run
-    written before they existed: those metrics are then None."""
+    front_depths / first_opacities / first_depths entries may be None (a run written before they existed):
+    those metrics are then None."""
     cov = [np.asarray(a) > 0.5 for a in alphas]
     bias = [depth_bias_px(d, g, c & m, cam) for d, g, c, m, cam in zip(depths, gt_depths, cov, masks, cameras)]
     out = pooled_quantiles(bias, "depth_bias_px")
-    front_depths = front_depths if front_depths is not None else [None] * len(depths)
     for probe, prefix in ((median_depths, "median_depth_bias_px"), (front_depths, "front_depth_bias_px"),
                           (first_depths, "first_hit_depth_bias_px")):
         # the probes are 0 where the ray never crosses / meets nothing
