@@ -75,6 +75,8 @@ class ModelConfig:
     raster_lowpass_final: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = None  # px² it decays to by raster_lowpass_to (None: constant): measured worse
     raster_lowpass_from: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction of the iterations where the decay starts
     raster_lowpass_to: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction where it reaches raster_lowpass_final (geometric between)
+    raster_dilation: Hidden[Literal["add", "area"]] = "add"  # area: only what lifts det Σ to raster_lowpass² (polgs.raster._project.area_dilation)
+    coarse_antialiased: Hidden[bool] = False  # with --coarse-to-fine, the coarse levels render as raster_antialiased
     raster_antialiased: Hidden[bool] = False  # opacity × sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting): measured worse
     occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
     occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)

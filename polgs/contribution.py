@@ -20,7 +20,8 @@ import numpy as np
 from . import backend
 
 
-def render_constant(camera, surfels: dict, lowpass: float, antialiased: bool = False, grad: bool = False):
+def render_constant(camera, surfels: dict, lowpass: float, antialiased: bool = False, grad: bool = False,
+                    dilation: str = "add"):
     """(polgs.raster.RenderOutput, the feature TensorXf [N, 1] of ones) of host surfels (the activations of
     SurfelModel.host_activated: means, quats, scales, opacities) rendered with one constant feature channel;
     with `grad` the ones are an AD leaf (`view_weights`)."""
@@ -34,23 +35,24 @@ def render_constant(camera, surfels: dict, lowpass: float, antialiased: bool = F
     if grad:
         dr.enable_grad(ones)
     out = render(camera, means, quats, scales, backend.device(surfels["opacities"]), ones, lowpass=lowpass,
-                 antialiased=antialiased)
+                 antialiased=antialiased, dilation=dilation)
     return out, ones
 
 
-def view_weights(camera, surfels: dict, lowpass: float, antialiased: bool = False):
+def view_weights(camera, surfels: dict, lowpass: float, antialiased: bool = False, dilation: str = "add"):
     """[N] float64: sum_p w_i(p) of every surfel in one camera (polgs.camera.Camera). surfels: the host
     activations (SurfelModel.host_activated: means, quats, scales, opacities)."""
     if len(surfels["opacities"]) == 0:
         return np.zeros(0)
-    out, ones = render_constant(camera, surfels, lowpass, antialiased, grad=True)
+    out, ones = render_constant(camera, surfels, lowpass, antialiased, grad=True, dilation=dilation)
     dr.backward(dr.sum(out.features.array))
     return np.asarray(dr.grad(ones).array, np.float64)
 
 
-def contribution(cameras, surfels: dict, lowpass: float, antialiased: bool = False) -> np.ndarray:
+def contribution(cameras, surfels: dict, lowpass: float, antialiased: bool = False,
+                 dilation: str = "add") -> np.ndarray:
     """[N] float64: every surfel's largest `view_weights` over the cameras (pixels of blending weight)."""
     best = np.zeros(len(surfels["opacities"]))
     for cam in cameras:
-        np.maximum(best, view_weights(cam, surfels, lowpass, antialiased), out=best)
+        np.maximum(best, view_weights(cam, surfels, lowpass, antialiased, dilation), out=best)
     return best

@@ -310,7 +310,17 @@ class Trainer:
         return act, render(dv.camera, act.means, act.quats, act.scales, act.opacities, feats,
                            lowpass=lowpass,
                            depth2=self.cfg.objective.lambda_distortion > 0,
-                           antialiased=self.cfg.model.raster_antialiased)
+                           antialiased=self.antialiased_now(),
+                           dilation=self.cfg.model.raster_dilation)
+
+    def antialiased_now(self) -> bool:
+        """Whether the current render keeps each splat's integral under the dilation (polgs.raster.render's
+        `antialiased`): model.raster_antialiased, or with model.coarse_antialiased a coarse level of
+        --coarse-to-fine (its binned pixels are area averages, so a splat's mass, not its peak, is what
+        they see; docs/method.md "Coarse to fine")."""
+        c = self.cfg.model
+        coarse = self.levels is not None and self.levels.factor not in (None, 1)
+        return c.raster_antialiased or (c.coarse_antialiased and coarse)
 
     def shade_view(self, dv: DeviceView, act, out, it: int | None = None) -> ViewRender:
         """Stage "shade": the pBRDF's Stokes images of view dv from its raster output (it: the iteration,
@@ -356,7 +366,7 @@ class Trainer:
 
         with llvm_target.gathers():
             return contribution([v.camera for v in self.views], model.host_activated(), lowpass_at(self.cfg, None),
-                                self.cfg.model.raster_antialiased)
+                                self.cfg.model.raster_antialiased, self.cfg.model.raster_dilation)
 
     def _build_tracer(self) -> GridTracer:
         return GridTracer(OccupancyGrid.from_surfels(self.model.host_activated(), self.cfg.model.occlusion_grid))

@@ -11,6 +11,7 @@ import pytest
 
 from polgs.camera import Camera, bin_image, intrinsics_from_fov, look_at
 from polgs.coarse import bin_view, level_factor, levels, work_fraction
+from polgs.config import FitConfig, replace
 from polgs.fit import Trainer
 from polgs.views import TrainView
 
@@ -179,3 +180,28 @@ def test_cli_fit_with_coarse_to_fine_completes_and_evaluates(sphere_dir, tmp_pat
     assert "--coarse-to-fine" in r.stderr and "4x4" in r.stderr
     assert (run / "metrics.json").is_file()  # refused before --force emptied the old run
 
+
+
+def test_coarse_antialiased_renders_only_the_coarse_levels_mass_preserving(sphere, tmp_path, monkeypatch):
+    """model.coarse_antialiased: the steps on binned views render with the antialiased dilation, the
+    full-size ones and the outputs after training without (plain --coarse-to-fine: never)."""
+    import polgs.raster as R
+
+    seen = []
+    real = R.render
+
+    def spy(*a, **k):
+        seen.append(k.get("antialiased"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(R, "render", spy)
+    for on in (True, False):
+        seen.clear()
+        c = replace(FitConfig(iterations=6), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
+                    coarse_to_fine=(2, 4), coarse_antialiased=on)
+        tr = Trainer(sphere, tmp_path / f"aa{on}", c, progress=False)
+        for it in range(6):
+            tr.step(it)
+        assert seen == [on, on, on, on, False, False]
+        tr.render_view(tr.dev[0])  # after training: full size, plain
+        assert seen[-1] is False

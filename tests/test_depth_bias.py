@@ -220,3 +220,98 @@ def test_antialiased_keeps_the_splat_integral():
                                        rtol=0.005)
     assert tot[1.5, False] > 1.5 * tot[0.3, False]  # the plain dilation widens the splat's mass
     np.testing.assert_allclose(tot[1.5, True], tot[0.3, True], rtol=0.02)  # the antialiased one keeps it
+
+
+def _projected_cov(scales, lowpass, dilation, quat=(0.9, 0.3, 0.1, 0.0)):
+    """(Σ2D with its dilation, Σ2D without) of one surfel at 2 m in a 64² camera (f = 40 px); the one without
+    is the "add" covariance less its 0.3 I (test_lowpass_is_the_covariance_dilation), as the inverse of an
+    undilated edge-on conic is ill-conditioned in float32."""
+    from polgs.camera import Camera
+
+    m = B.ad()
+    cam = Camera(K=np.array([[40.0, 0, 32], [0, 40.0, 32], [0, 0, 1]]), w2c=np.eye(4), width=64, height=64)
+    one = lambda v: m.Float(np.array([v], np.float32))  # noqa: E731
+    cov = []
+    for lp, dil in ((lowpass, dilation), (LOWPASS, "add")):
+        out = render(cam, m.Array3f(one(0.02), one(-0.01), one(2.0)), m.Array4f(*(one(q) for q in quat)),
+                     m.Array2f(one(scales[0]), one(scales[1])), one(0.5), m.TensorXf(np.zeros((1, 3), np.float32)),
+                     lowpass=lp, dilation=dil)
+        c = out.meta.projected.conic
+        cov.append(np.linalg.inv(np.array([[c.x[0], c.y[0]], [c.y[0], c.z[0]]], np.float64)))
+    return cov[0], cov[1] - LOWPASS * np.eye(2)
+
+
+@pytest.mark.parametrize("scales", [(0.002, 0.003), (0.2, 1e-5), (0.06, 0.04)],
+                         ids=["sub-pixel", "edge-on line", "large"])
+def test_area_dilation_lifts_only_small_splats_to_the_kernel_area(scales):
+    """model.raster_dilation="area": Σ2D + d I with the least d >= 0 for which det >= lowpass². Against
+    float64 closed form from the undilated covariance: a sub-pixel splat ends at det = lowpass² exactly
+    (d solves the quadratic); an edge-on line (one axis ~0 px) also ends at det = lowpass², but its d is
+    ~lowpass² / trace, far below lowpass, so it stays thin where "add" widens it by lowpass; a splat larger
+    than the kernel keeps its own covariance (d = 0)."""
+    lp = 0.3
+    S, S0 = _projected_cov(scales, lp, "area")
+    d = np.diag(S - S0)
+    assert d[0] == pytest.approx(d[1], abs=1e-4) and abs((S - S0)[0, 1]) < 1e-4  # a multiple of I
+    d = d.mean()
+    det0, tr0 = np.linalg.det(S0), np.trace(S0)
+    if det0 >= lp * lp:
+        assert scales == (0.06, 0.04) and abs(d) < 1e-4
+        return
+    # closed form, independently: the positive root of d² + tr0 d + det0 - lp² = 0
+    root = max(np.roots([1.0, tr0, det0 - lp * lp]).real)
+    assert d == pytest.approx(root, rel=2e-3, abs=1e-6)
+    assert np.linalg.det(S) == pytest.approx(lp * lp, rel=2e-3)
+    if scales == (0.2, 1e-5):
+        assert tr0 > 1.0 and d < 0.1 * lp  # the line gets a small fraction of the "add" dilation
+        assert np.linalg.eigvalsh(S)[0] < 0.1 * np.linalg.eigvalsh(S0 + lp * np.eye(2))[0]  # width² far below "add"
+    else:
+        assert 0.5 * lp < d <= lp
+
+
+def test_area_dilation_gradient_matches_finite_differences():
+    """The closed form is differentiated by Dr.Jit's AD (the backward pass through `project`): its
+    derivatives in trace and det against central differences in float64, on both sides of det = lowpass²."""
+    import drjit as dr
+
+    from polgs.raster._project import area_dilation
+
+    m = B.ad()
+    lp = 0.3
+    tr = np.array([0.05, 0.2, 2.0, 5.0, 1.0])
+    det = np.array([1e-4, 0.005, 0.01, 0.05, 0.2])  # the last one above lp² = 0.09: d = 0
+    T, D = m.Float(tr.astype(np.float32)), m.Float(det.astype(np.float32))
+    dr.enable_grad(T, D)
+    d = area_dilation(T, D, lp)
+    dr.backward(dr.sum(d))
+    f = lambda t, q: np.where(lp * lp - q > 0, (-t + np.sqrt(t * t + 4 * (lp * lp - q))) / 2, 0.0)  # noqa: E731
+    np.testing.assert_allclose(np.asarray(d, np.float64), f(tr, det), rtol=1e-5, atol=1e-7)
+    h = 1e-6
+    np.testing.assert_allclose(np.asarray(dr.grad(T), np.float64), (f(tr + h, det) - f(tr - h, det)) / (2 * h),
+                               rtol=1e-3, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(dr.grad(D), np.float64), (f(tr, det + h) - f(tr, det - h)) / (2 * h),
+                               rtol=1e-3, atol=1e-6)
+
+
+def test_fit_renders_with_the_configured_dilation(monkeypatch, sphere, tmp_path):
+    """model.raster_dilation reaches every render of a fit (training and the density control's weights)."""
+    import polgs.raster as R
+    from polgs.config import FitConfig, replace
+    from polgs.fit import Trainer
+
+    seen = []
+    real = R.render
+
+    def spy(*a, **k):
+        seen.append(k.get("dilation"))
+        return real(*a, **k)
+
+    monkeypatch.setattr(R, "render", spy)
+    cfg = replace(FitConfig(iterations=2), n_init=200, hull_grid=32, env_resolution=8, warmup=1,
+                  raster_dilation="area")
+    tr = Trainer(sphere, tmp_path / "area", cfg, progress=False)
+    tr.step(0)
+    tr.blending_weights(tr.model)
+    assert len(seen) >= 2 and set(seen) == {"area"}
+    with pytest.raises(ValueError, match="dilation must be 'add' or 'area'"):
+        _projected_cov((0.01, 0.01), 0.3, "widen")

@@ -257,7 +257,7 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
            near: float = 0.2, lowpass: float = LOWPASS, depth2: bool = False,
-           antialiased: bool = False) -> RenderOutput:
+           antialiased: bool = False, dilation: str = "add") -> RenderOutput:
     """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
     m = _b.ad()
     N, C = _validate(means, quats, scales, opacities, features)
@@ -270,7 +270,7 @@ def render(camera: Camera, means, quats, scales, opacities, features, background
         none = Bins(m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), m.UInt32(), ntx, nty, 0, cam.layout)
         f, a, d, n, *d2 = rasterize(empty, none, cam, features, background, meta, depth2)
         return RenderOutput(f, a, d, n, meta, *d2)
-    proj = project(cam, means, quats, scales, opacities, lowpass, antialiased)
+    proj = project(cam, means, quats, scales, opacities, lowpass, antialiased, dilation)
     # evaluate once: binning, packing and the AD graph all read these
     dr.eval(proj.xy, proj.conic, proj.opacity, proj.plane, proj.qmin, proj.normal, proj.depth, proj.radius,
             proj.visible)

@@ -144,15 +144,28 @@ def _rot(R, v):
     return tuple(R[i][0] * v[0] + R[i][1] * v[1] + R[i][2] * v[2] for i in range(3))
 
 
+def area_dilation(trace, det, lowpass):
+    """The least d >= 0 with det(Σ + d I) = det + d trace + d² >= lowpass² for a 2x2 covariance of that trace
+    and determinant: 0 where det >= lowpass², else the positive root (-trace + sqrt(trace² + 4 (lowpass² -
+    det))) / 2, written as 2 c / (trace + sqrt(trace² + 4 c)) with c = lowpass² - det > 0 so it has no
+    cancellation when trace² >> c (an edge-on line: d ~ c / trace). Continuous (0 at det = lowpass²),
+    at most lowpass (det(Σ + lowpass I) >= lowpass²) and differentiable in Σ away from that boundary."""
+    c = dr.maximum(lowpass * lowpass - det, 0.0)
+    return 2.0 * c / (trace + dr.sqrt(trace * trace + 4.0 * c) + 1e-30)
+
+
 def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowpass: float = LOWPASS,
-            antialiased: bool = False) -> Projected:
+            antialiased: bool = False, dilation: str = "add") -> Projected:
     """World -> screen for every surfel (differentiable w.r.t. means, quats, scales, opacities).
 
     means Array3f [N], quats Array4f [N] (w,x,y,z; normalized here), scales Array2f [N] (>0),
     opacities Float [N] in [0,1]; lowpass: px² added to the projected covariance's diagonal (3DGS's
     dilation, 0.3; docs/raster.md "Definitions"); antialiased: scale each opacity by
     sqrt(det Σ / det(Σ + lowpass I)) so the dilation keeps the splat's integral instead of widening it
-    (Mip-Splatting's 2D filter, gsplat's "antialiased" mode; docs/raster.md "Definitions").
+    (Mip-Splatting's 2D filter, gsplat's "antialiased" mode; docs/raster.md "Definitions"); dilation
+    "area": instead of lowpass on the diagonal, the least d >= 0 with det(Σ + d I) >= lowpass², so a
+    sub-pixel splat grows to the area of the 0.3 px² kernel but a splat of that area or more, an edge-on
+    line included, keeps its own shape (`area_dilation`; docs/raster.md "Definitions").
     Returns :class:`Projected`.
     """
     m = _b.ad()
@@ -184,13 +197,18 @@ def project(camera: Camera | CameraParams, means, quats, scales, opacities, lowp
     fxz, fyz = cp.fx * inv_z, cp.fy * inv_z
     ax, ay = fxz * (tu[0] - xn * tu[2]), fyz * (tu[1] - yn * tu[2])
     bx, by = fxz * (tv[0] - xn * tv[2]), fyz * (tv[1] - yn * tv[2])
-    cxx = ax * ax + bx * bx + lowpass
-    cxy = ax * ay + bx * by
-    cyy = ay * ay + by * by + lowpass
+    sxx, sxy, syy = ax * ax + bx * bx, ax * ay + bx * by, ay * ay + by * by
+    if dilation == "add":
+        d = lowpass
+    elif dilation == "area":
+        d = area_dilation(sxx + syy, sxx * syy - sxy * sxy, lowpass)
+    else:
+        raise ValueError(f"dilation must be 'add' or 'area', got {dilation!r}")
+    cxx, cxy, cyy = sxx + d, sxy, syy + d
     det = cxx * cyy - cxy * cxy
     idet = 1.0 / det
     if antialiased:
-        det0 = (cxx - lowpass) * (cyy - lowpass) - cxy * cxy
+        det0 = sxx * syy - sxy * sxy
         opacities = opacities * dr.sqrt(dr.clip(det0 * idet, 0.0, 1.0))
     conic = m.Array3f(cyy * idet, -cxy * idet, cxx * idet)
     xy = m.Array2f(cp.fx * p[0] * inv_z + cp.cx, cp.fy * p[1] * inv_z + cp.cy)
