@@ -37,6 +37,22 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: tests keep their order in a file
 
 
+@pytest.fixture
+def render_calls(monkeypatch):
+    """The keyword arguments of every polgs.raster.render call made during the test, in order (the trainer
+    and polgs.contribution import it at call time, so this sees theirs); the renders still run."""
+    import polgs.raster as R
+
+    calls, real = [], R.render
+
+    def spy(*a, **k):
+        calls.append(k)
+        return real(*a, **k)
+
+    monkeypatch.setattr(R, "render", spy)
+    return calls
+
+
 @pytest.fixture(scope="session")
 def knot_dataset(tmp_path_factory):
     """The built-in knot scene (procedural mesh and sky, generated into a temp copy), 3 orbit views

@@ -182,26 +182,16 @@ def test_cli_fit_with_coarse_to_fine_completes_and_evaluates(sphere_dir, tmp_pat
 
 
 
-def test_coarse_antialiased_renders_only_the_coarse_levels_mass_preserving(sphere, tmp_path, monkeypatch):
+def test_coarse_antialiased_renders_only_the_coarse_levels_mass_preserving(sphere, tmp_path, render_calls):
     """model.coarse_antialiased: the steps on binned views render with the antialiased dilation, the
     full-size ones and the outputs after training without (plain --coarse-to-fine: never)."""
-    import polgs.raster as R
-
-    seen = []
-    real = R.render
-
-    def spy(*a, **k):
-        seen.append(k.get("antialiased"))
-        return real(*a, **k)
-
-    monkeypatch.setattr(R, "render", spy)
     for on in (True, False):
-        seen.clear()
+        render_calls.clear()
         c = replace(FitConfig(iterations=6), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
                     coarse_to_fine=(2, 4), coarse_antialiased=on)
         tr = Trainer(sphere, tmp_path / f"aa{on}", c, progress=False)
         for it in range(6):
             tr.step(it)
-        assert seen == [on, on, on, on, False, False]
+        assert [k["antialiased"] for k in render_calls] == [on, on, on, on, False, False]
         tr.render_view(tr.dev[0])  # after training: full size, plain
-        assert seen[-1] is False
+        assert render_calls[-1]["antialiased"] is False

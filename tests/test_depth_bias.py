@@ -293,25 +293,16 @@ def test_area_dilation_gradient_matches_finite_differences():
                                rtol=1e-3, atol=1e-6)
 
 
-def test_fit_renders_with_the_configured_dilation(monkeypatch, sphere, tmp_path):
+def test_fit_renders_with_the_configured_dilation(render_calls, sphere, tmp_path):
     """model.raster_dilation reaches every render of a fit (training and the density control's weights)."""
-    import polgs.raster as R
     from polgs.config import FitConfig, replace
     from polgs.fit import Trainer
 
-    seen = []
-    real = R.render
-
-    def spy(*a, **k):
-        seen.append(k.get("dilation"))
-        return real(*a, **k)
-
-    monkeypatch.setattr(R, "render", spy)
     cfg = replace(FitConfig(iterations=2), n_init=200, hull_grid=32, env_resolution=8, warmup=1,
                   raster_dilation="area")
     tr = Trainer(sphere, tmp_path / "area", cfg, progress=False)
     tr.step(0)
     tr.blending_weights(tr.model)
-    assert len(seen) >= 2 and set(seen) == {"area"}
+    assert len(render_calls) >= 2 and {k["dilation"] for k in render_calls} == {"area"}
     with pytest.raises(ValueError, match="dilation must be 'add' or 'area'"):
         _projected_cov((0.01, 0.01), 0.3, "widen")
