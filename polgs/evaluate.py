@@ -94,6 +94,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
             tiles.append(np.concatenate([gnr, nrm, heat], 1))
     out = {
         "normal_mae_deg": M.normal_mae_deg(preds, gts, masks),
+        **M.normal_mae_by_edge_distance(preds, gts, masks),
         "psnr_s0": float(np.mean(psnrs)),
         **M.pooled_polarization(pol_stats),
         **M.pooled_silhouette(sil_stats),

@@ -3,7 +3,13 @@
 The protocols are written here once, so every number in docs/ means the same thing:
 
 - normal MAE: angle between rendered and GT world normals, averaged over GT-mask pixels of all views; a
-  pixel where the reconstruction renders no normal (zero length) counts as 90°.
+  pixel where the reconstruction renders no normal (zero length) counts as 90°. By distance to the
+  silhouette (`normal_mae_by_edge_distance`): the same pooled over the mask pixels whose centre lies
+  within 1.5 px, 1.5–3, 3–6 and beyond 6 px of the nearest background pixel centre (the Euclidean distance
+  transform of the GT mask: 1 on the mask's own edge pixels, √2 on their diagonal neighbours), each with
+  its share of the mask pixels; `normal_mae_deg_edge` is the first band's (the silhouette, where rendered
+  normals are seen edge-on and where fits lose to the visual hull: docs/roundtrip.md "Where the normals
+  are lost").
 - Chamfer: symmetric mean distance, ½(mean_{p∈P} d(p, G) + mean_{g∈G} d(g, P)), with P and G point sets
   sampled uniformly by area on the predicted and GT meshes (`n_points` each, fixed seed). GT points that no
   training camera sees (hidden by the GT depth maps, or outside every mask) are dropped, since no method can
@@ -68,6 +74,35 @@ def normal_mae_deg(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[n
     if errs.size == 0:
         raise ValueError("normal MAE: the GT masks are empty")
     return float(errs.mean())
+
+
+EDGE_BANDS_PX = (1.5, 3.0, 6.0)
+"""The upper bounds (px from the silhouette) of the bands of `normal_mae_by_edge_distance`; the last band
+is everything beyond the last bound."""
+
+
+def normal_mae_by_edge_distance(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[np.ndarray],
+                                bands: tuple[float, ...] = EDGE_BANDS_PX) -> dict:
+    """{"normal_mae_deg_edge": the first band's MAE, "normal_mae_deg_by_edge_px": {band label: {"mae_deg",
+    "share"}}}: the normal MAE of the module docstring split by distance to the GT silhouette; a band no
+    mask pixel falls in has mae_deg None."""
+    from scipy.ndimage import distance_transform_edt
+
+    errs, dists = [], []
+    for p, g, m in zip(preds, gts, masks):
+        m = np.asarray(m, bool)
+        errs.append(angular_error_deg(p, g)[m])
+        dists.append(distance_transform_edt(m)[m])
+    err, dist = (np.concatenate(x) if x else np.zeros(0) for x in (errs, dists))
+    if err.size == 0:
+        raise ValueError("normal MAE: the GT masks are empty")
+    bounds = (0.0, *bands, np.inf)
+    out = {}
+    for lo, hi in zip(bounds[:-1], bounds[1:]):
+        sel = (dist > lo) & (dist <= hi)
+        label = f"<={hi:g}" if lo == 0 else (f">{lo:g}" if np.isinf(hi) else f"{lo:g}-{hi:g}")
+        out[label] = {"mae_deg": float(err[sel].mean()) if sel.any() else None, "share": float(sel.mean())}
+    return {"normal_mae_deg_edge": out[f"<={bands[0]:g}"]["mae_deg"], "normal_mae_deg_by_edge_px": out}
 
 
 def sample_surface(vertices: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:

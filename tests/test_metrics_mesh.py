@@ -170,3 +170,37 @@ def test_mesh_normals_and_colours_for_viewers(tmp_path):
     back = trimesh.load(tmp_path / "m.ply", process=False)
     np.testing.assert_allclose(back.vertex_normals, n, atol=1e-6)
     np.testing.assert_array_equal(back.visual.vertex_colors[:, :3], np.round(c * 255).astype(np.uint8))
+
+
+def test_normal_error_by_distance_to_the_silhouette():
+    """normal_mae_by_edge_distance on a disc mask whose prediction is 30° off on one ring of pixels only:
+    the band of that ring gets 30°, the others 0, the shares are the rings' pixel counts (from a brute-force
+    distance to the nearest background pixel centre, not the distance transform), and the bands pool to
+    the plain MAE."""
+    from polgs.metrics import normal_mae_by_edge_distance, normal_mae_deg
+
+    H = W = 40
+    yy, xx = np.mgrid[:H, :W]
+    mask = (yy - 19.5) ** 2 + (xx - 20.2) ** 2 < 14.3 ** 2
+    bg = np.argwhere(~mask)
+    d = np.zeros((H, W))
+    for y, x in np.argwhere(mask):
+        d[y, x] = np.sqrt(((bg - (y, x)) ** 2).sum(1)).min()
+    gt = np.zeros((H, W, 3))
+    gt[..., 2] = 1.0
+    t = np.radians(30.0)
+    for ring, (lo, hi) in {"1.5-3": (1.5, 3.0), "<=1.5": (0.0, 1.5), ">6": (6.0, np.inf)}.items():
+        pred = gt.copy()
+        sel = mask & (d > lo) & (d <= hi)
+        pred[sel] = (np.sin(t), 0.0, np.cos(t))
+        out = normal_mae_by_edge_distance([pred], [gt], [mask])
+        bands = out["normal_mae_deg_by_edge_px"]
+        assert list(bands) == ["<=1.5", "1.5-3", "3-6", ">6"]
+        for name, b in bands.items():
+            assert b["mae_deg"] == pytest.approx(30.0 if name == ring else 0.0, abs=1e-6), (ring, name)
+        assert bands[ring]["share"] == pytest.approx(sel.sum() / mask.sum())
+        assert sum(b["share"] for b in bands.values()) == pytest.approx(1.0)
+        pooled = sum(b["mae_deg"] * b["share"] for b in bands.values())
+        assert pooled == pytest.approx(normal_mae_deg([pred], [gt], [mask]))
+        assert out["normal_mae_deg_edge"] == bands["<=1.5"]["mae_deg"]
+    assert bands["<=1.5"]["share"] > 0.1  # the edge ring of a 14-px disc is no rounding artefact
