@@ -187,11 +187,11 @@ def test_coarse_antialiased_renders_only_the_coarse_levels_mass_preserving(spher
     full-size ones and the outputs after training without (plain --coarse-to-fine: never)."""
     for on in (True, False):
         render_calls.clear()
-        c = replace(FitConfig(iterations=6), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
-                    coarse_to_fine=(2, 4), coarse_antialiased=on)
+        c = replace(FitConfig(iterations=3), n_init=300, hull_grid=32, env_resolution=8, warmup=1,
+                    coarse_to_fine=(1, 2), coarse_antialiased=on)
         tr = Trainer(sphere, tmp_path / f"aa{on}", c, progress=False)
-        for it in range(6):
+        for it in range(3):  # binned 4x4, 2x2, then full size
             tr.step(it)
-        assert [k["antialiased"] for k in render_calls] == [on, on, on, on, False, False]
+        assert [k["antialiased"] for k in render_calls] == [on, on, False]
         tr.render_view(tr.dev[0])  # after training: full size, plain
         assert render_calls[-1]["antialiased"] is False
