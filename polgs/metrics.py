@@ -67,13 +67,17 @@ def angular_error_deg(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
     return np.where(pn > 1e-8, err, 90.0)
 
 
+def _mask_errors(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[np.ndarray]) -> list[np.ndarray]:
+    """Per view, the angular errors of its GT-mask pixels; ValueError when every mask is empty."""
+    errs = [angular_error_deg(p, g)[np.asarray(m, bool)] for p, g, m in zip(preds, gts, masks)]
+    if sum(e.size for e in errs) == 0:
+        raise ValueError("normal MAE: the GT masks are empty")
+    return errs
+
+
 def normal_mae_deg(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[np.ndarray]) -> float:
     """Mean angular error over the GT-mask pixels of all views."""
-    errs = [angular_error_deg(p, g)[m] for p, g, m in zip(preds, gts, masks)]
-    errs = np.concatenate(errs) if errs else np.zeros(0)
-    if errs.size == 0:
-        raise ValueError("normal MAE: the GT masks are empty")
-    return float(errs.mean())
+    return float(np.concatenate(_mask_errors(preds, gts, masks)).mean())
 
 
 EDGE_BANDS_PX = (1.5, 3.0, 6.0)
@@ -88,14 +92,8 @@ def normal_mae_by_edge_distance(preds: list[np.ndarray], gts: list[np.ndarray], 
     mask pixel falls in has mae_deg None."""
     from scipy.ndimage import distance_transform_edt
 
-    errs, dists = [], []
-    for p, g, m in zip(preds, gts, masks):
-        m = np.asarray(m, bool)
-        errs.append(angular_error_deg(p, g)[m])
-        dists.append(distance_transform_edt(m)[m])
-    err, dist = (np.concatenate(x) if x else np.zeros(0) for x in (errs, dists))
-    if err.size == 0:
-        raise ValueError("normal MAE: the GT masks are empty")
+    err = np.concatenate(_mask_errors(preds, gts, masks))
+    dist = np.concatenate([distance_transform_edt(m)[m] for m in (np.asarray(m, bool) for m in masks)])
     bounds = (0.0, *bands, np.inf)
     out = {}
     for lo, hi in zip(bounds[:-1], bounds[1:]):
