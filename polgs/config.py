@@ -49,6 +49,7 @@ class ObjectiveConfig:
     lambda_mask: Weight = 0.1  # alpha outside the dilated mask
     lambda_mask_bce: Weight = 0.0  # BCE of alpha vs the mask
     lambda_dn: Weight = 5.0  # depth-normal term, × (0.01 + 0.1 t/T)
+    lambda_band: Weight = 4.0  # hull normals on the silhouette band
     warmup: Iterations = 1000  # iterations before L_pol and the lobe
     coarse_to_fine: Annotated[tuple[int, ...], Increasing(1, MAX_ITERATIONS, MAX_LEVELS), arg(metavar="ITER")] = ()  # images ×2 at each (k of them: from 1/2^k)
     lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
@@ -58,6 +59,7 @@ class ObjectiveConfig:
     lambda_distortion: Hidden[Weight] = 0.0  # 2DGS depth distortion (px²): measured worse
     distortion_start: Hidden[Annotated[float, Range(0, 1)]] = 0.0  # fraction of the iterations before it switches on
     lambda_opacity_entropy: Hidden[Weight] = 0.0  # entropy of the surfel opacities: measured worse
+    band_px: Hidden[Annotated[float, Range(0, 16, lo_open=True)]] = 1.5  # lambda_band's band: px from the edge
 
 
 @dataclass
@@ -245,7 +247,8 @@ PRESETS: dict[str, dict] = {
     "fast": {"iterations": 3000},
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
-                 "lambda_aop": 0.0, "detach_pol_colors": True, "roughness": False, "mesh_depth": "mean"},
+                 "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
+                 "mesh_depth": "mean"},
 }
 
 

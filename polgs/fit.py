@@ -217,13 +217,12 @@ class Trainer:
         self.progress = progress
         self.sampler = ViewSampler(len(self.dev), seed=cfg.seed)
         self.start_it, states = 0, None
+        self._hull, self._hull_prior = None, None  # the seeded hull (pts, normals, spacing); its band prior
         if run.resume:  # the checkpoint replaces the hull carving and every initial state
             self.start_it, states = self._read_checkpoint(self.out / "checkpoint.npz")
             self.model = self._from_checkpoint(lambda: SurfelModel(states["model"]))
         else:
-            pts, nrm, spacing = hull_points(cams, [v.mask for v in self.views],
-                                            HullInit(grid=cfg.model.hull_grid, n_points=cfg.model.n_init,
-                                                     seed=cfg.seed))
+            pts, nrm, spacing = self._hull = self._carve_hull()
             colors = self._initial_colors(pts)
             self.model = SurfelModel.from_points(pts, nrm, spacing, colors=colors, seed=cfg.seed,
                                                  opacity=cfg.model.init_opacity,
@@ -255,6 +254,27 @@ class Trainer:
     def env_activation(self) -> str:
         a = self.cfg.environment.env_activation
         return ("exp" if self.cfg.model.lobe == "fresnel" else "sigmoid") if a == "auto" else a
+
+    def _carve_hull(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """(points, normals, spacing) of the visual hull the surfels are seeded on (polgs.init_hull)."""
+        c = self.cfg
+        return hull_points([v.camera for v in self.views], [v.mask for v in self.views],
+                           HullInit(grid=c.model.hull_grid, n_points=c.model.n_init, seed=c.seed))
+
+    def band_prior(self, dv: DeviceView):
+        """(weight, normals) of the silhouette-band prior of view dv (polgs.hullprior), or None without
+        objective.lambda_band: the hull rendered as this step renders (the dilation of the outputs, the
+        level's antialiasing); the hull is carved again when a resumed fit first needs it."""
+        if self.cfg.objective.lambda_band <= 0:
+            return None
+        if self._hull_prior is None:
+            from .hullprior import HullPrior
+
+            pts, nrm, spacing = self._hull if self._hull is not None else self._carve_hull()
+            self._hull_prior = HullPrior(pts, nrm, spacing, self.cfg.objective.band_px, seed=self.cfg.seed)
+            self._hull = None
+        return self._hull_prior.at(dv, lowpass=lowpass_at(self.cfg, None), antialiased=self.antialiased_now(),
+                                   dilation=self.cfg.model.raster_dilation)
 
     def _initial_colors(self, pts: np.ndarray) -> np.ndarray:
         """Mean s0 of the views that see each seed point (inside their masks), else grey."""
@@ -376,7 +396,7 @@ class Trainer:
         AoP target (None: no AoP term; polgs.objective)."""
         from .objective import objective
 
-        loss, terms = objective(self.cfg, it, r, dv, aop_target)
+        loss, terms = objective(self.cfg, it, r, dv, aop_target, self.band_prior(dv))
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 

@@ -52,7 +52,7 @@ from typing import Literal
 import drjit as dr
 import numpy as np
 
-from ._xp import TINY
+from ._xp import TINY, safe_normalize
 from .imageops import mask_flat, normal_field, normals_from_depth, pixel_broadcast, shape3, shifted, vshift
 
 Denominator = Literal["all", "mask"]
@@ -181,3 +181,13 @@ def depth_distortion_loss(alpha, depth, depth2, focal):
     zbar = dr.detach(depth / dr.maximum(alpha, 1e-4))
     var = dr.maximum(alpha * depth2 - depth * depth, 0.0)
     return _mean(var * (focal * focal) / dr.maximum(zbar * zbar, 1e-4))
+
+
+def band_normal_loss(normal, prior, weight):
+    """mean over all pixels of weight |n| (1 - n̂ · prior), |n| detached: the rendered normal n (Array3f
+    [H*W], blended, of length up to the pixel's alpha; n̂ its direction) turned toward a unit prior normal
+    (Array3f [H*W]) where weight (Float [H*W]) is set (polgs.hullprior: the visual hull's normals on the
+    silhouette band). The detached length keeps the gradient on n at most weight (that of 1 - n̂ · prior
+    alone grows as 1/|n| on a barely covered pixel), and the loss cannot fall by uncovering the pixel; an
+    uncovered pixel (n = 0) costs nothing."""
+    return _mean(weight * dr.detach(dr.norm(normal)) * (1.0 - dr.dot(safe_normalize(normal), prior)))

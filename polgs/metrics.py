@@ -80,6 +80,15 @@ def normal_mae_deg(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[n
     return float(np.concatenate(_mask_errors(preds, gts, masks)).mean())
 
 
+def edge_distance(mask: np.ndarray) -> np.ndarray:
+    """[H, W]: each mask pixel's distance (px) from its centre to the nearest background pixel centre (the
+    Euclidean distance transform: 1 on the mask's edge pixels, √2 on their diagonal neighbours), 0 off the
+    mask. The one definition of "distance to the silhouette" (the bands below, polgs.hullprior's band)."""
+    from scipy.ndimage import distance_transform_edt
+
+    return distance_transform_edt(np.asarray(mask, bool))
+
+
 EDGE_BANDS_PX = (1.5, 3.0, 6.0)
 """The upper bounds (px from the silhouette) of the bands of `normal_mae_by_edge_distance`; the last band
 is everything beyond the last bound."""
@@ -90,10 +99,8 @@ def normal_mae_by_edge_distance(preds: list[np.ndarray], gts: list[np.ndarray], 
     """{"normal_mae_deg_edge": the first band's MAE, "normal_mae_deg_by_edge_px": {band label: {"mae_deg",
     "share"}}}: the normal MAE of the module docstring split by distance to the GT silhouette; a band no
     mask pixel falls in has mae_deg None."""
-    from scipy.ndimage import distance_transform_edt
-
     err = np.concatenate(_mask_errors(preds, gts, masks))
-    dist = np.concatenate([distance_transform_edt(m)[m] for m in (np.asarray(m, bool) for m in masks)])
+    dist = np.concatenate([edge_distance(m)[m] for m in (np.asarray(m, bool) for m in masks)])
     bounds = (0.0, *bands, np.inf)
     out = {}
     for lo, hi in zip(bounds[:-1], bounds[1:]):

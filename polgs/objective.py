@@ -9,8 +9,8 @@ from __future__ import annotations
 import drjit as dr
 
 from .imageops import SSIMTarget, array_module, ssim_fused
-from .losses import (alpha_bce, curvature_loss, depth_distortion_loss, depth_normal_loss, l1, normalized_stokes_loss,
-                     opacity_entropy_loss, opacity_loss, stokes_loss, visibility_mask)
+from .losses import (alpha_bce, band_normal_loss, curvature_loss, depth_distortion_loss, depth_normal_loss, l1,
+                     normalized_stokes_loss, opacity_entropy_loss, opacity_loss, stokes_loss, visibility_mask)
 
 
 def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, ssim_target=None) -> dict:
@@ -51,15 +51,16 @@ def windowed_losses(cfg, it: int, s0, gt0, normal, depth, alpha, camera, crop, s
         terms["curvature"] = cfg.objective.lambda_curv * area * curvature_loss(n_c, vis)
     return terms
 
-def objective(cfg, it: int, r, dv, aop_target=None):
+def objective(cfg, it: int, r, dv, aop_target=None, band=None):
     """The training objective of one step: (total, {name: weighted term}), the terms summing to the total.
 
     cfg: FitConfig (weights and schedule: docs/method.md, "Losses and schedule"); r: the trainer's
     ViewRender of view dv (polgs.views.DeviceView); aop_target: that view's polgs.azimuth target (None: no
-    AoP term). Terms: rgb, depth_normal, curvature (`windowed_losses`); after the warm-up with
-    polarization on, pol (L_pol, `normalized_stokes_loss` or the official `stokes_loss`) and aop (the
-    azimuth loss); mask_bce; mask (the official dilated-mask term, tests/loss_reference.py `mask_loss`, with
-    the dilation precomputed per view); opacity. Terms with weight 0 are left out.
+    AoP term); band: that view's (weight, prior normals) of polgs.hullprior (None: no band term). Terms:
+    rgb, depth_normal, curvature (`windowed_losses`); after the warm-up with polarization on, pol (L_pol,
+    `normalized_stokes_loss` or the official `stokes_loss`) and aop (the azimuth loss); band
+    (`band_normal_loss`); mask_bce; mask (the official dilated-mask term, tests/loss_reference.py
+    `mask_loss`, with the dilation precomputed per view); opacity. Terms with weight 0 are left out.
     """
     out = r.raster
     terms = windowed_losses(cfg, it, r.s0, dv.s0, out.normal, out.depth, out.alpha, dv.camera, dv.crop,
@@ -76,6 +77,9 @@ def objective(cfg, it: int, r, dv, aop_target=None):
 
         terms["aop"] = cfg.objective.lambda_aop * azimuth_loss(r.normal, aop_target, cfg.objective.aop_branch,
                                                      r.specular_dominant if cfg.objective.aop_branch == "pbrdf" else None)
+    if band is not None and cfg.objective.lambda_band > 0:
+        weight, prior = band
+        terms["band"] = cfg.objective.lambda_band * band_normal_loss(r.normal, prior, weight)
     if cfg.objective.lambda_mask_bce > 0:
         terms["mask_bce"] = cfg.objective.lambda_mask_bce * alpha_bce(out.alpha.array, dv.mask.array)
     if cfg.objective.lambda_mask > 0:  # opacity rendered outside the 9x9-dilated GT mask (official)

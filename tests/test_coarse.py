@@ -192,6 +192,7 @@ def test_coarse_antialiased_renders_only_the_coarse_levels_mass_preserving(spher
         tr = Trainer(sphere, tmp_path / f"aa{on}", c, progress=False)
         for it in range(3):  # binned 4x4, 2x2, then full size
             tr.step(it)
-        assert [k["antialiased"] for k in render_calls] == [on, on, False]
+        steps = [k for k in render_calls if "depth2" in k]  # the steps' renders, not the band prior's (once a view)
+        assert [k["antialiased"] for k in steps] == [on, on, False]
         tr.render_view(tr.dev[0])  # after training: full size, plain
         assert render_calls[-1]["antialiased"] is False

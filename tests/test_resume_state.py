@@ -1,6 +1,6 @@
 """Checkpoints as the merge of the components' states: a resumed fit equals the uninterrupted one in every
 component (surfels, environment, optimizer moments, density control and its rng, view sampler), across a
-densification step and an opacity reset; a resume does not carve the hull again; a stop signal writes
+densification step and an opacity reset; a resume carves the hull only for the silhouette band's prior; a stop signal writes
 one checkpoint; checkpoints of the previous layout still load; one that does not fit is one clear error."""
 
 import json
@@ -57,16 +57,17 @@ def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path
     assert want[5]["dens"]["rng"] != want[10]["dens"]["rng"]  # the splits drew from it
 
     b = Trainer(sphere, tmp_path / "b", *cfg(), progress=False).run(until=5)
-    carved = []
-    monkeypatch.setattr(fit_mod, "hull_points", lambda *a, **k: carved.append(1) or 1 / 0)
-    for stop in (7, 10):  # two resumes from the checkpoint, each in a new trainer
+    carved, real = [], fit_mod.hull_points
+    monkeypatch.setattr(fit_mod, "hull_points", lambda *a, **k: carved.append(1) or real(*a, **k))
+    for k, stop in enumerate((7, 10)):  # two resumes from the checkpoint, each in a new trainer
         r = Trainer(sphere, tmp_path / "b", *cfg(resume=True), progress=False)
+        assert len(carved) == k  # the checkpoint replaces the hull's seeds: no carving to load it
         assert r.start_it == (5 if stop == 7 else 7)
         assert_same_state(r.state_dict(), want[r.start_it], f"loaded at {r.start_it}")
         r.run(until=stop)
+        assert len(carved) == k + 1  # once, when its first step needs the silhouette band's prior
         assert_same_state(r.state_dict(), want[stop], f"resumed to {stop}")
         assert r.iterations_done == stop
-    assert not carved  # a resume does not carve the hull again
     assert b.iterations_done == 5
 
 

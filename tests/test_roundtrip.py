@@ -52,7 +52,8 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     untrained environment are far weaker and would prove little)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
     # measured (the default fit of 600 iterations, one thread): hull MAE 6.72°, chamfer_rel 0.0062, PSNR 16.2,
-    # AoP 47.5°; fit MAE 4.79°, chamfer_rel 0.0109 (0.0174 with the mesh from the mean depth), PSNR 26.5, AoP 6.9°
+    # AoP 47.5°; fit MAE 4.38°, chamfer_rel 0.0100, PSNR 28.2, AoP 6.6° (without --lambda-band: 4.79°, 0.0109,
+    # 26.5, 6.9°; 0.0174 with the mesh from the mean depth)
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -87,8 +88,9 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_fits):
     normal accuracy. Negative control: on data with s2 negated the AoP cannot be fitted (the error against
     that data stays large), so the AoP bounds test the physics, not the optimizer."""
     pol, nopol, bad = blob_fits["pol"], blob_fits["nopol"], blob_fits["flipped"]
-    # measured (one thread each, roughness on): default MAE 4.79°, AoP 6.9°, flip 0.054; --no-pol 9.00°,
-    # AoP 23.9°, flip 0.207; mirrored data: AoP 36.8° against that data (and MAE 19.3° against the true normals)
+    # measured (one thread each, roughness on): default MAE 4.38°, AoP 6.6°, flip 0.051; --no-pol 6.81°,
+    # AoP 22.3°, flip 0.208 (without --lambda-band: 4.79°, 6.9°, 0.054 against 9.00°, 23.9°, 0.207); mirrored
+    # data: AoP 37.5° against that data (and MAE 15.7° against the true normals)
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
     assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
     assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0

@@ -81,8 +81,9 @@ def test_mono_round_trip_beats_the_visual_hull(mono_camera):
     })
     hull, fit, cam = fits["hull"], fits["fit"], fits["cam"]
     print(_line("hull", hull), _line("fit", fit), _line("mosaic", cam), sep="\n")
-    # measured (one thread each): hull MAE 6.72°, AoP 50°, PSNR 15.6; ideal mono fit MAE 4.98°, AoP 7.2°, PSNR 25.0
-    # (colour at 400 iterations: 5.2°, 7.9°); mosaic fit MAE 13.3°, AoP 24.5° against the ideal Stokes, PSNR 20.3
+    # measured (one thread each): hull MAE 6.72°, AoP 50°, PSNR 15.5; ideal mono fit MAE 4.47°, AoP 7.4°, PSNR 25.2
+    # (without --lambda-band 4.98°, 7.2°, 25.0; colour at 400 iterations: 5.2°, 7.9°); mosaic fit MAE 11.0°,
+    # AoP 23.1° against the ideal Stokes, PSNR 20.3 (13.3°, 24.5°, 20.3 without)
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"] and fit["normal_mae_deg"] < 15.0
     assert fit["aop_err_deg"] < 15.0 and fit["psnr_s0"] > hull["psnr_s0"] + 5
     assert cam["aop_err_deg"] < hull["aop_err_deg"] - 10 and cam["aop_err_deg"] < 32.0

@@ -1,0 +1,132 @@
+"""The silhouette-band prior (objective.lambda_band, polgs/hullprior.py): the band against a brute-force
+distance, the loss against numpy and finite differences, the hull's band normals against the analytic
+sphere's, and a fit with the term that logs it, renders each view's prior once and resumes exactly."""
+
+import json
+
+import drjit as dr
+import numpy as np
+import pytest
+
+from fit_settings import settings
+from polgs.fit import Trainer
+from polgs.hullprior import band_weight
+from polgs.losses import band_normal_loss
+from polgs.metrics import angular_error_deg
+
+
+def brute_force_band(mask: np.ndarray, band_px: float) -> np.ndarray:
+    """Mask pixels whose centre is within band_px of some background pixel centre, by trying them all."""
+    bg = np.argwhere(~mask).astype(float)
+    out = np.zeros(mask.shape, bool)
+    for y, x in np.argwhere(mask):
+        out[y, x] = np.sqrt(((bg - (y, x)) ** 2).sum(1)).min() <= band_px
+    return out
+
+
+@pytest.mark.parametrize("band_px", [1.0, 1.5, 2.5])
+def test_the_band_is_every_mask_pixel_within_band_px_of_a_background_centre(band_px):
+    yy, xx = np.mgrid[:40, :48]
+    mask = ((yy - 18) ** 2 + (xx - 20) ** 2 < 12**2) | ((yy - 24) ** 2 / 4 + (xx - 33) ** 2 < 7**2)
+    w = band_weight(mask, band_px)
+    assert w.dtype == np.float32 and set(np.unique(w)) == {0.0, 1.0}
+    assert np.array_equal(w > 0, brute_force_band(mask, band_px))
+    if band_px == 1.5:  # the 8-connected edge ring: a pixel with a background pixel among its 8 neighbours
+        pad = np.pad(~mask, 1)
+        ring = mask & np.any([pad[1 + dy:41 + dy, 1 + dx:49 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)], 0)
+        assert np.array_equal(w > 0, ring)
+
+
+def test_band_normal_loss_matches_numpy_and_its_gradient_finite_differences():
+    m = dr.llvm.ad
+    rng = np.random.default_rng(3)
+    n = rng.normal(size=(64, 3)) * rng.uniform(0.2, 2.0, size=(64, 1))
+    n[5] = 0.0  # an uncovered pixel: no cost, no gradient
+    p = rng.normal(size=(64, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    w = (rng.uniform(size=64) > 0.4).astype(np.float64)
+    w[5] = 1.0
+
+    def ref(nn, length=None):  # length: the detached |n| (held at n's while differencing)
+        ln = np.linalg.norm(nn, axis=1)
+        cos = np.where(ln > 0, (nn * p).sum(1) / np.maximum(ln, 1e-300), 0.0)
+        return float(np.mean(w * (ln if length is None else length) * (1 - cos)))
+
+    arr = lambda a: m.Array3f(*(m.Float(a[:, k].astype(np.float32)) for k in range(3)))  # noqa: E731
+    N = arr(n)
+    dr.enable_grad(N)
+    loss = band_normal_loss(N, arr(p), m.Float(w.astype(np.float32)))
+    assert float(loss[0]) == pytest.approx(ref(n), rel=1e-5)
+    dr.backward(loss)
+    g = np.stack([np.asarray(dr.grad(N)[k]) for k in range(3)], 1)
+    assert np.all(g[5] == 0) and np.all(g[w == 0] == 0)
+    assert np.all(np.linalg.norm(g, axis=1) <= w / 64 * (1 + 1e-5))  # at most weight / pixels
+    h = 1e-5
+    for i, k in [(0, 0), (7, 1), (20, 2), (41, 0)]:
+        e = np.zeros_like(n)
+        e[i, k] = h
+        length = np.linalg.norm(n, axis=1)
+        fd = (ref(n + e, length) - ref(n - e, length)) / (2 * h)
+        assert g[i, k] == pytest.approx(fd, rel=2e-3, abs=1e-7)
+
+
+@pytest.fixture(scope="module")
+def sphere8(tmp_path_factory):
+    """The analytic sphere, 8 views of 48² (enough views for a hull close to the sphere)."""
+    from analytic_scene import make_sphere_dataset
+    from polgs.dataset import load_dataset
+
+    root = tmp_path_factory.mktemp("sphere8") / "ds"
+    make_sphere_dataset(root, n_views=8, size=48)
+    return load_dataset(root)
+
+
+def test_the_hull_prior_on_the_band_is_the_spheres_normal(sphere8, tmp_path):
+    t = Trainer(sphere8, tmp_path / "run", *settings(iterations=0, n_init=4000, hull_grid=64, lambda_band=1.0,
+                                                     threads=1), progress=False)
+    errs, tilt_facing = [], []
+    for i, dv in enumerate(t.dev):
+        weight, prior = t.band_prior(dv)
+        assert t.band_prior(dv)[1] is prior  # rendered once per view, then kept
+        w = np.asarray(weight).reshape(48, 48)
+        band = band_weight(t.views[i].mask, 1.5)
+        assert np.all(w <= band) and w.sum() >= 0.95 * band.sum()  # where the hull covers its band
+        pn = np.stack([np.asarray(prior[k]) for k in range(3)], 1).reshape(48, 48, 3)
+        gt = sphere8.normal(i)
+        sel = w > 0
+        errs.append(angular_error_deg(pn, gt)[sel])
+        _, d = dv.camera.pixel_rays()
+        tilt_facing.append(angular_error_deg(-d, gt)[sel])  # a surface facing the camera: the blend's bias
+    err = np.concatenate(errs)
+    # the band's normals are ~60-90° from the view ray; the hull's band normals follow them
+    assert np.mean(err) < 15.0 and np.mean(np.concatenate(tilt_facing)) > 60.0  # 12.3° and 75.5° here
+
+
+def fit_cfg(**kw):
+    base = dict(iterations=8, n_init=500, hull_grid=32, warmup=2, env_resolution=8, log_every=1,
+                checkpoint_every=1000, mesh_resolution=64, threads=1, lambda_band=2.0)
+    base.update(kw)
+    return settings(**base)
+
+
+def test_without_the_term_no_prior_is_rendered(sphere, tmp_path, render_calls):
+    Trainer(sphere, tmp_path / "a", *fit_cfg(lambda_band=0.0, iterations=4), progress=False).run()
+    assert len(render_calls) == 4 and all("depth2" in c for c in render_calls)  # the 4 training steps only
+    log = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert all("l_band" not in rec for rec in log)
+
+
+def test_a_fit_with_the_band_term_logs_it_and_resumes_exactly(sphere, tmp_path, render_calls):
+    a = Trainer(sphere, tmp_path / "a", *fit_cfg(), progress=False).run()
+    log = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
+    assert all(rec["l_band"] > 0 for rec in log)
+    prior_renders = [c for c in render_calls if c.get("lowpass") is not None and c.get("depth2") is None]
+    assert len(prior_renders) == len(sphere.views)  # one prior render per view over 8 steps of 4 views
+    b = Trainer(sphere, tmp_path / "b", *fit_cfg(), progress=False).run(until=3)
+    r = Trainer(sphere, tmp_path / "b", *fit_cfg(resume=True), progress=False).run()  # carves the hull again
+    assert b.iterations_done == 3 and r.iterations_done == 8
+    sa, sr = a.state_dict(), r.state_dict()
+    for comp in ("model", "env", "opt"):
+        for k, v in sa[comp].items():
+            if isinstance(v, np.ndarray):
+                assert np.array_equal(v, sr[comp][k]), f"{comp}.{k} differs after the resume"
