@@ -9,7 +9,7 @@ fit's are weakest; and it needs nothing but the masks, which every dataset has.
 
 `HullPrior` keeps the seeded hull as opaque surfels (the hull baseline's, `--iterations 0 --init-opacity
 0.99`) and renders, once per training view (and per coarse level), the unit normals of the pixels of
-the view's mask within `band_px` of its edge (polgs.metrics.edge_distance); `polgs.losses.band_normal_loss`
+the view's mask within `band_px` of its edge (polgs.init_hull.edge_distance); `polgs.losses.band_normal_loss`
 pulls the fit's rendered normals there toward them.
 """
 
@@ -19,6 +19,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend
+from .init_hull import edge_distance
 
 PRIOR_OPACITY = 0.99
 """The opacity of the hull's surfels when the prior is rendered: the opaque hull of the baseline."""
@@ -27,8 +28,6 @@ PRIOR_OPACITY = 0.99
 def band_weight(mask: np.ndarray, band_px: float) -> np.ndarray:
     """[H, W] float32: 1 on the mask pixels whose centre lies within band_px of the nearest background
     pixel centre, 0 elsewhere."""
-    from .metrics import edge_distance
-
     m = np.asarray(mask, bool)
     return (m & (edge_distance(m) <= band_px)).astype(np.float32)
 

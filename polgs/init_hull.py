@@ -74,14 +74,22 @@ def mask_lookup(cam: Camera, mask: np.ndarray, pts: np.ndarray):
     return front, in_image, on_mask
 
 
-def grow_mask(mask: np.ndarray, px: float) -> np.ndarray:
-    """The mask with every pixel within `px` pixels (Euclidean, centre to centre) of it added."""
+def edge_distance(mask: np.ndarray) -> np.ndarray:
+    """[H, W]: each mask pixel's distance (px) from its centre to the nearest background pixel centre (the
+    Euclidean distance transform: 1 on the mask's edge pixels, √2 on their diagonal neighbours), 0 off the
+    mask. The one definition of distance to a silhouette: `grow_mask` (from outside), polgs.metrics' edge
+    bands and polgs.hullprior's band (from inside)."""
     from scipy.ndimage import distance_transform_edt
 
+    return distance_transform_edt(np.asarray(mask, bool))
+
+
+def grow_mask(mask: np.ndarray, px: float) -> np.ndarray:
+    """The mask with every pixel within `px` pixels (Euclidean, centre to centre) of it added."""
     mask = np.asarray(mask, bool)
     if px <= 0 or not mask.any():
         return mask
-    return distance_transform_edt(~mask) <= px
+    return edge_distance(~mask) <= px
 
 
 def carve(cameras: list[Camera], masks: list[np.ndarray], grid: int, min_views_inside: float = 1.0,

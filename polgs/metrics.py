@@ -54,7 +54,7 @@ import numpy as np
 from .camera import Camera, bin_image
 from .envmap import reflect
 from .latlong import latlong_lookup
-from .init_hull import grow_mask
+from .init_hull import edge_distance, grow_mask
 from .stokes import angle_diff, aop, dop
 
 
@@ -78,15 +78,6 @@ def _mask_errors(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[np.
 def normal_mae_deg(preds: list[np.ndarray], gts: list[np.ndarray], masks: list[np.ndarray]) -> float:
     """Mean angular error over the GT-mask pixels of all views."""
     return float(np.concatenate(_mask_errors(preds, gts, masks)).mean())
-
-
-def edge_distance(mask: np.ndarray) -> np.ndarray:
-    """[H, W]: each mask pixel's distance (px) from its centre to the nearest background pixel centre (the
-    Euclidean distance transform: 1 on the mask's edge pixels, √2 on their diagonal neighbours), 0 off the
-    mask. The one definition of "distance to the silhouette" (the bands below, polgs.hullprior's band)."""
-    from scipy.ndimage import distance_transform_edt
-
-    return distance_transform_edt(np.asarray(mask, bool))
 
 
 EDGE_BANDS_PX = (1.5, 3.0, 6.0)
