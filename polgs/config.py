@@ -60,6 +60,7 @@ class ObjectiveConfig:
     distortion_start: Hidden[Annotated[float, Range(0, 1)]] = 0.0  # fraction of the iterations before it switches on
     lambda_opacity_entropy: Hidden[Weight] = 0.0  # entropy of the surfel opacities: measured worse
     band_px: Hidden[Annotated[float, Range(0, 16, lo_open=True)]] = 1.5  # lambda_band's band: px from the edge
+    band_lowpass: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = 0.3  # px² the hull prior renders with (None: the fit's)
 
 
 @dataclass
@@ -73,7 +74,7 @@ class ModelConfig:
     eta: Annotated[float | None, ETA, arg(metavar="FLOAT")] = None  # pBRDF index (None: the dataset's or 1.5)
     detach_pol_colors: bool = False  # L_pol moves geometry only (official)
     roughness: bool = True  # learned GGX roughness per surfel
-    raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.3  # px² added to each projected covariance
+    raster_lowpass: Annotated[float, Range(0, 10, lo_open=True)] = 0.01  # px² added to each projected covariance
     raster_lowpass_final: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = None  # px² it decays to by raster_lowpass_to (None: constant): measured worse
     raster_lowpass_from: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction of the iterations where the decay starts
     raster_lowpass_to: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # fraction where it reaches raster_lowpass_final (geometric between)
@@ -248,7 +249,7 @@ PRESETS: dict[str, dict] = {
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
                  "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
-                 "mesh_depth": "mean"},
+                 "mesh_depth": "mean", "raster_lowpass": 0.3},
 }
 
 

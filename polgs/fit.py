@@ -263,8 +263,9 @@ class Trainer:
 
     def band_prior(self, dv: DeviceView):
         """(weight, normals) of the silhouette-band prior of view dv (polgs.hullprior), or None without
-        objective.lambda_band: the hull rendered as this step renders (the dilation of the outputs, the
-        level's antialiasing); the hull is carved again when a resumed fit first needs it."""
+        objective.lambda_band: the hull rendered as this step renders (the level's antialiasing, the dilation
+        mode), with objective.band_lowpass px² (None: the outputs'); the hull is carved again when a resumed
+        fit first needs it."""
         if self.cfg.objective.lambda_band <= 0:
             return None
         if self._hull_prior is None:
@@ -273,7 +274,9 @@ class Trainer:
             pts, nrm, spacing = self._hull if self._hull is not None else self._carve_hull()
             self._hull_prior = HullPrior(pts, nrm, spacing, self.cfg.objective.band_px, seed=self.cfg.seed)
             self._hull = None
-        return self._hull_prior.at(dv, lowpass=lowpass_at(self.cfg, None), antialiased=self.antialiased_now(),
+        lp = self.cfg.objective.band_lowpass
+        return self._hull_prior.at(dv, lowpass=lowpass_at(self.cfg, None) if lp is None else lp,
+                                   antialiased=self.antialiased_now(),
                                    dilation=self.cfg.model.raster_dilation)
 
     def _initial_colors(self, pts: np.ndarray) -> np.ndarray:

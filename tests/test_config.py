@@ -135,6 +135,7 @@ def test_presets_are_configs_and_flags_apply_on_top():
     assert off.outputs.mesh_depth == "mean"  # the official render.py meshes points resampled from the alpha-weighted depth
     assert off.iterations == 15000 and off.environment.env_resolution == 128 and off.objective.pol_loss == "l1"
     assert off.model.roughness is False
+    assert off.model.raster_lowpass == 0.3 and FitConfig().model.raster_lowpass == 0.01  # 3DGS's dilation, ours
     assert preset_config("fast") == FitConfig(iterations=3000) and preset_config("default") == FitConfig()
     import pytest
 

@@ -70,7 +70,7 @@ def test_the_lowpass_schedule():
 
     cfg = FitConfig(iterations=1000)
     assert {lowpass_at(cfg, it) for it in (0, 499, 500, 999, None)} == {cfg.model.raster_lowpass}
-    step = replace(cfg, raster_lowpass_final=0.01)
+    step = replace(cfg, raster_lowpass=0.3, raster_lowpass_final=0.01)
     assert [lowpass_at(step, it) for it in (0, 499, 500, 999, None)] == [0.3, 0.3, 0.01, 0.01, 0.01]
     ramp = replace(cfg, raster_lowpass=0.4, raster_lowpass_final=0.01, raster_lowpass_from=0.2, raster_lowpass_to=0.6)
     assert lowpass_at(ramp, 199) == 0.4 and lowpass_at(ramp, 600) == 0.01
@@ -91,7 +91,7 @@ def test_the_trainer_renders_with_the_scheduled_lowpass(sphere, tmp_path):
     from polgs.config import FitConfig, replace
     from polgs.fit import Trainer, lowpass_at
 
-    base = replace(FitConfig(iterations=100), n_init=300, hull_grid=32, env_resolution=8)
+    base = replace(FitConfig(iterations=100), n_init=300, hull_grid=32, env_resolution=8, raster_lowpass=0.3)
     sched = replace(base, raster_lowpass_final=0.02, raster_lowpass_from=0.2, raster_lowpass_to=0.6)
     tr = Trainer(sphere, tmp_path / "sched", sched, progress=False)
     for it in (0, 40, 60, None):

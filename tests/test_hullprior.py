@@ -1,6 +1,7 @@
 """The silhouette-band prior (objective.lambda_band, polgs/hullprior.py): the band against a brute-force
 distance, the loss against numpy and finite differences, the hull's band normals against the analytic
-sphere's, and a fit with the term that logs it, renders each view's prior once and resumes exactly."""
+sphere's, the prior's own dilation, and a fit with the term that logs it, renders each view's prior once and
+resumes exactly."""
 
 import json
 
@@ -99,7 +100,7 @@ def test_the_hull_prior_on_the_band_is_the_spheres_normal(sphere8, tmp_path):
         tilt_facing.append(angular_error_deg(-d, gt)[sel])  # a surface facing the camera: the blend's bias
     err = np.concatenate(errs)
     # the band's normals are ~60-90° from the view ray; the hull's band normals follow them
-    assert np.mean(err) < 15.0 and np.mean(np.concatenate(tilt_facing)) > 60.0  # 12.3° and 75.5° here
+    assert np.mean(err) < 15.0 and np.mean(np.concatenate(tilt_facing)) > 60.0  # 12.3° and 75.5° here (prior at 0.3 px²)
 
 
 def fit_cfg(**kw):
@@ -114,6 +115,16 @@ def test_without_the_term_no_prior_is_rendered(sphere, tmp_path, render_calls):
     assert len(render_calls) == 4 and all("depth2" in c for c in render_calls)  # the 4 training steps only
     log = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
     assert all("l_band" not in rec for rec in log)
+
+
+@pytest.mark.parametrize("band_lowpass, expected", [(0.3, 0.3), (0.05, 0.05), (None, 0.01)])
+def test_the_prior_renders_with_its_own_dilation(sphere, tmp_path, render_calls, band_lowpass, expected):
+    """objective.band_lowpass px² for the prior's renders (None: the fit's), the fit's own for the steps."""
+    Trainer(sphere, tmp_path / "a", *fit_cfg(iterations=2, raster_lowpass=0.01, band_lowpass=band_lowpass),
+            progress=False).run()
+    prior = [c["lowpass"] for c in render_calls if "depth2" not in c]
+    steps = [c["lowpass"] for c in render_calls if "depth2" in c]
+    assert prior == [expected] * 2 and steps == [0.01] * 2  # 2 steps, each on a new view
 
 
 def test_a_fit_with_the_band_term_logs_it_and_resumes_exactly(sphere, tmp_path, render_calls):

@@ -51,9 +51,9 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     appearance and polarization: the honest baseline (the official-style opacity-0.1 seeds with an
     untrained environment are far weaker and would prove little)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
-    # measured (the default fit of 600 iterations, one thread): hull MAE 6.72°, chamfer_rel 0.0062, PSNR 16.2,
-    # AoP 47.5°; fit MAE 4.38°, chamfer_rel 0.0100, PSNR 28.2, AoP 6.6° (without --lambda-band: 4.79°, 0.0109,
-    # 26.5, 6.9°; 0.0174 with the mesh from the mean depth)
+    # measured (the default fit of 600 iterations, one thread; both at 0.01 px²): hull MAE 6.03°, chamfer_rel
+    # 0.0058, PSNR 16.4, AoP 47.8°; fit MAE 4.85°, chamfer_rel 0.0055, PSNR 28.4, AoP 6.9° (at 0.3 px²: hull
+    # 6.72°, 0.0062; fit 4.38°, 0.0100, and 4.79°, 0.0109 without --lambda-band)
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -61,11 +61,11 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     assert fit["aop_err_deg"] < hull["aop_err_deg"] - 10
 
 
-@pytest.mark.xfail(strict=True, reason="known gap (docs/roundtrip.md): on convex objects the fitted surface's "
-                   "Chamfer distance is worse than the visual hull's (blob 64²: 0.011 vs 0.0062)")
 def test_blob_fit_surface_is_no_worse_than_the_visual_hull(blob_fits):
+    """The trained surface is no farther from the GT than the hull it starts from (docs/roundtrip.md "The fit
+    at 0.01 px², the prior at 0.3"; at 0.3 px² it was, 0.0100 against 0.0062)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
-    assert fit["chamfer_rel"] <= hull["chamfer_rel"]
+    assert fit["chamfer_rel"] <= hull["chamfer_rel"]  # 0.0055 against 0.0058
 
 
 def _flip_s2(src: Path, dst: Path) -> None:
@@ -88,9 +88,9 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_fits):
     normal accuracy. Negative control: on data with s2 negated the AoP cannot be fitted (the error against
     that data stays large), so the AoP bounds test the physics, not the optimizer."""
     pol, nopol, bad = blob_fits["pol"], blob_fits["nopol"], blob_fits["flipped"]
-    # measured (one thread each, roughness on): default MAE 4.38°, AoP 6.6°, flip 0.051; --no-pol 6.81°,
-    # AoP 22.3°, flip 0.208 (without --lambda-band: 4.79°, 6.9°, 0.054 against 9.00°, 23.9°, 0.207); mirrored
-    # data: AoP 37.5° against that data (and MAE 15.7° against the true normals)
+    # measured (one thread each, roughness on): default MAE 4.85°, AoP 6.9°, flip 0.058; --no-pol 7.10°,
+    # AoP 30.8°, flip 0.319 (at 0.3 px²: 4.38°, 6.6°, 0.051 against 6.81°, 22.3°, 0.208); mirrored data: AoP
+    # 36.4° against that data (and MAE 18.9° against the true normals)
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
     assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
     assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0
