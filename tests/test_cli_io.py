@@ -1,4 +1,6 @@
-"""Trustworthy I/O of `polgs` (issue 10), as a user meets it: every case through the CLI in a subprocess.
+"""Trustworthy I/O of `polgs` (issue 10), as a user meets it: every case through the command line, its `main`
+run in this process as a subprocess would run it (tests/cli_runner.py, compared with real subprocesses in
+tests/test_cli_runner.py), or in a subprocess where the case needs a process of its own.
 
 Never mix two datasets or runs (used folders refused, checkpoint and run fingerprints, stale renders),
 one line on stderr for every mistake (exit 2 for options, 1 for input, 130 for Ctrl-C), strict JSON.
@@ -22,13 +24,20 @@ from dataclasses import fields
 from polgs.config import FitConfig
 
 from analytic_scene import make_sphere_dataset
+from cli_runner import run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8",
         "--mesh", "none", "--checkpoint-every", "1", "--log-every", "1", "--quiet"]
 
 
-def polgs(*args, env=None):
+def polgs(*args, env=None, process=False):
+    """`polgs ARGS` -> CompletedProcess: main in this process (tests/cli_runner.py), or with `process` or an
+    `env` a `python -m polgs.cli` subprocess with those variables set."""
+    if not (process or env):
+        from polgs.cli import main
+
+        return run_main(main, args, "polgs", cwd=ROOT)
     e = dict(os.environ, **(env or {}))
     e.pop("POLGS_DEBUG", None)
     return subprocess.run([sys.executable, "-m", "polgs.cli", *map(str, args)], capture_output=True, text=True,

@@ -3,12 +3,11 @@ and cameras, the schedule, the trainer's levels and density budget, a resume acr
 a CLI fit with the option that completes and evaluates."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
+from cli_runner import run_main
 from polgs.camera import Camera, bin_image, intrinsics_from_fov, look_at
 from polgs.coarse import bin_view, level_factor, levels, work_fraction
 from polgs.config import FitConfig, replace
@@ -153,11 +152,12 @@ def test_resume_across_a_level_change_equals_the_uninterrupted_run(sphere, tmp_p
 
 
 def test_cli_fit_with_coarse_to_fine_completes_and_evaluates(sphere_dir, tmp_path):
+    from polgs.cli import main
+
     run = tmp_path / "run"
-    base = [sys.executable, "-m", "polgs.cli", "fit", str(sphere_dir), "-o", str(run), "--n-init", "500",
-            "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8", "--mesh-resolution", "64", "--quiet",
-            "--log-every", "1"]
-    r = subprocess.run(base + ["--iterations", "6", "--coarse-to-fine", "2", "4"], capture_output=True, text=True)
+    base = ["fit", str(sphere_dir), "-o", str(run), "--n-init", "500", "--hull-grid", "32", "--warmup", "1",
+            "--env-resolution", "8", "--mesh-resolution", "64", "--quiet", "--log-every", "1"]
+    r = run_main(main, base + ["--iterations", "6", "--coarse-to-fine", "2", "4"], "polgs")
     assert r.returncode == 0, r.stderr
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [rec["binning"] for rec in log] == [4, 4, 2, 2, 1, 1]  # the step each line logs: iteration - 1
@@ -168,14 +168,12 @@ def test_cli_fit_with_coarse_to_fine_completes_and_evaluates(sphere_dir, tmp_pat
     full = load_dataset(sphere_dir).views[0].camera
     render = read_exr(run / "renders" / "000.exr")  # the outputs are rendered at the dataset's size
     assert all(c.shape[:2] == (full.height, full.width) for c in render.values())
-    r = subprocess.run([sys.executable, "-m", "polgs.cli", "eval", str(run), "--gt", str(sphere_dir),
-                        "--points", "5000"], capture_output=True, text=True)
+    r = run_main(main, ["eval", str(run), "--gt", str(sphere_dir), "--points", "5000"], "polgs")
     assert r.returncode == 0, r.stderr
     m = json.loads((run / "metrics.json").read_text())
     assert 0 <= m["normal_mae_deg"] <= 90 and m["chamfer"] > 0 and len(m["per_view"]) == 4
     # three levels bin the 32² views to 4²: refused before training, one line naming the option
-    r = subprocess.run(base + ["--force", "--iterations", "6", "--coarse-to-fine", "1", "2", "3"],
-                       capture_output=True, text=True)
+    r = run_main(main, base + ["--force", "--iterations", "6", "--coarse-to-fine", "1", "2", "3"], "polgs")
     assert r.returncode == 1 and r.stderr.strip().count("\n") == 0, r.stderr
     assert "--coarse-to-fine" in r.stderr and "4x4" in r.stderr
     assert (run / "metrics.json").is_file()  # refused before --force emptied the old run

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -14,6 +12,7 @@ import pytest
 
 from polgs.dataset import load_dataset
 
+from cli_runner import run_main
 from polsynth_helpers import DIFFUSE_PPLASTIC, sphere_scene
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -21,9 +20,10 @@ SMALL = ("--views", 2, "--width", 16, "--height", 16, "--spp", 1)
 
 
 def polsynth(*args, cwd=None):
-    env = {**os.environ, "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}  # this checkout
-    return subprocess.run([sys.executable, "-m", "polsynth.cli", "render", *map(str, args)], capture_output=True,
-                          text=True, cwd=cwd or ROOT, env=env)
+    """`polsynth render ARGS`, its main run in this process as a subprocess would run it (tests/cli_runner.py)."""
+    from polsynth.cli import main
+
+    return run_main(main, ["render", *args], "polsynth", cwd=cwd or ROOT)
 
 
 def refused(r, *needles, rc=2):

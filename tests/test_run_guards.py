@@ -17,6 +17,7 @@ import pytest
 
 from analytic_scene import make_sphere_dataset
 from polsynth_helpers import DIFFUSE_PPLASTIC, sphere_scene
+from cli_runner import run_main
 from test_cli_io import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,8 +33,12 @@ def cmd(prog: str, *args) -> list[str]:
     return [sys.executable, "-m", f"{prog}.cli", *map(str, args)]
 
 
-def run(prog: str, *args, timeout=300):
-    return subprocess.run(cmd(prog, *args), capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+def run(prog: str, *args, env=None):
+    """`prog ARGS` (polgs or polsynth) with the variables env set, its main run in this process
+    (tests/cli_runner.py); the cases that need a process of their own use `cmd` in a subprocess."""
+    import importlib
+
+    return run_main(importlib.import_module(f"{prog}.cli").main, args, prog, cwd=ROOT, env=env)
 
 
 @pytest.fixture(scope="module")
@@ -223,8 +228,7 @@ MEM = {"POLGS_MEMORY_GIB": "16"}  # the estimates compared against 16 GiB whatev
 
 
 def run_mem(prog, *args, env=MEM):
-    return subprocess.run(cmd(prog, *args), capture_output=True, text=True, cwd=ROOT, env={**ENV, **env},
-                          timeout=300)
+    return run(prog, *args, env=env)
 
 
 @pytest.mark.parametrize("args, needle", [
