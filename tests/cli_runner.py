@@ -18,7 +18,10 @@ import signal
 import subprocess
 import sys
 import traceback
+from pathlib import Path
 from typing import Callable, Sequence
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def run_main(main: Callable[[list[str]], int], args: Sequence, prog: str, cwd=None, env: dict | None = None
@@ -59,3 +62,10 @@ def run_main(main: Callable[[list[str]], int], args: Sequence, prog: str, cwd=No
         if dr.thread_count() != threads:
             dr.set_thread_count(threads)
     return subprocess.CompletedProcess([prog, *argv], 0 if rc is None else rc, out.getvalue(), err.getvalue())
+
+
+def polgs(*args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """`polgs ARGS` run in this process from the repository root (run_main)."""
+    from polgs.cli import main
+
+    return run_main(main, args, "polgs", cwd=ROOT, env=env)

@@ -24,7 +24,7 @@ from dataclasses import fields
 from polgs.config import FitConfig
 
 from analytic_scene import make_sphere_dataset
-from cli_runner import run_main
+from cli_runner import polgs as polgs_here
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8",
@@ -35,9 +35,7 @@ def polgs(*args, env=None, process=False):
     """`polgs ARGS` -> CompletedProcess: main in this process (tests/cli_runner.py), or with `process` or an
     `env` a `python -m polgs.cli` subprocess with those variables set."""
     if not (process or env):
-        from polgs.cli import main
-
-        return run_main(main, args, "polgs", cwd=ROOT)
+        return polgs_here(*args)
     e = dict(os.environ, **(env or {}))
     e.pop("POLGS_DEBUG", None)
     return subprocess.run([sys.executable, "-m", "polgs.cli", *map(str, args)], capture_output=True, text=True,

@@ -142,10 +142,8 @@ def test_clear_errors(tmp_path):
 def test_rmvp3d_npz_layout_is_detected_and_read_through_the_cli(tmp_path):
     """RMVP3D as released: images_stokes/NNNN.npz with S0, S1, S2 (PolGS issue #3), PANDORA's frame."""
     import shutil
-    import subprocess
-    import sys
-    from pathlib import Path
 
+    from cli_runner import polgs
     from polgs.dataset import load_dataset
     from polgs.interop import detect_layout
 
@@ -158,9 +156,7 @@ def test_rmvp3d_npz_layout_is_detected_and_read_through_the_cli(tmp_path):
     for k in range(3):
         shutil.rmtree(out / f"s{k}")
     assert detect_layout(out) == "nersp"
-    root = Path(__file__).resolve().parents[1]
-    r = subprocess.run([sys.executable, "-m", "polgs.cli", "convert", str(out), str(tmp_path / "back"), "--to", "polgs"],
-                       capture_output=True, text=True, cwd=root)
+    r = polgs("convert", out, tmp_path / "back", "--to", "polgs")
     assert r.returncode == 0, r.stderr
     back = load_dataset(tmp_path / "back")
     assert len(back) == len(ds)
@@ -169,6 +165,5 @@ def test_rmvp3d_npz_layout_is_detected_and_read_through_the_cli(tmp_path):
         np.testing.assert_allclose(back.stokes(i)[:3], want[:3], atol=2e-6)
         assert (back.mask(i) == ds.mask(i)).all()
     np.savez(out / "images_stokes" / "0001.npz", S0=np.zeros((12, 16, 3)))  # a damaged file: one line
-    r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", str(out), "-o", str(tmp_path / "run"), "--quiet"],
-                       capture_output=True, text=True, cwd=root)
+    r = polgs("fit", out, "-o", tmp_path / "run", "--quiet")
     assert r.returncode == 1 and r.stderr.count("\n") == 1 and "0001.npz lacks ['S1', 'S2']" in r.stderr, r.stderr

@@ -71,17 +71,14 @@ def test_hdr_truncated_or_corrupt_is_one_error_naming_the_file(tmp_path, width):
 
 def test_convert_of_a_truncated_hdr_is_one_line(tmp_path):
     """CLI level: `polgs convert` of a PANDORA folder whose 02_s0p1.hdr is cut: one error line naming the file."""
-    import subprocess
-    import sys
-    from pathlib import Path
+    from cli_runner import polgs
 
     out = write_pandora(make_dataset(tmp_path / "ds"), tmp_path / "pan", flavor="nersp")
     f = out / "images_stokes" / "02_s0p1.hdr"
     raw = f.read_bytes()
     for cut in (len(raw) // 2, len(raw) - 7):
         f.write_bytes(raw[:cut])
-        r = subprocess.run([sys.executable, "-m", "polgs.cli", "convert", str(out), str(tmp_path / "o"), "--to",
-                            "polgs", "--force"], capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+        r = polgs("convert", out, tmp_path / "o", "--to", "polgs", "--force")
         assert r.returncode == 1 and r.stderr.count("\n") == 1, r.stderr
         assert r.stderr.startswith("polgs convert: error: ") and "02_s0p1.hdr: truncated" in r.stderr, r.stderr
         assert not (tmp_path / "o").exists()  # nothing half-written

@@ -138,11 +138,7 @@ def test_guided_demosaic_lowers_the_aop_error_of_a_noisy_low_dop_scene():
 def test_demosaic_option_on_the_command_line(tmp_path):
     """`polgs convert --demosaic guided` reads a raw folder with that method; --demosaic on another layout is
     a bad option (exit 2); a bad method in raw.json is a bad input (exit 1); each one line."""
-    import os
-    import subprocess
-    import sys
-    from pathlib import Path
-
+    from cli_runner import polgs
     from polgs.dataset import load_dataset
     from polgs.interop.raw import guided_stokes
 
@@ -157,12 +153,6 @@ def test_demosaic_option_on_the_command_line(tmp_path):
     cam = Camera(intrinsics_from_fov(W, H, 40.0), look_at([0, -3.0, 0], [0, 0, 0]), W, H)
     K4[:3, :3] = cam.K
     np.savez(root / "cameras.npz", world_mat_0=K4 @ cam.w2c)
-    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
-
-    def polgs(*args):
-        return subprocess.run([sys.executable, "-m", "polgs.cli", *map(str, args)], capture_output=True, text=True,
-                              env=env)
-
     r = polgs("convert", root, tmp_path / "g", "--to", "polgs", "--demosaic", "guided")
     assert r.returncode == 0, r.stderr
     want = guided_stokes(raw_to_stokes(raw / 4095.0, method="bilinear")[..., 0])
