@@ -14,18 +14,19 @@ ROOT = Path(__file__).resolve().parents[1]
 # instead of one of these running alone at the end. Longest first; the rest keep their collection order.
 LONGEST_FIRST = (  # by a serial run's --durations (the round trips fit several runs at once: they count double)
     "test_roundtrip.py",
-    "test_cli_io.py",
     "test_roundtrip_mono.py",
-    "test_run_guards.py",
-    "test_hostile_data.py",
     "test_suite.py",
-    "test_coarse.py",
     "test_fit.py",
+    "test_run_guards.py",
+    "test_coarse.py",
+    "test_interop_pandora.py",
     "test_bench_profile.py",
     "test_readme_example.py",
-    "test_interop_pandora.py",
-    "test_polsynth_io.py",
+    "test_hostile_data.py",
     "test_densify_budget.py",
+    "test_occlusion.py",
+    "test_cli_runner.py",
+    "test_cli_io.py",
 )
 
 
