@@ -61,6 +61,7 @@ class ObjectiveConfig:
     lambda_opacity_entropy: Hidden[Weight] = 0.0  # entropy of the surfel opacities: measured worse
     band_px: Hidden[Annotated[float, Range(0, 16, lo_open=True)]] = 1.5  # lambda_band's band: px from the edge
     band_lowpass: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = 0.3  # px² the hull prior renders with (None: the fit's)
+    band_sharp_lowpass: Hidden[Annotated[float | None, Range(0, 10, lo_open=True)]] = 0.01  # px² of the prior's gate: a band pixel the hull covers whole at it, agreeing, takes its normal (None: off)
 
 
 @dataclass

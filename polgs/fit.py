@@ -264,8 +264,8 @@ class Trainer:
     def band_prior(self, dv: DeviceView):
         """(weight, normals) of the silhouette-band prior of view dv (polgs.hullprior), or None without
         objective.lambda_band: the hull rendered as this step renders (the level's antialiasing, the dilation
-        mode), with objective.band_lowpass px² (None: the outputs'); the hull is carved again when a resumed
-        fit first needs it."""
+        mode), with objective.band_lowpass px² (None: the outputs') and gated by a render at
+        objective.band_sharp_lowpass px²; the hull is carved again when a resumed fit first needs it."""
         if self.cfg.objective.lambda_band <= 0:
             return None
         if self._hull_prior is None:
@@ -277,7 +277,8 @@ class Trainer:
         lp = self.cfg.objective.band_lowpass
         return self._hull_prior.at(dv, lowpass=lowpass_at(self.cfg, None) if lp is None else lp,
                                    antialiased=self.antialiased_now(),
-                                   dilation=self.cfg.model.raster_dilation)
+                                   dilation=self.cfg.model.raster_dilation,
+                                   sharp_lowpass=self.cfg.objective.band_sharp_lowpass)
 
     def _initial_colors(self, pts: np.ndarray) -> np.ndarray:
         """Mean s0 of the views that see each seed point (inside their masks), else grey."""

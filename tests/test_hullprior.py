@@ -110,6 +110,41 @@ def fit_cfg(**kw):
     return settings(**base)
 
 
+def _unit(n):
+    return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-9)
+
+
+def test_the_sharp_prior_is_taken_where_it_covers_whole_and_agrees(sphere8, tmp_path):
+    """objective.band_sharp_lowpass: every band pixel's prior is the sharp render's normal where that render
+    covers it whole (alpha >= COVERED_ALPHA) and lies within AGREE_DEG of the band_lowpass render's, and the
+    band_lowpass render's elsewhere; on the sphere the gated prior is no worse than either render alone."""
+    from polgs.hullprior import AGREE_DEG, COVERED_ALPHA
+
+    cfg = dict(iterations=0, n_init=4000, hull_grid=64, lambda_band=1.0, threads=1)
+    t = Trainer(sphere8, tmp_path / "run", *settings(band_sharp_lowpass=0.01, **cfg), progress=False)
+    errs = {"gated": [], "blurred": [], "sharp": []}
+    taken = 0
+    for i, dv in enumerate(t.dev):
+        weight, prior = t.band_prior(dv)
+        raster = dict(antialiased=False, dilation=t.cfg.model.raster_dilation)
+        nb, _ = t._hull_prior._normals(dv.camera, {**raster, "lowpass": 0.3})
+        ns, alpha = t._hull_prior._normals(dv.camera, {**raster, "lowpass": 0.01})
+        ub, us = _unit(nb), _unit(ns)
+        take = (alpha >= COVERED_ALPHA) & ((ub * us).sum(-1) >= np.cos(np.radians(AGREE_DEG)))
+        sel = np.asarray(weight) > 0
+        pn = np.stack([np.asarray(prior[k]) for k in range(3)], 1)
+        np.testing.assert_allclose(pn[sel & take], us[sel & take], atol=1e-5)
+        np.testing.assert_allclose(pn[sel & ~take], ub[sel & ~take], atol=1e-5)
+        taken += (sel & take).sum()
+        gt = sphere8.normal(i).reshape(-1, 3)
+        for k, n in (("gated", pn), ("blurred", ub), ("sharp", us)):
+            errs[k].append(angular_error_deg(n, gt)[sel])
+    e = {k: float(np.mean(np.concatenate(v))) for k, v in errs.items()}
+    n_band = sum(len(v) for v in errs["gated"])
+    assert 0.5 * n_band < taken < n_band  # both renders are used
+    assert e["gated"] <= min(e["blurred"], e["sharp"]) + 0.05, e  # 8.84° against 12.28° and 8.89°; 981 of 992 taken
+
+
 def test_without_the_term_no_prior_is_rendered(sphere, tmp_path, render_calls):
     Trainer(sphere, tmp_path / "a", *fit_cfg(lambda_band=0.0, iterations=4), progress=False).run()
     assert len(render_calls) == 4 and all("depth2" in c for c in render_calls)  # the 4 training steps only
@@ -117,14 +152,16 @@ def test_without_the_term_no_prior_is_rendered(sphere, tmp_path, render_calls):
     assert all("l_band" not in rec for rec in log)
 
 
-@pytest.mark.parametrize("band_lowpass, expected", [(0.3, 0.3), (0.05, 0.05), (None, 0.01)])
-def test_the_prior_renders_with_its_own_dilation(sphere, tmp_path, render_calls, band_lowpass, expected):
-    """objective.band_lowpass px² for the prior's renders (None: the fit's), the fit's own for the steps."""
-    Trainer(sphere, tmp_path / "a", *fit_cfg(iterations=2, raster_lowpass=0.01, band_lowpass=band_lowpass),
-            progress=False).run()
+@pytest.mark.parametrize("band_lowpass, sharp, expected", [(0.3, None, [0.3]), (0.05, None, [0.05]),
+                                                           (None, None, [0.01]), (0.3, 0.02, [0.3, 0.02])])
+def test_the_prior_renders_with_its_own_dilation(sphere, tmp_path, render_calls, band_lowpass, sharp, expected):
+    """objective.band_lowpass px² for the prior's renders (None: the fit's), then band_sharp_lowpass's (None:
+    no second render); the fit's own for the steps."""
+    Trainer(sphere, tmp_path / "a", *fit_cfg(iterations=2, raster_lowpass=0.01, band_lowpass=band_lowpass,
+                                             band_sharp_lowpass=sharp), progress=False).run()
     prior = [c["lowpass"] for c in render_calls if "depth2" not in c]
     steps = [c["lowpass"] for c in render_calls if "depth2" in c]
-    assert prior == [expected] * 2 and steps == [0.01] * 2  # 2 steps, each on a new view
+    assert prior == expected * 2 and steps == [0.01] * 2  # 2 steps, each on a new view
 
 
 def test_a_fit_with_the_band_term_logs_it_and_resumes_exactly(sphere, tmp_path, render_calls):
@@ -132,7 +169,7 @@ def test_a_fit_with_the_band_term_logs_it_and_resumes_exactly(sphere, tmp_path, 
     log = [json.loads(line) for line in (tmp_path / "a" / "log.jsonl").read_text().splitlines()]
     assert all(rec["l_band"] > 0 for rec in log)
     prior_renders = [c for c in render_calls if c.get("lowpass") is not None and c.get("depth2") is None]
-    assert len(prior_renders) == len(sphere.views)  # one prior render per view over 8 steps of 4 views
+    assert len(prior_renders) == 2 * len(sphere.views)  # one prior per view (0.3 and 0.01 px²) over 8 steps of 4 views
     b = Trainer(sphere, tmp_path / "b", *fit_cfg(), progress=False).run(until=3)
     r = Trainer(sphere, tmp_path / "b", *fit_cfg(resume=True), progress=False).run()  # carves the hull again
     assert b.iterations_done == 3 and r.iterations_done == 8
@@ -141,3 +178,18 @@ def test_a_fit_with_the_band_term_logs_it_and_resumes_exactly(sphere, tmp_path, 
         for k, v in sa[comp].items():
             if isinstance(v, np.ndarray):
                 assert np.array_equal(v, sr[comp][k]), f"{comp}.{k} differs after the resume"
+
+
+def test_the_band_prior_bench_scores_the_three_ways(sphere8, tmp_path, capsys):
+    """bench/band_prior.py: the three ways' errors on the sphere's band, printed and in its JSON; the gated
+    prior better than the 0.3 px² render alone, which is the worst here (the fit's defaults: 20000 seeds; 14.9°
+    at 0.3 px², 11.5° at 0.01, 12.2° gated)."""
+    from bench_scripts import load
+
+    bench = load("band_prior")
+    assert bench.main([str(sphere8.root), "--json", str(tmp_path / "p.json")]) == 0
+    r = json.loads((tmp_path / "p.json").read_text())[str(sphere8.root)]
+    assert set(r) == set(bench.WAYS) and "gated" in capsys.readouterr().out
+    assert all(0.95 <= w["covered"] <= 1.0 and 0 <= w["over_45"] < 0.05 for w in r.values())
+    assert r["gated"]["mean_deg"] < r["0.3 px²"]["mean_deg"] - 1.0
+    assert r["0.3 px²"]["mean_deg"] > r["0.01 px²"]["mean_deg"] + 2.0

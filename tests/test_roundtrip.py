@@ -52,8 +52,9 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     untrained environment are far weaker and would prove little)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
     # measured (the default fit of 600 iterations, one thread; both at 0.01 px²): hull MAE 6.03°, chamfer_rel
-    # 0.0058, PSNR 16.4, AoP 47.8°; fit MAE 4.85°, chamfer_rel 0.0055, PSNR 28.4, AoP 6.9° (at 0.3 px²: hull
-    # 6.72°, 0.0062; fit 4.38°, 0.0100, and 4.79°, 0.0109 without --lambda-band)
+    # 0.0058, PSNR 16.4, AoP 47.8°; fit MAE 4.54°, chamfer_rel 0.0057, PSNR 28.6, AoP 6.5° (4.85°, 0.0055 with
+    # the band prior at 0.3 px² alone, objective.band_sharp_lowpass none; at 0.3 px²: hull 6.72°, 0.0062;
+    # fit 4.38°, 0.0100, and 4.79°, 0.0109 without --lambda-band)
     assert fit["normal_mae_deg"] < 15.0
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"]
     assert fit["chamfer_rel"] < 0.03
@@ -65,7 +66,7 @@ def test_blob_fit_surface_is_no_worse_than_the_visual_hull(blob_fits):
     """The trained surface is no farther from the GT than the hull it starts from (docs/roundtrip.md "The fit
     at 0.01 px², the prior at 0.3"; at 0.3 px² it was, 0.0100 against 0.0062)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
-    assert fit["chamfer_rel"] <= hull["chamfer_rel"]  # 0.0055 against 0.0058
+    assert fit["chamfer_rel"] <= hull["chamfer_rel"]  # 0.0057 against 0.0058
 
 
 def _flip_s2(src: Path, dst: Path) -> None:
@@ -88,9 +89,10 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_fits):
     normal accuracy. Negative control: on data with s2 negated the AoP cannot be fitted (the error against
     that data stays large), so the AoP bounds test the physics, not the optimizer."""
     pol, nopol, bad = blob_fits["pol"], blob_fits["nopol"], blob_fits["flipped"]
-    # measured (one thread each, roughness on): default MAE 4.85°, AoP 6.9°, flip 0.058; --no-pol 7.10°,
-    # AoP 30.8°, flip 0.319 (at 0.3 px²: 4.38°, 6.6°, 0.051 against 6.81°, 22.3°, 0.208); mirrored data: AoP
-    # 36.4° against that data (and MAE 18.9° against the true normals)
+    # measured (one thread each, roughness on): default MAE 4.54°, AoP 6.5°, flip 0.053; --no-pol 6.31°,
+    # AoP 26.7°, flip 0.271 (band prior at 0.3 px² alone: 4.85°, 6.9°, 0.058 against 7.10°, 30.8°, 0.319; at
+    # 0.3 px²: 4.38°, 6.6°, 0.051 against 6.81°, 22.3°, 0.208); mirrored data: AoP 36.7° against that data
+    # (and MAE 17.9° against the true normals)
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
     assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
     assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0
