@@ -72,7 +72,9 @@ def test_contribution_is_the_largest_over_the_views():
     back = Camera(cam.K, look_at(np.array([0.0, 0.0, -3.0]), np.zeros(3), up=(0, 1, 0)), 48, 48)
     one, other = view_weights(cam, s, 0.3), view_weights(back, s, 0.3)
     assert one[0] > 1.5 * one[1] and other[1] > 1.5 * other[0]  # each disc is the front one from one side
-    np.testing.assert_allclose(contribution([cam, back], s, 0.3), np.maximum(one, other))
+    # rtol: the weights are float32 gradients summed by the backward's atomic adds, whose order differs
+    # between calls on more than one Dr.Jit thread (seen: 2.6e-7 relative, under load)
+    np.testing.assert_allclose(contribution([cam, back], s, 0.3), np.maximum(one, other), rtol=1e-5)
 
 
 def test_density_control_prunes_by_weight_at_the_end_of_densification():
