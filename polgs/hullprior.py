@@ -55,9 +55,9 @@ class HullPrior:
 
     def at(self, dv, sharp_lowpass: float | None = None, **raster):
         """sharp_lowpass (px²): the hull is rendered a second time with this dilation, and the band pixels
-        it covers whole (alpha >= COVERED_ALPHA) take that render's normal (docs/method.md "The silhouette
-        band": a sharp render is the better normal where it covers, and a partly covered outer ring is
-        the worse one) and agree within AGREE_DEG with the first render."""
+        that render covers whole (alpha >= COVERED_ALPHA) with a normal within AGREE_DEG of the first
+        render's take its normal (docs/method.md "The silhouette band": a sharp render is the better normal
+        where it covers, and a partly covered outer ring is the worse one)."""
         hit = self._cache.get(id(dv))
         if hit is None:
             hit = self._cache[id(dv)] = (dv, *self._render(dv, raster, sharp_lowpass))
