@@ -64,8 +64,13 @@ def run_main(main: Callable[[list[str]], int], args: Sequence, prog: str, cwd=No
     return subprocess.CompletedProcess([prog, *argv], 0 if rc is None else rc, out.getvalue(), err.getvalue())
 
 
-def polgs(*args, env: dict | None = None) -> subprocess.CompletedProcess:
-    """`polgs ARGS` run in this process from the repository root (run_main)."""
-    from polgs.cli import main
+def command(prog: str, *args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """`PROG ARGS` (polgs or polsynth: PROG.cli's main) run in this process from the repository root (run_main)."""
+    import importlib
 
-    return run_main(main, args, "polgs", cwd=ROOT, env=env)
+    return run_main(importlib.import_module(f"{prog}.cli").main, args, prog, cwd=ROOT, env=env)
+
+
+def polgs(*args, env: dict | None = None) -> subprocess.CompletedProcess:
+    """`polgs ARGS` run in this process (command)."""
+    return command("polgs", *args, env=env)

@@ -16,7 +16,7 @@ import drjit as dr
 import pytest
 
 from analytic_scene import make_sphere_dataset
-from cli_runner import run_main
+from cli_runner import command, run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup", "1", "--env-resolution", "8",
@@ -24,14 +24,12 @@ TINY = ["--iterations", "2", "--n-init", "500", "--hull-grid", "32", "--warmup",
 
 
 def both(prog: str, *args, env=None) -> tuple[subprocess.CompletedProcess, subprocess.CompletedProcess]:
-    import importlib
-
     e = {**os.environ, **(env or {})}
     for k in ("POLGS_DEBUG", "POLSYNTH_DEBUG"):
         e.pop(k, None)
     sub = subprocess.run([sys.executable, "-m", f"{prog}.cli", *map(str, args)], capture_output=True, text=True,
                          cwd=ROOT, env=e)
-    here = run_main(importlib.import_module(f"{prog}.cli").main, args, prog, cwd=ROOT, env=env)
+    here = command(prog, *args, env=env)
     return sub, here
 
 

@@ -17,7 +17,7 @@ import pytest
 
 from analytic_scene import make_sphere_dataset
 from polsynth_helpers import DIFFUSE_PPLASTIC, sphere_scene
-from cli_runner import run_main
+from cli_runner import command
 from test_cli_io import one_line_error
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -36,9 +36,7 @@ def cmd(prog: str, *args) -> list[str]:
 def run(prog: str, *args, env=None):
     """`prog ARGS` (polgs or polsynth) with the variables env set, its main run in this process
     (tests/cli_runner.py); the cases that need a process of their own use `cmd` in a subprocess."""
-    import importlib
-
-    return run_main(importlib.import_module(f"{prog}.cli").main, args, prog, cwd=ROOT, env=env)
+    return command(prog, *args, env=env)
 
 
 @pytest.fixture(scope="module")
