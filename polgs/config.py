@@ -11,7 +11,7 @@ and experiments measured worse, listed in docs/method.md ("Configuration and hid
 
 Where the official PolGS code and the paper differ, the default follows the code (it produced the
 published numbers) and the paper's value is named in docs/method.md. The polarimetric model departs from
-both where it measured better (lobe, roughness, pol_loss, lambda_aop, detach_pol_colors: docs/method.md and
+both where it measured better (lobe, roughness, pol_loss, lambda_pol, lambda_aop, detach_pol_colors: docs/method.md and
 docs/roundtrip.md); `PRESETS["official"]` restores the official code's choices.
 """
 
@@ -42,7 +42,7 @@ class ObjectiveConfig:
     """The loss terms and their schedule (docs/method.md, "Losses and schedule")."""
 
     use_pol: Annotated[bool, arg(name="pol")] = True  # supervise s1, s2 (--no-pol: the ablation)
-    lambda_pol: Weight = 0.1  # L_pol weight (paper 1.0)
+    lambda_pol: Weight = 0.3  # L_pol weight (official 0.1, paper 1)
     pol_loss: Annotated[Literal["l1", "normalized"], arg(metavar="NAME")] = "normalized"  # l1 (official) or /GT s0
     lambda_aop: Weight = 0.5  # AoP azimuth loss weight (0: off)
     lambda_dssim: Annotated[float, Range(0, 1)] = 0.2  # L_rgb = (1-λ) L1 + λ DSSIM
@@ -248,7 +248,7 @@ PRESETS: dict[str, dict] = {
     # the ablation loop: 128² images, 24 views, a few minutes a fit on 2 cores
     "fast": {"iterations": 3000},
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
-    "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1",
+    "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1", "lambda_pol": 0.1,
                  "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
                  "mesh_depth": "mean", "raster_lowpass": 0.3},
 }

@@ -76,7 +76,7 @@ def data(tmp_path_factory):
 @pytest.fixture(scope="module")
 def run_a(data):
     """A finished 2-iteration fit of A (copy it before changing it)."""
-    r = polgs("fit", data / "A", "-o", data / "run_a", *TINY, "--lambda-pol", "0.3")
+    r = polgs("fit", data / "A", "-o", data / "run_a", *TINY, "--lambda-pol", "0.5")
     assert r.returncode == 0, r.stderr
     assert r.stdout == "" and "polgs fit: done" in r.stderr  # status on stderr
     return data / "run_a"
@@ -139,7 +139,7 @@ def test_resume_uses_the_checkpoint_config_and_log_has_no_repeats(data, run_a, t
     assert r.returncode == 0, r.stderr
     assert not debris.exists()
     cfg = strict_json(run / "config.json")
-    assert cfg["objective"]["lambda_pol"] == 0.3 and cfg["model"]["n_init"] == 500
+    assert cfg["objective"]["lambda_pol"] == 0.5 and cfg["model"]["n_init"] == 500
     assert cfg["outputs"]["mesh"] == "none" and cfg["iterations"] == 4 and cfg["objective"]["lambda_curv"] == 0.004
     assert set(cfg) == {f.name for f in fields(FitConfig)}  # the model config only: no run settings
     its = [json.loads(ln)["iteration"] for ln in (run / "log.jsonl").read_text().splitlines()]

@@ -43,7 +43,7 @@ def test_terms_sum_to_the_total_and_follow_the_schedule(sphere, tmp_path, restor
     ref = ref_losses.mask_loss(m(r.raster.alpha.array, shape=(H, W, 1)), m(dv.mask.array, shape=(H, W, 1)))
     assert _f(terms["mask"]) == pytest.approx(tr.cfg.objective.lambda_mask * _f(ref), rel=1e-5, abs=1e-9)
     # weights: a term scales with its weight, and weight 0 leaves it out
-    cfg2, _ = _cfg(lambda_pol=0.2, lambda_curv=0.0)
+    cfg2, _ = _cfg(lambda_pol=2 * tr.cfg.objective.lambda_pol, lambda_curv=0.0)
     with dr.suspend_grad():
         _, t2 = Lo.objective(cfg2, 5, r, dv, tr.aop_targets[0])
     assert "curvature" not in t2
