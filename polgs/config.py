@@ -53,7 +53,7 @@ class ObjectiveConfig:
     warmup: Iterations = 1000  # iterations before L_pol and the lobe
     coarse_to_fine: Annotated[tuple[int, ...], Increasing(1, MAX_ITERATIONS, MAX_LEVELS), arg(metavar="ITER")] = ()  # images ×2 at each (k of them: from 1/2^k)
     lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
-    lambda_opacity: Hidden[Weight] = 0.01  # opacities pushed to 0 or 1 (official 0.01)
+    lambda_opacity: Hidden[Weight] = 0.0  # the official regularizer pushing opacities to 0 or 1 (official 0.01): measured worse
     aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces
     aop_dop_min: Hidden[Annotated[float, Range(0, 1)]] = 0.02  # GT DoP below this: no AoP supervision
     lambda_distortion: Hidden[Weight] = 0.0  # 2DGS depth distortion (px²): measured worse
@@ -249,6 +249,7 @@ PRESETS: dict[str, dict] = {
     "fast": {"iterations": 3000},
     # the official PolGS code's model and schedule (512², 15k iterations on a GPU)
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1", "lambda_pol": 0.1,
+                 "lambda_opacity": 0.01,
                  "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
                  "mesh_depth": "mean", "raster_lowpass": 0.3},
 }

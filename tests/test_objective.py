@@ -17,6 +17,7 @@ from polgs.fit import Trainer
 def _cfg(**kw):
     base = dict(iterations=8, n_init=500, hull_grid=32, warmup=2, env_resolution=8, log_every=1,
                 checkpoint_every=100, mesh="none", threads=1,
+                lambda_opacity=0.01,  # the official opacity regularizer (off by default): every term on here
                 densify=DensifyConfig(start=2, stop=8, interval=1, grad_threshold=0.0, opacity_reset_every=6,
                                          budget_per_pixel=0.0))
     base.update(kw)
