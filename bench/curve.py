@@ -10,7 +10,7 @@ the last folder is the uninterrupted fit's (tests/test_bench_curve.py checks it 
 stop is the same run, not a shorter schedule (`--iterations N` rescales the schedule: the learning-rate
 decay, densification's end, docs/roundtrip.md "Half the schedule"). With --gt each folder is evaluated and
 one row per stop is printed: normal MAE, Chamfer, AoP error and flips, the front depth's median bias.
-`train_s` in OUT/itNNNNN/fit_summary.json is the training time up to the stop, without the outputs.
+`train_seconds` in OUT/itNNNNN/fit_summary.json is the training time up to the stop, without the outputs.
 """
 
 from __future__ import annotations
@@ -35,15 +35,13 @@ def run_curve(dataset: Path, out: Path, at: list[int], fit_args: list[str], forc
               log=print) -> list[Path]:
     """Train once with `polgs fit DATASET -o OUT fit_args`' config, writing a run folder at each iteration of
     `at` (increasing; the last the config's iterations). Returns the folders."""
-    from polgs.api import open_dataset
+    from polgs.api import begin_run_folder, finish_run_folder, open_dataset
+    from polgs.atomic import write_json_atomic
     from polgs.cli import _parse
     from polgs.commandline import UsageError
-    from polgs.atomic import write_json_atomic
     from polgs.fit import Trainer
     from polgs.folderlock import held
-    from polgs.outputs import write_outputs
     from polgs.runfolder import prepare_output
-    from polgs.runrecord import render_hashes, write_run_record
 
     args = _parse("fit", [str(dataset), "-o", str(out), *fit_args])
     cfg, run = args.config, args.run
@@ -64,10 +62,8 @@ def run_curve(dataset: Path, out: Path, at: list[int], fit_args: list[str], forc
             t_train += time.perf_counter() - t0
             d = stop_folder(out, it)
             d.mkdir()
-            write_run_record(d, trainer.dataset_fp)
-            write_json_atomic(d / "config.json", cfg.to_json())
-            info = write_outputs(trainer, d, log=log)
-            write_run_record(d, trainer.dataset_fp, render_hashes(d, [v.name for v in trainer.views]))
+            begin_run_folder(d, trainer)
+            info = finish_run_folder(d, trainer, log)
             info.update({"train_seconds": t_train, "iterations": it})
             write_json_atomic(d / "fit_summary.json", info)
             log(f"iteration {it}: {info['surfels']} surfels, {t_train:.0f} s of training; outputs in {d}")

@@ -164,9 +164,7 @@ def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, 
                 log) -> Run:
     from .checkpoint import trim_log
     from .runfolder import prepare_output
-    from .runrecord import render_hashes, write_run_record
     from .fit import Trainer
-    from .outputs import write_outputs
 
     resume = run.resume
     if not resume:
@@ -177,16 +175,14 @@ def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, 
     if resume:  # the Trainer refused another dataset's checkpoint before anything here changed
         trim_log(out / "log.jsonl", int(trainer.start_it))
         clean_stale_parts(out)  # temporary files of the killed run (one fit writes a run folder)
-    write_run_record(out, trainer.dataset_fp)
-    write_json_atomic(out / "config.json", cfg.to_json())
+    begin_run_folder(out, trainer)
     log(f"{len(trainer.views)} views {trainer.views[0].camera.width}x"
         f"{trainer.views[0].camera.height}, {trainer.model.n} surfels "
         f"{f'from the checkpoint (iteration {trainer.start_it})' if resume else 'from the visual hull'}, "
         f"Dr.Jit backend {trainer.backend}")
     trainer.run()
     t_train = time.perf_counter() - t0
-    info = write_outputs(trainer, out, log=log)
-    write_run_record(out, trainer.dataset_fp, render_hashes(out, [v.name for v in trainer.views]))
+    info = finish_run_folder(out, trainer, log)
     import resource
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
@@ -194,6 +190,25 @@ def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, 
     write_json_atomic(out / "fit_summary.json", info)
     log(f"done in {t_train:.0f} s; {info['surfels']} surfels; outputs in {out}")
     return Run(out, cfg, info)
+
+
+def begin_run_folder(out: Path, trainer) -> None:
+    """What a run folder holds before training: its run record (the dataset's fingerprint) and config.json."""
+    from .runrecord import write_run_record
+
+    write_run_record(out, trainer.dataset_fp)
+    write_json_atomic(out / "config.json", trainer.cfg.to_json())
+
+
+def finish_run_folder(out: Path, trainer, log) -> dict:
+    """The outputs of `trainer` as it stands (renders, environment, mesh, surfels: polgs.outputs) and the run
+    record with the renders' hashes; returns write_outputs' summary (fit_summary.json is the caller's)."""
+    from .outputs import write_outputs
+    from .runrecord import render_hashes, write_run_record
+
+    info = write_outputs(trainer, out, log=log)
+    write_run_record(out, trainer.dataset_fp, render_hashes(out, [v.name for v in trainer.views]))
+    return info
 
 
 def evaluate(run: Run | str | os.PathLike, gt, *, points: int = 100_000, verify: bool = True) -> Metrics:
