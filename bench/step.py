@@ -3,7 +3,7 @@
     python bench/step.py DATASET                         # 20k and 100k surfels, 20 timed steps each
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
     python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
-    python bench/step.py DATASET --occlusion [hit]        # each count also with --occlusion, and the ratio
+    python bench/step.py DATASET --occlusion [hit]        # each count without and with --occlusion, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -30,6 +30,7 @@ import os
 import sys
 import time
 from collections import defaultdict
+from pathlib import Path
 
 import numpy as np
 
@@ -112,26 +113,31 @@ def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
     return it0
 
 
-def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, **cfg_kw):
-    """(trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
-    cfg_kw: config fields by flat name (polgs.config.replace), e.g. occlusion=True."""
-    tr = make_trainer(dataset_dir, n, out_dir, **cfg_kw)
-    it0 = start_iteration(tr, steps, max(warmup_steps, 2 * len(tr.dev)), checkpoint)
-    S = StageTimer()
-    real = []
+def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
+    """Per config variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}):
+    (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
+    The variants' trainers are built side by side and their steps alternate (round robin), so a drift of
+    the machine's speed hits each of them alike and their ratio is a paired one."""
+    trs = [make_trainer(dataset_dir, n, Path(out_dir) / f"v{j}", **kw) for j, kw in enumerate(variants)]
+    warm = max(warmup_steps, 2 * max(len(tr.dev) for tr in trs))
+    it0 = [start_iteration(tr, steps, warm, checkpoint) for tr in trs]
+    S = [StageTimer() for _ in trs]
+    real = [[] for _ in trs]
     history = dr.flag(dr.JitFlag.KernelHistory)
     dr.set_flag(dr.JitFlag.KernelHistory, True)
     try:
         # warm-up: every view once in each mode (crops differ per view, so shapes do)
-        for k in range(max(warmup_steps, 2 * len(tr.dev))):
-            real_step(tr, it0 + k)
-            timed_step(tr, it0 + k, StageTimer())
-        for k in range(steps):
-            real.append(real_step(tr, it0 + k))
-            timed_step(tr, it0 + k, S)
+        for k in range(warm):
+            for tr, i0 in zip(trs, it0):
+                real_step(tr, i0 + k)
+                timed_step(tr, i0 + k, StageTimer())
+        for k in range(warm, warm + steps):
+            for j, (tr, i0) in enumerate(zip(trs, it0)):
+                real[j].append(real_step(tr, i0 + k))
+                timed_step(tr, i0 + k, S[j])
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, history)
-    return tr, S, np.array(real)
+    return [(tr, s, np.array(r)) for tr, s, r in zip(trs, S, real)]
 
 
 def main() -> None:
@@ -145,9 +151,9 @@ def main() -> None:
     ap.add_argument("--checkpoint", default=None, help="a fit's checkpoint.npz of this dataset (default config): "
                     "profile its trained surfels instead of --surfels seeds")
     ap.add_argument("--occlusion", nargs="?", const="learned", choices=("learned", "hit"), default=None,
-                    help="profile each count twice, the default and --occlusion with model.occlusion_indirect "
-                    "learned (the default) or hit (its grid is built in the first warm-up step; the rebuild "
-                    "every model.occlusion_every iterations is timed on its own)")
+                    help="profile each count twice, steps alternating: without and with --occlusion, "
+                    "model.occlusion_indirect learned (the default) or hit (its grid is built in the first warm-up "
+                    "step; the rebuild every model.occlusion_every iterations is timed on its own)")
     args = ap.parse_args()
     if not os.path.isdir(args.dataset):
         sys.exit(f"bench/step.py: no dataset directory at {args.dataset}")
@@ -163,26 +169,27 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
           f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
-    variants = [{}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion else [{}]
+    variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
+                else [{}])
     for n in counts:
-        real_ms = []
-        for kw in variants:
-            tr, real = report(args, n, kw)
-            real_ms.append(float(np.median(real[:, 0])))
+        runs = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, variants)
+        for kw, (tr, S, real) in zip(variants, runs):
+            report(args, tr, S, real, kw)
         if args.occlusion:
+            (_, _, r0), (tr, _, r1) = runs
+            ratio = np.median(r1[:, 0] / r0[:, 0])  # steps k of the two ran back to back
             t0 = time.perf_counter()
             tr._build_tracer()
-            print(f"\n--occlusion / default, real step: {real_ms[1] / real_ms[0]:.3f} ({real_ms[1]:.1f} / "
-                  f"{real_ms[0]:.1f} ms); one grid rebuild {1e3 * (time.perf_counter() - t0):.1f} ms "
+            print(f"\n--occlusion / no occlusion, real step: {ratio:.3f} paired ({np.median(r1[:, 0]):.1f} / "
+                  f"{np.median(r0[:, 0]):.1f} ms, medians); one grid rebuild {1e3 * (time.perf_counter() - t0):.1f} ms "
                   f"(every {tr.cfg.model.occlusion_every} iterations)")
     print(f"\nload_avg at end={os.getloadavg()[0]:.2f}. kernel ms = sum of Dr.Jit's per-kernel execution_time; "
           "other = wall - kernel\n(Python, tracing, scheduling, host syncs); compiles = kernel-cache misses "
           "after the warm-up (max over steps).")
 
 
-def report(args, n: int, cfg_kw: dict):
-    """Profile one count (and config variant) and print its table; (trainer, real steps)."""
-    tr, S, real = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, **cfg_kw)
+def report(args, tr, S: StageTimer, real, cfg_kw: dict) -> None:
+    """Print the table of one count and config variant (`profile`'s trainer, stage timer and real steps)."""
     v = tr.views[0].camera
     what = " ".join(f"{k}={v_}" for k, v_ in cfg_kw.items()) or "default config"
     print(f"\nN={tr.model.n} surfels, {len(tr.views)} views of {v.width}x{v.height}, {args.steps} steps, {what} "
@@ -198,7 +205,6 @@ def report(args, n: int, cfg_kw: dict):
     med = np.median(real, 0)
     print(f"{'real Trainer.step (median)':<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} "
           f"{real[:, 3].max():8.0f}")
-    return tr, real
 
 
 if __name__ == "__main__":

@@ -32,8 +32,8 @@ def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
     bs = load("step")
     fit = Trainer(load_dataset(sphere), tmp_path / "fit", replace(FitConfig(iterations=3), n_init=300, hull_grid=32),
                   progress=False).run()
-    tr, S, real = bs.profile(sphere, 1000, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
-                             checkpoint=tmp_path / "fit" / "checkpoint.npz")
+    [(tr, S, real)] = bs.profile(sphere, 1000, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
+                                 checkpoint=tmp_path / "fit" / "checkpoint.npz")
     assert tr.model.n == fit.model.n != 1000 and len(real) == 2 and tr.timing is None
     np.testing.assert_array_equal(tr.densifier.state.count.shape, (fit.model.n,))
     assert S.order == list(STAGES) and all(len(S.rec[n]) == 2 for n in STAGES)
@@ -44,11 +44,11 @@ def test_profile_of_a_checkpoint_uses_its_trained_surfels(sphere, tmp_path):
 
 
 def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
-    """--occlusion: each count twice, the default and --occlusion, and their ratio (the grid is built in the
-    first step past the warm-up, so the timed steps trace it)."""
+    """--occlusion: each count twice, without and with --occlusion, steps alternating, and their paired ratio
+    (the grid is built in the first step past the warm-up, so the timed steps trace it)."""
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
                         "--steps", "1", "--warmup-steps", "1", "--occlusion", "--out", str(tmp_path / "q")],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
-    assert "default config" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
-    assert "--occlusion / default, real step:" in r.stdout and "one grid rebuild" in r.stdout
+    assert "occlusion=False (medians" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
+    assert "--occlusion / no occlusion, real step:" in r.stdout and "paired" in r.stdout and "one grid rebuild" in r.stdout
