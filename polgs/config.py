@@ -82,7 +82,7 @@ class ModelConfig:
     raster_dilation: Hidden[Literal["add", "area"]] = "add"  # area: only what lifts det Σ to raster_lowpass² (polgs.raster._project.area_dilation)
     coarse_antialiased: Hidden[bool] = False  # with --coarse-to-fine, the coarse levels render as raster_antialiased
     raster_antialiased: Hidden[bool] = False  # opacity × sqrt(det Σ / det(Σ + lowpass I)) (Mip-Splatting): measured worse
-    occlusion: Annotated[bool, FlagCreatePairsOff] = False  # mirror rays see the surfels
+    occlusion: bool = True  # mirror rays see the surfels
     occlusion_grid: Hidden[Annotated[int, Range(8, 1024)]] = 64  # occupancy voxels per side (--occlusion)
     occlusion_every: Hidden[Annotated[int, Range(1, MAX_ITERATIONS)]] = 100  # iterations between grid rebuilds
     occlusion_indirect: Hidden[Literal["learned", "hit"]] = "learned"  # blocked rays: per-surfel radiance, or the hit's colour
@@ -251,7 +251,7 @@ PRESETS: dict[str, dict] = {
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1", "lambda_pol": 0.1,
                  "lambda_opacity": 0.01,
                  "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
-                 "mesh_depth": "mean", "raster_lowpass": 0.3},
+                 "mesh_depth": "mean", "raster_lowpass": 0.3, "occlusion": False},
 }
 
 

@@ -16,7 +16,7 @@ from polgs.checkpoint import CheckpointError
 from polgs.densify import DensifyConfig
 from polgs.fit import Trainer, TrainingInterrupted
 
-COMPONENTS = ("model", "env", "opt", "dens", "views")
+COMPONENTS = ("model", "env", "opt", "dens", "views")  # and, past the warm-up, "occlusion" (its grid)
 
 
 def cfg(**kw):
@@ -30,9 +30,10 @@ def cfg(**kw):
 
 
 def assert_same_state(a: dict, b: dict, where: str) -> None:
-    """Every component's state equal, bit for bit (arrays) or exactly (counts, rng states, view order)."""
-    assert set(a) == set(b) == set(COMPONENTS), where
-    for comp in COMPONENTS:
+    """Every component's state equal, bit for bit (arrays) or exactly (counts, rng states, view order); the
+    occlusion grid (--occlusion, the default) where it was built."""
+    assert set(a) == set(b) and set(COMPONENTS) <= set(a) <= {*COMPONENTS, "occlusion"}, where
+    for comp in sorted(a):
         assert a[comp].keys() == b[comp].keys(), (where, comp)
         for k, va in a[comp].items():
             vb = b[comp][k]
@@ -55,6 +56,7 @@ def test_resume_equals_the_uninterrupted_run_in_every_component(sphere, tmp_path
     assert want[10]["model"]["means"].shape[0] != want[7]["model"]["means"].shape[0]
     assert np.any(want[5]["dens"]["count"] > 0)  # interrupted with the accumulators half full
     assert want[5]["dens"]["rng"] != want[10]["dens"]["rng"]  # the splits drew from it
+    assert "occlusion" in want[5]  # the default --occlusion's grid, built at the warm-up's end: resumed too
 
     b = Trainer(sphere, tmp_path / "b", *cfg(), progress=False).run(until=5)
     carved, real = [], fit_mod.hull_points
