@@ -128,10 +128,16 @@ def shade_pixels(cfg: FitConfig, env, eta: float, dv: DeviceView, features, alph
     return sh, roughness
 
 
+def occlusion_on(cfg: FitConfig) -> bool:
+    """Whether the specular lobe traces its mirror rays through the surfels (--occlusion, the default): not
+    with `--lobe diffuse`, which has no specular lobe (the hull baseline), so no grid and no channels there."""
+    return cfg.model.occlusion and cfg.model.lobe != "diffuse"
+
+
 def learned_indirect(cfg: FitConfig) -> bool:
     """Whether blocked mirror rays see a learned per-surfel radiance (--occlusion with
     model.occlusion_indirect "learned": three more feature channels), not the grid's colours."""
-    return cfg.model.occlusion and cfg.model.occlusion_indirect == "learned"
+    return occlusion_on(cfg) and cfg.model.occlusion_indirect == "learned"
 
 
 def occluded_specular(tracer, dv: DeviceView, L_env, indirect, alpha, depth, n_hat):
@@ -370,7 +376,7 @@ class Trainer:
         at the end of the warm-up and every model.occlusion_every iterations after it; checkpoints keep
         it, so a resumed fit traces the same grid."""
         c = self.cfg.model
-        if not c.occlusion:
+        if not occlusion_on(self.cfg):
             return None
         if it is None:  # after training: the final surfels' grid, built once
             if self._final_tracer is None:
@@ -492,7 +498,7 @@ class Trainer:
                              f"the model {self.model.n}")
         self.sampler.load_state_dict(states["views"])
         self.tracer = None
-        if self.cfg.model.occlusion and "occlusion" in states:
+        if occlusion_on(self.cfg) and "occlusion" in states:
             st = states["occlusion"]
             self.tracer, self.tracer_it = GridTracer(OccupancyGrid.from_state(st)), int(st["built_at"])
 

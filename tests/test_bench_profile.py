@@ -51,4 +51,5 @@ def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "occlusion=False (medians" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
-    assert "--occlusion / no occlusion, real step:" in r.stdout and "paired" in r.stdout and "one grid rebuild" in r.stdout
+    assert "--occlusion / no occlusion, real step:" in r.stdout and "paired" in r.stdout
+    assert "one grid rebuild" in r.stdout

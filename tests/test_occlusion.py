@@ -220,6 +220,21 @@ def test_a_resumed_fit_traces_the_same_grid(sphere, tmp_path, restore_threads):
             assert np.array_equal(np.asarray(v), np.asarray(sr[comp][key])), f"{comp}.{key}"
 
 
+def test_no_grid_and_no_channels_without_a_specular_lobe(sphere, tmp_path, restore_threads):
+    """--lobe diffuse (the hull baseline) has no mirror rays: --occlusion, on by default, builds no grid there
+    and renders no indirect channels, and the fit is the one with --no-occlusion."""
+    from polgs.fit import surfel_features
+
+    d = Trainer(sphere, tmp_path / "d", *_cfg(lobe="diffuse"), progress=False)
+    assert d.cfg.model.occlusion and d.occlusion_tracer(None) is None and d.occlusion_tracer(3) is None
+    act = d.model.activated()
+    assert surfel_features(act, True, None).shape[1] == d.rasterize_view(d.dev[0], 3)[1].features.shape[2]
+    d.run()
+    n = Trainer(sphere, tmp_path / "n", *_cfg(lobe="diffuse", occlusion=False), progress=False).run()
+    assert d.tracer is None and "occlusion" not in d.state_dict()
+    assert np.array_equal(d.model.to_host()["means"], n.model.to_host()["means"])
+
+
 @pytest.mark.parametrize("bad", [{"occlusion_grid": 4}, {"occlusion_every": 0}, {"lr_indirect": -1.0}])
 def test_bad_occlusion_settings_are_refused(bad):
     from polgs.config import validate

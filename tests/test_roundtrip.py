@@ -52,9 +52,9 @@ def test_blob_round_trip_beats_the_visual_hull(blob_fits):
     untrained environment are far weaker and would prove little)."""
     hull, fit = blob_fits["hull"], blob_fits["pol"]
     # measured (the default fit of 600 iterations, one thread; both at 0.01 px²): hull MAE 6.03°, chamfer_rel
-    # 0.0058, PSNR 16.4, AoP 47.8°; fit MAE 3.66°, chamfer_rel 0.0056, PSNR 28.6, AoP 4.1° (3.68°, 0.0057, 28.3 without
-    # --occlusion; 4.28°, 4.8° with the
-    # opacity regularizer, objective.lambda_opacity 0.01; 4.54°, 6.5° with it at --lambda-pol 0.1; 4.85°, 0.0055 with
+    # 0.0058, PSNR 16.4, AoP 47.8°; fit MAE 3.66°, chamfer_rel 0.0056, PSNR 28.6, AoP 4.1° (3.68°, 0.0057, 28.3
+    # without --occlusion; 4.28°, 4.8° with the opacity regularizer, objective.lambda_opacity 0.01; 4.54°, 6.5°
+    # with it at --lambda-pol 0.1; 4.85°, 0.0055 with
     # the band prior at 0.3 px² alone, objective.band_sharp_lowpass none; at 0.3 px²: hull 6.72°, 0.0062;
     # fit 4.38°, 0.0100, and 4.79°, 0.0109 without --lambda-band)
     assert fit["normal_mae_deg"] < 15.0
@@ -92,11 +92,11 @@ def test_polarization_pays_and_a_mirrored_aop_is_caught(blob_fits):
     that data stays large), so the AoP bounds test the physics, not the optimizer."""
     pol, nopol, bad = blob_fits["pol"], blob_fits["nopol"], blob_fits["flipped"]
     # measured (one thread each, roughness and occlusion on): default MAE 3.66°, AoP 4.1°, flip 0.026; --no-pol
-    # 5.65°, AoP 22.2°, flip 0.216; mirrored data: AoP 28.3° against that data, MAE 16.1° (without occlusion: 3.68°,
-    # 4.1°, 0.026 against 5.72°, 22.6°, 0.220; mirrored 29.5°, 15.9°; with the opacity regularizer: 4.28°, 4.8°, 0.033 against 6.31°, 26.7°, 0.271; and --lambda-pol
-    # 0.1: 4.54°, 6.5°, 0.053; band prior at 0.3 px² alone: 4.85°, 6.9°, 0.058
-    # against 7.10°, 30.8°, 0.319; at 0.3 px²: 4.38°, 6.6°, 0.051 against 6.81°, 22.3°, 0.208); mirrored data
-    # with the opacity regularizer: 31.6°, 18.0°; with it at --lambda-pol 0.1: 36.7°, 17.9°
+    # 5.65°, AoP 22.2°, flip 0.216; mirrored data: AoP 28.3° against that data, MAE 16.1° (without occlusion:
+    # 3.68°, 4.1°, 0.026 against 5.72°, 22.6°, 0.220; mirrored 29.5°, 15.9°; with the opacity regularizer: 4.28°,
+    # 4.8°, 0.033 against 6.31°, 26.7°, 0.271; and --lambda-pol 0.1: 4.54°, 6.5°, 0.053; band prior at 0.3 px²
+    # alone: 4.85°, 6.9°, 0.058 against 7.10°, 30.8°, 0.319; at 0.3 px²: 4.38°, 6.6°, 0.051 against 6.81°, 22.3°,
+    # 0.208); mirrored data with the opacity regularizer: 31.6°, 18.0°; with it at --lambda-pol 0.1: 36.7°, 17.9°
     assert pol["aop_err_deg"] < AOP_BOUND and bad["aop_err_deg"] > AOP_BOUND
     assert pol["aop_err_deg"] < nopol["aop_err_deg"] - 5.0 and pol["aop_flip_frac"] < 0.5 * nopol["aop_flip_frac"]
     assert pol["normal_mae_deg"] < nopol["normal_mae_deg"] - 1.0

@@ -83,9 +83,10 @@ def test_mono_round_trip_beats_the_visual_hull(mono_camera):
     print(_line("hull", hull), _line("fit", fit), _line("mosaic", cam), sep="\n")
     # measured (one thread each, 0.01 px², today's defaults, --occlusion on): hull MAE 6.03°, AoP 50°, PSNR 15.7;
     # ideal mono fit MAE 4.07°, AoP 4.8°, PSNR 27.1; mosaic fit MAE 10.8°, AoP 20.4° against the ideal Stokes, PSNR
-    # 20.6 (without occlusion: fit 4.09°, 4.7°, 27.6; mosaic 10.7°, 20.6°; with the opacity regularizer: fit 4.64°, 5.5°; mosaic 11.2°, 21.5°; and --lambda-pol 0.1: fit 4.88°, 7.2°; mosaic
-    # 11.7°, 27.3°; the band prior at 0.3 px² alone: fit 5.30°, mosaic 12.4°; at 0.3 px²: hull 6.72°; fit 4.47°,
-    # 7.4°; mosaic 11.0°, 23.1°: at 64² the sharp splats cost normals, docs/roundtrip.md)
+    # 20.6 (without occlusion: fit 4.09°, 4.7°, 27.6; mosaic 10.7°, 20.6°; with the opacity regularizer: fit
+    # 4.64°, 5.5°; mosaic 11.2°, 21.5°; and --lambda-pol 0.1: fit 4.88°, 7.2°; mosaic 11.7°, 27.3°; the band prior
+    # at 0.3 px² alone: fit 5.30°, mosaic 12.4°; at 0.3 px²: hull 6.72°; fit 4.47°, 7.4°; mosaic 11.0°, 23.1°: at
+    # 64² the sharp splats cost normals, docs/roundtrip.md)
     assert fit["normal_mae_deg"] < 0.9 * hull["normal_mae_deg"] and fit["normal_mae_deg"] < 15.0
     assert fit["aop_err_deg"] < 15.0 and fit["psnr_s0"] > hull["psnr_s0"] + 5
     assert cam["aop_err_deg"] < hull["aop_err_deg"] - 10 and cam["aop_err_deg"] < 32.0
