@@ -32,16 +32,10 @@ from polgs.raster import _project, render  # noqa: E402
 
 def parse_layout(text: str):
     """'T/G/KF/KB' (tile, group, pixels per lane forward / backward) or 'default' (the backend's)."""
-    if text == "default":
-        return _project.LAYOUTS[B.backend()]
     try:
-        t, g, kf, kb = (int(v) for v in text.split("/"))
-        lay = _project.TileLayout(t, g, kf, kb)
-    except ValueError:
-        sys.exit(f"bench/raster.py: --layout {text!r}: expected T/G/KF/KB (e.g. 4/4/16/16) or default")
-    if t & (t - 1) or t * t % kf or t * t % kb or g < 1:
-        sys.exit(f"bench/raster.py: --layout {text!r}: the tile size must be a power of 2 and K divide tile²")
-    return lay
+        return _project.layout_named(text)
+    except ValueError as e:
+        sys.exit(f"bench/raster.py: --layout {e}")
 
 
 def sphere_scene(n: int, res: int, seed: int = 0, c: int = 3):
@@ -193,7 +187,7 @@ def main() -> None:
 
     variants = tuple((label(t, g), lay, g) for t, lay in layouts for g in gathers)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
-          f" gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
+          f" gathers={LT.configure()} layout={_project.tile_layout()} load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
     w = max(7, *(len(c[0]) for c in variants))
     print(f"{'N':>7} {'res':>5} {'variant':>{w}} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")

@@ -4,6 +4,7 @@
     python bench/step.py DATASET --surfels 20000 --steps 10 --threads 1
     python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
     python bench/step.py DATASET --occlusion [hit]        # each count without and with --occlusion, paired
+    python bench/step.py DATASET --layout 4/4/16/16,4/4/4/4  # each count under these tile layouts, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -40,6 +41,7 @@ import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs import llvm_target as LT  # noqa: E402
+from polgs.raster import tile_layout  # noqa: E402
 
 
 def _kernels(hist):
@@ -113,12 +115,32 @@ def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
     return it0
 
 
+def _layout_scope(layout):
+    """A context in which the rasterizer uses `layout` (a polgs.raster TileLayout; None: the backend's own)."""
+    import contextlib
+
+    from polgs.raster import _project
+
+    @contextlib.contextmanager
+    def scope():
+        own = tile_layout()
+        _project.LAYOUTS[B.backend()] = layout or own
+        try:
+            yield
+        finally:
+            _project.LAYOUTS[B.backend()] = own
+    return scope()
+
+
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
-    """Per config variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}):
+    """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the key
+    "layout", a TileLayout, runs that trainer's steps under that tile layout instead):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
     The variants' trainers are built side by side and their steps alternate (round robin), so a drift of
     the machine's speed hits each of them alike and their ratio is a paired one."""
-    trs = [make_trainer(dataset_dir, n, Path(out_dir) / f"v{j}", **kw) for j, kw in enumerate(variants)]
+    layouts = [kw.get("layout") for kw in variants]
+    trs = [make_trainer(dataset_dir, n, Path(out_dir) / f"v{j}", **{k: v for k, v in kw.items() if k != "layout"})
+           for j, kw in enumerate(variants)]
     warm = max(warmup_steps, 2 * max(len(tr.dev) for tr in trs))
     it0 = [start_iteration(tr, steps, warm, checkpoint) for tr in trs]
     S = [StageTimer() for _ in trs]
@@ -128,16 +150,28 @@ def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpo
     try:
         # warm-up: every view once in each mode (crops differ per view, so shapes do)
         for k in range(warm):
-            for tr, i0 in zip(trs, it0):
-                real_step(tr, i0 + k)
-                timed_step(tr, i0 + k, StageTimer())
+            for tr, i0, lay in zip(trs, it0, layouts):
+                with _layout_scope(lay):
+                    real_step(tr, i0 + k)
+                    timed_step(tr, i0 + k, StageTimer())
         for k in range(warm, warm + steps):
-            for j, (tr, i0) in enumerate(zip(trs, it0)):
-                real[j].append(real_step(tr, i0 + k))
-                timed_step(tr, i0 + k, S[j])
+            for j, (tr, i0, lay) in enumerate(zip(trs, it0, layouts)):
+                with _layout_scope(lay):
+                    real[j].append(real_step(tr, i0 + k))
+                    timed_step(tr, i0 + k, S[j])
     finally:
         dr.set_flag(dr.JitFlag.KernelHistory, history)
     return [(tr, s, np.array(r)) for tr, s, r in zip(trs, S, real)]
+
+
+def parse_layout(text: str):
+    """A --layout item: 'T/G/KF/KB' or 'default' (the backend's own layout)."""
+    from polgs.raster import _project
+
+    try:
+        return _project.layout_named(text)
+    except ValueError as e:
+        sys.exit(f"bench/step.py: --layout {e}")
 
 
 def main() -> None:
@@ -154,6 +188,8 @@ def main() -> None:
                     help="profile each count twice, steps alternating: without and with --occlusion, "
                     "model.occlusion_indirect learned (the default) or hit (its grid is built in the first warm-up "
                     "step; the rebuild every model.occlusion_every iterations is timed on its own)")
+    ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
+                    "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()
     if not os.path.isdir(args.dataset):
         sys.exit(f"bench/step.py: no dataset directory at {args.dataset}")
@@ -168,13 +204,20 @@ def main() -> None:
     if args.threads:
         dr.set_thread_count(args.threads)
     print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"gathers={LT.configure()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+          f"gathers={LT.configure()} layout={tile_layout()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+    if args.occlusion and args.layout:
+        sys.exit("bench/step.py: --occlusion and --layout compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
-                else [{}])
+                else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout else [{}])
     for n in counts:
         runs = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, variants)
         for kw, (tr, S, real) in zip(variants, runs):
             report(args, tr, S, real, kw)
+        if args.layout:
+            r0 = runs[0][2]
+            for kw, (_, _, r1) in zip(variants[1:], runs[1:]):
+                print(f"\nlayout {kw['layout']} / {variants[0]['layout']}, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} "
+                      f"paired ({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, medians)")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
             ratio = np.median(r1[:, 0] / r0[:, 0])  # steps k of the two ran back to back

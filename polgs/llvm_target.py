@@ -106,6 +106,13 @@ def available() -> bool:
     return bool(_core.ok and _base is not None and _base[0] and b"avx" in _base[1])
 
 
+def vector_width() -> int | None:
+    """Lanes per SIMD packet of Dr.Jit's LLVM kernels on this CPU (8 with AVX2, 16 with AVX-512), or None
+    where drjit-core's target functions are missing or the target is not x86 (polgs.raster's tile layout
+    reads it: docs/raster.md "Tile layout")."""
+    return int(_base[2]) if available() else None
+
+
 def choose(t_vector: float, t_scalar: float) -> str:
     """The auto mode's rule: "scalar" when the scalar-load kernel takes <= AUTO_RATIO of the vector one."""
     return "scalar" if t_scalar <= AUTO_RATIO * t_vector else "vector"

@@ -53,3 +53,29 @@ def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
     assert "occlusion=False (medians" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
     assert "--occlusion / no occlusion, real step:" in r.stdout and "paired" in r.stdout
     assert "one grid rebuild" in r.stdout
+
+
+def test_layouts_are_profiled_side_by_side(sphere, tmp_path, monkeypatch):
+    """A "layout" variant runs its trainer's steps under that tile layout (the rasterizer sees it, the
+    variants alternate, the backend's own layout is back afterwards); --layout prints the paired ratio to
+    the first, and a malformed layout is one line."""
+    import polgs.raster as R
+    from polgs.raster import _project
+
+    own = R.tile_layout()
+    wide, narrow = _project.TileLayout(4, 4, 16, 16), _project.TileLayout(4, 4, 4, 4)
+    seen = []
+    real_params = R.camera_params
+    monkeypatch.setattr(R, "camera_params", lambda *a, **k: seen.append((p := real_params(*a, **k)).layout) or p)
+    runs = load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
+                                variants=({"layout": wide}, {"layout": narrow}))
+    assert len(runs) == 2 and R.tile_layout() == own
+    assert set(seen) == {wide, narrow} and seen[0] == wide and seen[-1] == narrow
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", "--layout", "4/4/16/16,4/4/4/4", "--out",
+                        str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "layout=4/4/4/4 (medians" in r.stdout and "layout 4/4/4/4 / 4/4/16/16, real step:" in r.stdout
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--layout", "4/4/5/4"],
+                       capture_output=True, text=True)
+    assert r.returncode != 0 and "--layout '4/4/5/4'" in r.stderr and "Traceback" not in r.stderr

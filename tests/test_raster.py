@@ -211,7 +211,7 @@ def _square_pairs(xy, r, vis, rects) -> int:
                     & (xy[:, 1] - r <= y1)).sum()) for x0, x1, y0, y1 in rects)
 
 
-@pytest.mark.parametrize("layout", [None, (8, 1, 1, 1), (4, 4, 16, 16), (2, 8, 4, 4)])
+@pytest.mark.parametrize("layout", [None, (8, 1, 1, 1), (4, 4, 16, 16), (4, 4, 4, 4), (2, 8, 4, 4)])
 def test_bin_tiles_lists(backend, layout, monkeypatch):
     """Brute-force lists for the backend's tile layout and others (row-major and grouped tile ids)."""
     from polgs.raster import _project
@@ -418,12 +418,12 @@ def test_no_recompilation_across_steps(backend):
     assert len(hist) > 0 and fresh == [], f"{len(fresh)} kernels compiled on steps with new N / camera"
 
 
-@pytest.mark.parametrize("layout", [(8, 1, 1, 1), (8, 1, 16, 16), (8, 2, 2, 8), (4, 4, 16, 16), (4, 1, 8, 2),
-                                    (4, 2, 1, 1), (2, 8, 4, 4)])
+@pytest.mark.parametrize("layout", [(8, 1, 1, 1), (8, 1, 16, 16), (8, 2, 2, 8), (4, 4, 16, 16), (4, 4, 4, 4),
+                                    (4, 1, 8, 2), (4, 2, 1, 1), (2, 8, 4, 4)])
 def test_tile_layouts_agree(backend, layout, monkeypatch):
     """Every tile layout (tile size, tile grouping, pixels per lane; CUDA uses (8, 1, 1, 1), LLVM
-    (4, 4, 16, 16)) gives the same images and gradients, on an image that is not a whole number of
-    tiles or groups."""
+    (4, 4, 16, 16) on 16-lane packets and (4, 4, 4, 4) on narrower ones) gives the same images and gradients
+    as this machine's default, on an image that is not a whole number of tiles or groups."""
     from polgs.raster import _project
 
     scene = random_scene(14, n=30, width=21, height=18)
@@ -435,6 +435,26 @@ def test_tile_layouts_agree(backend, layout, monkeypatch):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-6)
     for (name, g, _), (_, gb, _) in zip(grads, base_grads):
         np.testing.assert_allclose(g, gb, rtol=1e-4, atol=1e-5 * np.abs(gb).max(), err_msg=name)
+
+
+def test_llvm_layout_follows_the_packet_width(monkeypatch):
+    """The LLVM layout: one lane per 4x4 tile on 16-lane (AVX-512) packets, four lanes of 4 pixels on 8-lane
+    (AVX2) and narrower ones, the wide one where the width is unknown; tile_layout() picks it from
+    polgs.llvm_target.vector_width() on first use."""
+    from polgs import llvm_target
+    from polgs.raster import _project
+
+    assert _project.llvm_layout(16) == _project.llvm_layout(None) == _project.TileLayout(4, 4, 16, 16)
+    assert _project.llvm_layout(8) == _project.llvm_layout(4) == _project.TileLayout(4, 4, 4, 4)
+    monkeypatch.setattr(B, "backend", lambda: "llvm")
+    for width in (8, 16):
+        monkeypatch.delitem(_project.LAYOUTS, "llvm", raising=False)
+        monkeypatch.setattr(llvm_target, "vector_width", lambda w=width: w)
+        assert _project.tile_layout() == _project.llvm_layout(width)
+        monkeypatch.setattr(llvm_target, "vector_width", lambda: 4 if width == 16 else 16)
+        assert _project.tile_layout() == _project.llvm_layout(width)  # chosen once, then kept
+    width = llvm_target.vector_width()
+    assert width is None or width in (4, 8, 16)
 
 
 def test_tiled_torch_reference_agrees_without_t_cutoff():

@@ -84,10 +84,10 @@ import numpy as np
 from .. import backend as _b
 from ..camera import Camera
 from ._binning import Bins, bin_tiles
-from ._project import LOWPASS, CameraParams, Projected, camera_params, project
+from ._project import LOWPASS, CameraParams, Projected, camera_params, project, tile_layout
 
 __all__ = ["render", "project", "bin_tiles", "rasterize", "camera_params", "RenderOutput", "RenderMeta",
-           "Projected", "Bins", "CameraParams"]
+           "Projected", "Bins", "CameraParams", "tile_layout"]
 
 
 @dataclass

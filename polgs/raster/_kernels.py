@@ -17,7 +17,7 @@ from ..llvm_target import vector_gathers
 from ._binning import Bins, fused
 from ._project import ALPHA_MAX, ALPHA_MIN, T_MIN, CameraParams
 
-# Pixels per lane (forward, backward) come from the camera's TileLayout (_project.LAYOUTS): each lane
+# Pixels per lane (forward, backward) come from the camera's TileLayout (_project.tile_layout): each lane
 # walks K pixels of its tile in lockstep, so one surfel fetch (and, backward, one packed scatter)
 # serves K pixels. Measurements behind the choice: docs/raster.md "Tile layout". The per-entry copy and
 # the compositing loops compile with the gather instructions even where the LLVM backend otherwise uses

@@ -54,6 +54,22 @@ class TileLayout:
     k_fwd: int
     k_bwd: int
 
+    def __str__(self) -> str:
+        """'tile/group/k_fwd/k_bwd', the notation :meth:`parse` reads (bench/ --layout)."""
+        return f"{self.tile}/{self.group}/{self.k_fwd}/{self.k_bwd}"
+
+    @classmethod
+    def parse(cls, text: str) -> "TileLayout":
+        """A layout from 'T/G/KF/KB' (tile, group, pixels per lane forward / backward); ValueError naming
+        what is wrong otherwise."""
+        try:
+            t, g, kf, kb = (int(v) for v in text.split("/"))
+        except ValueError:
+            raise ValueError(f"{text!r}: expected T/G/KF/KB (e.g. 4/4/16/16)") from None
+        if t < 1 or t & (t - 1) or g < 1 or kf < 1 or kb < 1 or t * t % kf or t * t % kb:
+            raise ValueError(f"{text!r}: the tile size must be a power of 2, the group >= 1 and each K divide tile²")
+        return cls(t, g, kf, kb)
+
     def groups(self, ntx: int, nty: int) -> tuple[int, int]:
         """(groups per row, groups per column) of ntx x nty tiles."""
         return -(-ntx // self.group), -(-nty // self.group)
@@ -85,16 +101,34 @@ class TileLayout:
         return (grp % ngx) * g + sub % g, (grp // ngx) * g + sub // g
 
 
-# LLVM: 4x4 tiles, one lane of 16 pixels per tile, a 16-lane AVX512 packet = 4x4 tiles = a 16x16 patch.
-# Trained surfels are a few pixels wide: with 8x8 tiles only ~30 % of a lane's pixel evaluations had
-# alpha >= 1/255, and 4x4 tiles halve the packet steps (docs/raster.md "Tile layout").
+# LLVM: 4x4 tiles in 4x4 groups; how many of a tile's 16 pixels one lane walks depends on the packet width.
+# 16-lane (AVX-512) packets: one lane of 16 pixels per tile, a packet = 4x4 tiles = a 16x16 patch (measured
+# on an AVX-512 Xeon). 8-lane (AVX2) and narrower packets: four lanes of 4 pixels per tile, a packet = 2
+# tiles (measured on an AVX2 EPYC: 0.87-0.91x the step of one lane per tile). docs/raster.md "Tile layout".
 # CUDA: 8x8 row-major tiles, one thread per pixel, 64 threads per tile (a warp = half a tile, in lockstep).
-LAYOUTS = {"llvm": TileLayout(tile=4, group=4, k_fwd=16, k_bwd=16), "cuda": TileLayout(tile=8, group=1, k_fwd=1, k_bwd=1)}
+LLVM_WIDE = TileLayout(tile=4, group=4, k_fwd=16, k_bwd=16)  # packets of >= 16 lanes
+LLVM_NARROW = TileLayout(tile=4, group=4, k_fwd=4, k_bwd=4)  # packets of <= 8 lanes
+LAYOUTS = {"cuda": TileLayout(tile=8, group=1, k_fwd=1, k_bwd=1)}  # "llvm": set by tile_layout() on first use
+
+
+def llvm_layout(width: int | None) -> TileLayout:
+    """The LLVM tile layout for packets of `width` lanes (None, an unknown width: the wide layout)."""
+    return LLVM_NARROW if width is not None and width <= 8 else LLVM_WIDE
 
 
 def tile_layout() -> TileLayout:
-    """The tile layout of the active backend."""
-    return LAYOUTS[_b.backend()]
+    """The tile layout of the active backend (LLVM: for this CPU's packet width, polgs.llvm_target)."""
+    b = _b.backend()
+    if b not in LAYOUTS:
+        from ..llvm_target import vector_width
+
+        LAYOUTS[b] = llvm_layout(vector_width())
+    return LAYOUTS[b]
+
+
+def layout_named(text: str) -> TileLayout:
+    """'default' (the active backend's layout) or a layout in TileLayout.parse's notation (ValueError)."""
+    return tile_layout() if text == "default" else TileLayout.parse(text)
 
 
 def camera_params(camera: Camera, near: float = 0.2) -> CameraParams:
