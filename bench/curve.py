@@ -35,7 +35,7 @@ def run_curve(dataset: Path, out: Path, at: list[int], fit_args: list[str], forc
               log=print) -> list[Path]:
     """Train once with `polgs fit DATASET -o OUT fit_args`' config, writing a run folder at each iteration of
     `at` (increasing; the last the config's iterations). Returns the folders."""
-    from polgs.api import begin_run_folder, finish_run_folder, open_dataset
+    from polgs.api import begin_run_folder, finish_run_folder, machine, open_dataset
     from polgs.atomic import write_json_atomic
     from polgs.cli import _parse
     from polgs.commandline import UsageError
@@ -64,7 +64,7 @@ def run_curve(dataset: Path, out: Path, at: list[int], fit_args: list[str], forc
             d.mkdir()
             begin_run_folder(d, trainer)
             info = finish_run_folder(d, trainer, log)
-            info.update({"train_seconds": t_train, "iterations": it})
+            info.update({"train_seconds": t_train, "iterations": it, "machine": machine()})
             write_json_atomic(d / "fit_summary.json", info)
             log(f"iteration {it}: {info['surfels']} surfels, {t_train:.0f} s of training; outputs in {d}")
             folders.append(d)

@@ -51,7 +51,7 @@ class Run:
 
     path: Path
     config: FitConfig
-    summary: dict  # views, surfels, mesh faces, train_seconds, iterations, peak_rss_mb
+    summary: dict  # views, surfels, mesh faces, train_seconds, iterations, peak_rss_mb, machine
 
 
 @dataclass
@@ -106,6 +106,23 @@ def open_dataset(path: str | os.PathLike, fmt: str | None = None, stokes_frame: 
             raise SettingsError(f"--demosaic applies to raw polarization mosaics; {path} is a {layout} dataset")
         kw["demosaic_method"] = demosaic
     return open_any(path, format=layout, verify=verify, **kw)
+
+
+def machine() -> dict:
+    """Where a fit ran, to read its train_seconds by: the Dr.Jit backend and threads, the cores, the
+    rasterizer's tile layout (docs/raster.md "Tile layout") and on LLVM the CPU that Dr.Jit compiles for,
+    its packet width and the gather lowering (polgs.llvm_target)."""
+    import drjit as dr
+
+    from . import backend, llvm_target
+    from .raster import tile_layout
+
+    info = {"backend": backend.backend(), "threads": dr.thread_count(), "cores": os.cpu_count(),
+            "tile_layout": str(tile_layout())}
+    if info["backend"] == "llvm":
+        info.update(cpu=llvm_target.target_cpu(), vector_width=llvm_target.vector_width(),
+                    gathers=llvm_target.current())
+    return info
 
 
 def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, settings: RunSettings | None = None, *,
@@ -186,7 +203,8 @@ def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, 
     import resource
 
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux reports KiB
-    info.update({"train_seconds": t_train, "iterations": trainer.iterations_done, "peak_rss_mb": peak_mb})
+    info.update({"train_seconds": t_train, "iterations": trainer.iterations_done, "peak_rss_mb": peak_mb,
+                 "machine": machine()})
     write_json_atomic(out / "fit_summary.json", info)
     log(f"done in {t_train:.0f} s; {info['surfels']} surfels; outputs in {out}")
     return Run(out, cfg, info)

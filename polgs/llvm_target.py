@@ -106,6 +106,12 @@ def available() -> bool:
     return bool(_core.ok and _base is not None and _base[0] and b"avx" in _base[1])
 
 
+def target_cpu() -> str | None:
+    """The CPU name Dr.Jit's LLVM kernels are compiled for (e.g. "znver2", "icelake-server"), or None where
+    drjit-core's target functions are missing or the target is not x86."""
+    return _base[0].decode() if available() else None
+
+
 def vector_width() -> int | None:
     """Lanes per SIMD packet of Dr.Jit's LLVM kernels on this CPU (8 with AVX2, 16 with AVX-512), or None
     where drjit-core's target functions are missing or the target is not x86 (polgs.raster's tile layout

@@ -18,7 +18,8 @@ run/
                          (where T first drops below FRONT_LEVEL, 0.9; 0 elsewhere), the opacity
                          O1 and depth Z1 of the first surfel each ray meets (0 where none), alpha A
   renders/<view>_*.png   previews: s0, normal, diffuse, specular
-  fit_summary.json       views, surfels, mesh_faces, train_seconds, iterations, peak_rss_mb (`polgs fit`)
+  fit_summary.json       views, surfels, mesh_faces, train_seconds, iterations, peak_rss_mb, machine (`polgs fit`;
+                         machine: backend, threads, cores, tile layout, LLVM CPU / lanes / gathers: polgs.api.machine)
 `polgs eval` adds (polgs.evaluate, polgs.summary):
   metrics.json           the metrics (protocols in polgs.metrics)
   eval/summary.html      metrics, per-view table, loss curve (log.jsonl), config, timing

@@ -126,6 +126,17 @@ def _table(rows, head: tuple[str, str] | None = None) -> str:
     return f"<table>{h}{body}</table>"
 
 
+def machine_text(m: dict) -> str:
+    """fit_summary.json's machine record in one line, e.g. "llvm, 2 threads of 2 cores, znver2 (8 lanes,
+    vector gathers), tile layout 4/4/4/4"."""
+    parts = [str(m.get("backend", "?")), f"{m.get('threads', '?')} threads of {m.get('cores', '?')} cores"]
+    if m.get("cpu"):
+        parts.append(f"{m['cpu']} ({m.get('vector_width', '?')} lanes, {m.get('gathers', '?')} gathers)")
+    if m.get("tile_layout"):
+        parts.append(f"tile layout {m['tile_layout']}")
+    return ", ".join(parts)
+
+
 def timing_rows(fit: dict | None, records: list[dict], eval_seconds: float | None) -> list[tuple[str, str]]:
     rows = []
     if fit is not None:
@@ -137,6 +148,9 @@ def timing_rows(fit: dict | None, records: list[dict], eval_seconds: float | Non
                 rows.append((label, str(fit[k])))
         if isinstance(fit.get("peak_rss_mb"), (int, float)):
             rows.append(("peak memory (MB)", f"{fit['peak_rss_mb']:.0f}"))
+        mach = fit.get("machine")
+        if isinstance(mach, dict):
+            rows.append(("trained on", machine_text(mach)))
     rate = next((r["it_per_s"] for r in reversed(records) if isinstance(r.get("it_per_s"), (int, float))), None)
     if rate is not None:
         rows.append(("it/s (last logged)", f"{rate:.3g}"))

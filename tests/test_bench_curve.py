@@ -38,6 +38,12 @@ def test_the_last_stop_is_the_uninterrupted_fit(sphere, tmp_path):
     s = json.loads((first / "fit_summary.json").read_text())
     assert s["iterations"] == 3 and 0 < s["train_seconds"] <= json.loads((last / "fit_summary.json").read_text())[
         "train_seconds"]
+    from polgs import backend
+    from polgs.raster import tile_layout
+
+    mach = json.loads((tmp_path / "fit" / "fit_summary.json").read_text())["machine"]  # where polgs fit ran
+    assert s["machine"] == mach and mach["threads"] == 1 and mach["tile_layout"] == str(tile_layout())
+    assert mach["backend"] == backend.backend() and (mach["backend"] != "llvm" or mach["gathers"] in ("vector", "scalar"))
     rows = [ln for ln in r.stdout.splitlines() if ln.startswith("| 3 |") or ln.startswith("| 6 |")]
     assert len(rows) == 2  # one table row per stop
     m = json.loads((first / "metrics.json").read_text())  # the stop was evaluated as a run folder of its own

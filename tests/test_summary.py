@@ -29,7 +29,10 @@ def _run(tmp_path, log=True, config=True, fit=True):
         (run / "config.json").write_text(json.dumps(cfg))
     if fit:
         (run / "fit_summary.json").write_text(json.dumps({"views": 2, "surfels": 106, "train_seconds": 12.34,
-                                                          "iterations": 6, "peak_rss_mb": 321.0}))
+                                                          "iterations": 6, "peak_rss_mb": 321.0,
+                                                          "machine": {"backend": "llvm", "threads": 2, "cores": 2,
+                                                                      "tile_layout": "4/4/4/4", "cpu": "znver2",
+                                                                      "vector_width": 8, "gathers": "vector"}}))
     return run
 
 
@@ -52,6 +55,8 @@ def test_page_has_the_curve_config_timing_and_escapes_view_names(tmp_path):
     assert "<td>optim.lr_means</td><td>0.00042</td>" in page and re.search(r"<td>densify\.\w+</td>", page)
     assert "<td>training (s)</td><td>12.3</td>" in page and "<td>peak memory (MB)</td><td>321</td>" in page
     assert "<td>it/s (last logged)</td><td>8</td>" in page and "<td>evaluation (s)</td><td>1.5</td>" in page
+    assert ("<td>trained on</td><td>llvm, 2 threads of 2 cores, znver2 (8 lanes, vector gathers), tile layout 4/4/4/4"
+            "</td>") in page
     assert not list(page_path.parent.glob("*.part"))
 
 
