@@ -106,17 +106,26 @@ def available() -> bool:
     return bool(_core.ok and _base is not None and _base[0] and b"avx" in _base[1])
 
 
+def _target() -> tuple[bytes, bytes, int] | None:
+    """Dr.Jit's own LLVM target (cpu, features, width) on any CPU, or None where drjit-core's target
+    functions are missing or there is no LLVM backend."""
+    available()
+    return _base if _core.ok else None
+
+
 def target_cpu() -> str | None:
     """The CPU name Dr.Jit's LLVM kernels are compiled for (e.g. "znver2", "icelake-server"), or None where
-    drjit-core's target functions are missing or the target is not x86."""
-    return _base[0].decode() if available() else None
+    drjit-core's target functions are missing."""
+    t = _target()
+    return t[0].decode() or None if t else None
 
 
 def vector_width() -> int | None:
-    """Lanes per SIMD packet of Dr.Jit's LLVM kernels on this CPU (8 with AVX2, 16 with AVX-512), or None
-    where drjit-core's target functions are missing or the target is not x86 (polgs.raster's tile layout
-    reads it: docs/raster.md "Tile layout")."""
-    return int(_base[2]) if available() else None
+    """Lanes per SIMD packet of Dr.Jit's LLVM kernels on this CPU (8 with AVX2, 16 with AVX-512, 4 with
+    NEON), or None where drjit-core's target functions are missing (polgs.raster's tile layout reads it:
+    docs/raster.md "Tile layout")."""
+    t = _target()
+    return int(t[2]) or None if t else None
 
 
 def choose(t_vector: float, t_scalar: float) -> str:

@@ -196,5 +196,19 @@ def test_without_the_target_functions_everything_stays_vector(monkeypatch, resto
     assert not LT.available()
     assert LT.configure("scalar") == "vector" and LT.current() == "vector"
     assert LT.probe_times() is None  # no probe ran
+    assert LT.vector_width() is None and LT.target_cpu() is None  # the tile layout then takes the wide one
     with LT.gathers():
         assert not any(_scalar(11))
+
+
+def test_the_packet_width_is_read_on_any_cpu(monkeypatch, restore_mode):
+    """vector_width() and target_cpu() come from Dr.Jit's own target, also where the gather switch is not
+    available (a CPU without AVX, e.g. ARM NEON's 4-lane packets); this machine's width is one Dr.Jit uses."""
+    width = LT.vector_width()
+    assert width is None or width in (4, 8, 16)
+    assert (width is None) == (LT.target_cpu() is None)
+    LT.available()
+    if LT._core is None or not LT._core.ok:
+        pytest.skip("this Dr.Jit has no target functions")
+    monkeypatch.setattr(LT, "_base", (b"apple-m1", b"+neon,+fp-armv8", 4))
+    assert not LT.available() and LT.vector_width() == 4 and LT.target_cpu() == "apple-m1"

@@ -104,7 +104,8 @@ class TileLayout:
 # LLVM: 4x4 tiles in 4x4 groups; how many of a tile's 16 pixels one lane walks depends on the packet width.
 # 16-lane (AVX-512) packets: one lane of 16 pixels per tile, a packet = 4x4 tiles = a 16x16 patch (measured
 # on an AVX-512 Xeon). 8-lane (AVX2) and narrower packets: four lanes of 4 pixels per tile, a packet = 2
-# tiles (measured on an AVX2 EPYC: 0.87-0.91x the step of one lane per tile). docs/raster.md "Tile layout".
+# tiles (measured on an AVX2 EPYC: 0.87-0.91x the step of one lane per tile; 4-lane NEON by the rule, unmeasured).
+# docs/raster.md "Tile layout".
 # CUDA: 8x8 row-major tiles, one thread per pixel, 64 threads per tile (a warp = half a tile, in lockstep).
 LLVM_WIDE = TileLayout(tile=4, group=4, k_fwd=16, k_bwd=16)  # packets of >= 16 lanes
 LLVM_NARROW = TileLayout(tile=4, group=4, k_fwd=4, k_bwd=4)  # packets of <= 8 lanes
