@@ -27,6 +27,7 @@ the load average it prints.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 import time
@@ -115,21 +116,17 @@ def start_iteration(tr, steps: int, warmup_steps: int, checkpoint=None) -> int:
     return it0
 
 
+@contextlib.contextmanager
 def _layout_scope(layout):
     """A context in which the rasterizer uses `layout` (a polgs.raster TileLayout; None: the backend's own)."""
-    import contextlib
-
     from polgs.raster import _project
 
-    @contextlib.contextmanager
-    def scope():
-        own = tile_layout()
-        _project.LAYOUTS[B.backend()] = layout or own
-        try:
-            yield
-        finally:
-            _project.LAYOUTS[B.backend()] = own
-    return scope()
+    own = tile_layout()
+    _project.LAYOUTS[B.backend()] = layout or own
+    try:
+        yield
+    finally:
+        _project.LAYOUTS[B.backend()] = own
 
 
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
@@ -203,12 +200,12 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"gathers={LT.configure()} layout={tile_layout()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     if args.occlusion and args.layout:
         sys.exit("bench/step.py: --occlusion and --layout compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout else [{}])
+    print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
+          f"gathers={LT.configure()} layout={tile_layout()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
         runs = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, variants)
         for kw, (tr, S, real) in zip(variants, runs):

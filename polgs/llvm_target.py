@@ -93,8 +93,9 @@ def _apply(scalar: bool) -> None:
     _active_scalar = scalar
 
 
-def available() -> bool:
-    """True when this Dr.Jit exposes the target functions and the LLVM backend targets x86."""
+def _target() -> tuple[bytes, bytes, int] | None:
+    """Dr.Jit's own LLVM target (cpu, features, width) on any CPU, or None where drjit-core's target
+    functions are missing or there is no LLVM backend (read once, then kept)."""
     global _core, _base
     if _core is None:
         _core = _Core()
@@ -103,14 +104,13 @@ def available() -> bool:
 
             dr.eval(UInt32(0) + 1)  # initializes the LLVM backend (its target strings)
             _base = _core.get()
-    return bool(_core.ok and _base is not None and _base[0] and b"avx" in _base[1])
-
-
-def _target() -> tuple[bytes, bytes, int] | None:
-    """Dr.Jit's own LLVM target (cpu, features, width) on any CPU, or None where drjit-core's target
-    functions are missing or there is no LLVM backend."""
-    available()
     return _base if _core.ok else None
+
+
+def available() -> bool:
+    """True when this Dr.Jit exposes the target functions and the LLVM backend targets x86."""
+    t = _target()
+    return bool(t and t[0] and b"avx" in t[1])
 
 
 def target_cpu() -> str | None:
