@@ -28,6 +28,8 @@ import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs import llvm_target as LT  # noqa: E402
+from polgs.api import machine  # noqa: E402
+from polgs.summary import machine_text  # noqa: E402
 
 import step as bench_step  # noqa: E402
 
@@ -69,8 +71,8 @@ def main() -> None:
     if not LT.available():
         sys.exit("bench/gathers.py: this Dr.Jit / CPU has no switchable LLVM gather lowering (polgs.llvm_target)")
     tv, ts = LT.probe()
-    print(f"cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"load_avg={os.getloadavg()[0]:.2f}")
+    LT.configure()  # the process's own lowering (POLGS_LLVM_GATHERS), for the machine line; the steps set both
+    print(f"machine: {machine_text(machine())}; drjit={dr.__version__} load_avg={os.getloadavg()[0]:.2f}")
     print(f"probe (1M random 32-bit gathers, best of 5): vector {tv * 1e3:.2f} ms, scalar {ts * 1e3:.2f} ms, "
           f"ratio {ts / tv:.2f} -> auto picks {LT.choose(tv, ts)}")
     if args.probe_only:

@@ -26,8 +26,10 @@ import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs import llvm_target as LT  # noqa: E402
+from polgs.api import machine  # noqa: E402
 from polgs.camera import Camera, intrinsics_from_fov, look_at  # noqa: E402
 from polgs.raster import _project, render  # noqa: E402
+from polgs.summary import machine_text  # noqa: E402
 
 
 def parse_layout(text: str):
@@ -186,8 +188,9 @@ def main() -> None:
         return "@".join(([t] if len(layouts) > 1 else []) + ([g] if len(gathers) > 1 else [])) or "default"
 
     variants = tuple((label(t, g), lay, g) for t, lay in layouts for g in gathers)
-    print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__}"
-          f" gathers={LT.configure()} layout={_project.tile_layout()} load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
+    LT.configure()  # the gather lowering (its probe) before the machine line names it
+    print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
+          f"load_avg={os.getloadavg()[0]:.2f}  (medians over {args.steps} steps; torch float32, 2 threads)")
     w = max(7, *(len(c[0]) for c in variants))
     print(f"{'N':>7} {'res':>5} {'variant':>{w}} {'entries':>8} | {'fwd ms':>8} {'bwd ms':>8} {'step ms':>8} {'min step':>8} {'cpu ms':>8} {'compiles/step':>13}"
           f" | {'torch fwd':>9} {'torch bwd':>9} {'torch step':>10} {'speed-up':>8}")

@@ -42,7 +42,9 @@ import drjit as dr  # noqa: E402
 
 from polgs import backend as B  # noqa: E402
 from polgs import llvm_target as LT  # noqa: E402
+from polgs.api import machine  # noqa: E402
 from polgs.raster import tile_layout  # noqa: E402
+from polgs.summary import machine_text  # noqa: E402
 
 
 def _kernels(hist):
@@ -204,8 +206,9 @@ def main() -> None:
         sys.exit("bench/step.py: --occlusion and --layout compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout else [{}])
-    print(f"backend={B.backend()} cores={os.cpu_count()} drjit_threads={dr.thread_count()} drjit={dr.__version__} "
-          f"gathers={LT.configure()} layout={tile_layout()} load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
+    LT.configure()  # the gather lowering (its probe) before the machine line names it
+    print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
+          f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
     for n in counts:
         runs = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, variants)
         for kw, (tr, S, real) in zip(variants, runs):

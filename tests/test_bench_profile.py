@@ -76,6 +76,7 @@ def test_layouts_are_profiled_side_by_side(sphere, tmp_path, monkeypatch):
                         str(tmp_path / "q")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "layout=4/4/4/4 (medians" in r.stdout and "layout 4/4/4/4 / 4/4/16/16, real step:" in r.stdout
+    assert "machine: llvm, " in r.stdout and f"tile layout {own}" in r.stdout  # the header names the machine
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--layout", "4/4/5/4"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "--layout '4/4/5/4'" in r.stderr and "Traceback" not in r.stderr
