@@ -18,6 +18,10 @@ Two measurements per step, alternating, after warm-up steps that compile:
   (Python, tracing, scheduling, host syncs: wall - kernel), kernel launches and compiles (kernel-cache
   misses).
 
+After each table, the rasterizer alone on the same trainer's surfels (`raster_alone`: the render stage's
+call and the backward of its outputs, the same views' distribution) and what the real step spends outside
+it (issue 21's "rest of the step").
+
 The staged step is the trainer's own code, but it evaluates more often: its total is an upper bound of
 the real step, and the difference is what fusing the stages into fewer kernels saves. Timing is wall
 time of the whole machine: run it niced alongside other work only for ratios within one run, and report
@@ -163,6 +167,41 @@ def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpo
     return [(tr, s, np.array(r)) for tr, s, r in zip(trs, S, real)]
 
 
+def raster_alone(tr, it: int, views, warmup: int = 2) -> np.ndarray:
+    """Wall ms of the rasterizer alone on the trainer's current surfels, one per view index in `views` (after
+    `warmup` untimed calls): the render stage's own call (``tr.rasterize_view``: activation, validation,
+    projection, binning, the forward loops) and the backward of its four outputs, each weighted by fixed
+    random numbers (evaluated arrays, as the objective's gradients are, not literals that would fold into
+    the kernels), synchronized at both ends. So "the rest of the step" (issue 21) is a difference on the
+    same surfels and views. The trainer's gradients are cleared afterwards: its next step is as without."""
+    B_ = B.ad()
+    rng = np.random.default_rng(0)
+    weights = {}
+
+    def weighted(t):
+        a = t.array
+        n = dr.width(a)
+        if n not in weights:
+            weights[n] = B_.Float(rng.random(n, dtype=np.float32)) + 0  # Dr.Jit-owned, evaluated
+            dr.eval(weights[n])
+        return dr.sum(a * weights[n])
+
+    ms = []
+    with LT.gathers():
+        for k, idx in enumerate([*views[:1]] * warmup + list(views)):
+            dr.sync_thread()
+            t0 = time.perf_counter()
+            _, out = tr.rasterize_view(tr.dev[idx], it)
+            dr.backward(weighted(out.features) + weighted(out.alpha) + weighted(out.depth) + weighted(out.normal))
+            dr.eval([dr.grad(p) for p in tr.params.values()])
+            dr.sync_thread()
+            if k >= warmup:
+                ms.append((time.perf_counter() - t0) * 1e3)
+    for p in tr.params.values():
+        dr.clear_grad(p)
+    return np.array(ms)
+
+
 def parse_layout(text: str):
     """A --layout item: 'T/G/KF/KB' or 'default' (the backend's own layout)."""
     from polgs.raster import _project
@@ -248,6 +287,11 @@ def report(args, tr, S: StageTimer, real, cfg_kw: dict) -> None:
     med = np.median(real, 0)
     print(f"{'real Trainer.step (median)':<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} "
           f"{real[:, 3].max():8.0f}")
+    views = [int(i) for i in np.random.default_rng(1).integers(0, len(tr.dev), args.steps)]
+    with _layout_scope(cfg_kw.get("layout")):
+        ras = np.median(raster_alone(tr, max(tr.start_it, tr.cfg.objective.warmup + 1), views))
+    print(f"rasterizer alone (the render stage's call + the backward of its outputs, the same surfels, {len(views)} "
+          f"views): {ras:.2f} ms; the rest of the real step: {med[0] - ras:.2f} ms")
 
 
 if __name__ == "__main__":

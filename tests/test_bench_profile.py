@@ -53,6 +53,22 @@ def test_occlusion_is_profiled_beside_the_default(sphere, tmp_path):
     assert "occlusion=False (medians" in r.stdout and "occlusion=True occlusion_indirect=learned" in r.stdout
     assert "--occlusion / no occlusion, real step:" in r.stdout and "paired" in r.stdout
     assert "one grid rebuild" in r.stdout
+    assert r.stdout.count("rasterizer alone (") == 2 and "the rest of the real step:" in r.stdout
+
+
+def test_the_rasterizer_alone_is_timed_on_the_trainer_and_leaves_no_trace(sphere, tmp_path, render_calls):
+    """raster_alone times the render stage's call + backward on the trainer's own surfels (one render per
+    warm-up and timed view), and clears what its backward left: the trainer's next step is the step of an
+    identical trainer that never ran it."""
+    bs = load("step")
+    a, b = (bs.make_trainer(sphere, 300, tmp_path / k) for k in "ab")
+    it = a.cfg.objective.warmup + 1
+    ms = bs.raster_alone(b, it, [0, 1], warmup=1)
+    assert ms.shape == (2,) and (ms > 0).all() and len(render_calls) == 3
+    a.step(it)
+    b.step(it)
+    for k, v in a.model.params.items():
+        np.testing.assert_allclose(np.asarray(b.model.params[k]), np.asarray(v), rtol=1e-5, atol=1e-7, err_msg=k)
 
 
 def test_layouts_are_profiled_side_by_side(sphere, tmp_path, monkeypatch):
