@@ -70,8 +70,8 @@ def main() -> None:
         dr.set_thread_count(args.threads)
     if not LT.available():
         sys.exit("bench/gathers.py: this Dr.Jit / CPU has no switchable LLVM gather lowering (polgs.llvm_target)")
-    tv, ts = LT.probe()
     LT.configure()  # the process's own lowering (POLGS_LLVM_GATHERS), for the machine line; the steps set both
+    tv, ts = LT.probe_times() or LT.probe()  # auto (the default) has just probed: not twice
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} load_avg={os.getloadavg()[0]:.2f}")
     print(f"probe (1M random 32-bit gathers, best of 5): vector {tv * 1e3:.2f} ms, scalar {ts * 1e3:.2f} ms, "
           f"ratio {ts / tv:.2f} -> auto picks {LT.choose(tv, ts)}")
