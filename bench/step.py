@@ -5,6 +5,7 @@
     python bench/step.py DATASET --checkpoint RUN/checkpoint.npz   # a fit's trained surfels instead
     python bench/step.py DATASET --occlusion [hit]        # each count without and with --occlusion, paired
     python bench/step.py DATASET --layout 4/4/16/16,4/4/4/4  # each count under these tile layouts, paired
+    python bench/step.py DATASET --render-crop            # each count on full images and on the loss crops, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -191,7 +192,7 @@ def raster_alone(tr, it: int, views, warmup: int = 2) -> np.ndarray:
         for k, idx in enumerate([*views[:1]] * warmup + list(views)):
             dr.sync_thread()
             t0 = time.perf_counter()
-            _, out = tr.rasterize_view(tr.dev[idx], it)
+            _, out = tr.rasterize_view(tr.train_views(it)[0][idx], it)
             dr.backward(weighted(out.features) + weighted(out.alpha) + weighted(out.depth) + weighted(out.normal))
             dr.eval([dr.grad(p) for p in tr.params.values()])
             dr.sync_thread()
@@ -226,6 +227,8 @@ def main() -> None:
                     help="profile each count twice, steps alternating: without and with --occlusion, "
                     "model.occlusion_indirect learned (the default) or hit (its grid is built in the first warm-up "
                     "step; the rebuild every model.occlusion_every iterations is timed on its own)")
+    ap.add_argument("--render-crop", action="store_true", help="profile each count twice, steps alternating: on "
+                    "the full images and with --render-crop (each view's loss crop only), with their paired ratio")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()
@@ -241,10 +244,11 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    if args.occlusion and args.layout:
-        sys.exit("bench/step.py: --occlusion and --layout compare different things; give one of them")
+    if sum(map(bool, (args.occlusion, args.layout, args.render_crop))) > 1:
+        sys.exit("bench/step.py: --occlusion, --layout and --render-crop compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
-                else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout else [{}])
+                else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout
+                else [{"render_crop": False}, {"render_crop": True}] if args.render_crop else [{}])
     LT.configure()  # the gather lowering (its probe) before the machine line names it
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
           f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
@@ -257,6 +261,10 @@ def main() -> None:
             for kw, (_, _, r1) in zip(variants[1:], runs[1:]):
                 print(f"\nlayout {kw['layout']} / {variants[0]['layout']}, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} "
                       f"paired ({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, medians)")
+        if args.render_crop:
+            (_, _, r0), (_, _, r1) = runs
+            print(f"\n--render-crop / full images, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} paired "
+                  f"({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, medians)")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
             ratio = np.median(r1[:, 0] / r0[:, 0])  # steps k of the two ran back to back

@@ -8,6 +8,9 @@ Binning by an integer factor f (`Camera.binned`, `bin_image`; used by the raw mo
 the coarse-to-fine levels of `polgs fit`): output pixel (u', v') is the area average of the f x f input
 pixels u = f u' .. f u' + f - 1 (the last W % f columns and H % f rows are dropped), so continuous
 coordinates scale by 1/f and K's pixel-index form becomes fx' = fx / f, cx' = (cx - (f - 1) / 2) / f.
+
+A window (`Camera.window`: rows y0..y1-1, columns x0..x1-1) is the camera whose pixel (u', v') is pixel
+(x0 + u', y0 + v') of this one: the same rays, K's principal point moved by (-x0, -y0).
 """
 
 from __future__ import annotations
@@ -82,6 +85,19 @@ class Camera:
         K[0, 2] = (self.K[0, 2] - (f - 1) / 2) / f
         K[1, 2] = (self.K[1, 2] - (f - 1) / 2) / f
         return Camera(K, self.w2c, self.width // f, self.height // f)
+
+    def window(self, y0: int, y1: int, x0: int, x1: int) -> "Camera":
+        """The camera of the pixel window rows y0..y1-1, columns x0..x1-1 (module docstring): every one of
+        its pixels sees the ray of the pixel it is in this camera."""
+        y0, y1, x0, x1 = (int(c) for c in (y0, y1, x0, x1))
+        if not (0 <= y0 < y1 <= self.height and 0 <= x0 < x1 <= self.width):
+            raise ValueError(f"window rows {y0}:{y1}, columns {x0}:{x1} is not inside a {self.width}x{self.height} camera")
+        if (y0, y1, x0, x1) == (0, self.height, 0, self.width):
+            return self
+        K = self.K.copy()
+        K[0, 2] -= x0
+        K[1, 2] -= y0
+        return Camera(K, self.w2c, x1 - x0, y1 - y0)
 
     def pixel_rays(self) -> tuple[np.ndarray, np.ndarray]:
         """World-space ray origins [3] and unit directions [H, W, 3] through every pixel centre."""

@@ -71,11 +71,12 @@ class Levels:
     """The trainer's views per level (polgs.fit.Trainer.train_views): built once per level, when the
     schedule first reaches it; the full-resolution level is the trainer's own views."""
 
-    def __init__(self, schedule: tuple[int, ...], views, dev, aop_targets, make_aop=None):
+    def __init__(self, schedule: tuple[int, ...], views, dev, aop_targets, make_aop=None, cropped: bool = False):
         check_sizes(schedule, views)
         self.schedule = tuple(schedule)
         self.views, self.full = views, (dev, aop_targets)
         self.make_aop = make_aop  # TrainView -> AoP target (None: no AoP term)
+        self.cropped = cropped  # --render-crop: a level's views are their loss crops too
         self.factor: int | None = None
         self.current = self.full
         self.current_views = views
@@ -83,7 +84,7 @@ class Levels:
     def at(self, it: int, densifier) -> tuple[list, list | None]:
         """(device views, AoP targets) of iteration it's level; on a level change the coarser level is
         dropped (never reached again) and `densifier.set_level` is told the new one."""
-        from .views import outside_weight, to_device
+        from .views import loss_crop_view, outside_weight, to_device
 
         f = level_factor(self.schedule, it)
         if f != self.factor:
@@ -91,8 +92,11 @@ class Levels:
                 self.current, self.current_views = self.full, self.views
             else:
                 tv = [bin_view(v, f) for v in self.views]
-                dev = [to_device(b, outside=bin_image(outside_weight(v.mask), f)) for v, b in zip(self.views, tv)]
-                aop = [self.make_aop(b) for b in tv] if self.make_aop is not None else None
+                dev = [to_device(b, outside=bin_image(outside_weight(v.mask), f), cropped=self.cropped)
+                       for v, b in zip(self.views, tv)]
+                aop = None
+                if self.make_aop is not None:
+                    aop = [self.make_aop(loss_crop_view(b) if self.cropped else b) for b in tv]
                 self.current, self.current_views = (dev, aop), tv
             self.factor = f
             densifier.set_level(f, [v.mask for v in self.current_views])

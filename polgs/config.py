@@ -52,6 +52,7 @@ class ObjectiveConfig:
     lambda_band: Weight = 4.0  # hull normals on the silhouette band
     warmup: Iterations = 1000  # iterations before L_pol and the lobe
     coarse_to_fine: Annotated[tuple[int, ...], Increasing(1, MAX_ITERATIONS, MAX_LEVELS), arg(metavar="ITER")] = ()  # images ×2 at each (k of them: from 1/2^k)
+    render_crop: Annotated[bool, FlagCreatePairsOff] = False  # render only each view's loss crop
     lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
     lambda_opacity: Hidden[Weight] = 0.0  # the official regularizer pushing opacities to 0 or 1 (official 0.01): measured worse
     aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces

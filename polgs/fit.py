@@ -39,7 +39,7 @@ from .occlusion import GridTracer, OccupancyGrid
 from .optim import Adam, update_params
 from .pbrdf import shade
 from .sampler import ViewSampler
-from .views import DeviceView, load_views, scene_extent, to_device
+from .views import DeviceView, load_views, loss_crop_view, scene_extent, to_device
 
 
 @dataclass
@@ -217,7 +217,7 @@ class Trainer:
         self.views = load_views(dataset)  # validates everything before training starts
         self.dataset_fp = fingerprint_views(self.views, dataset)  # stored in checkpoints
         self.eta = cfg.model.eta if cfg.model.eta is not None else float(getattr(dataset, "ior", 1.5))
-        self.dev: list[DeviceView] = [to_device(v) for v in self.views]
+        self.dev: list[DeviceView] = [to_device(v) for v in self.views]  # full images: the outputs render these
         cams = [v.camera for v in self.views]
         self.centre, self.extent = scene_extent(cams)
         self.progress = progress
@@ -240,6 +240,7 @@ class Trainer:
             from .azimuth import make_target
 
             self.aop_targets = [make_target(v, cfg.objective.aop_dop_min) for v in self.views]
+        self.train_dev, self.train_aops = self._training_views()
         o = cfg.optim
         lrs = {"means": _lr_means(cfg, self.extent, 0), "quats": o.lr_quats, "log_scales": o.lr_scales,
                "opacity_logit": o.lr_opacity, "color_dc": o.lr_color, "envmap": o.lr_env,
@@ -304,6 +305,20 @@ class Trainer:
         col = np.where(cnt[:, None] > 0, acc / np.maximum(cnt, 1)[:, None], 0.5)
         return np.clip(col, 0.02, 0.98)
 
+    def _training_views(self) -> tuple[list[DeviceView], list | None]:
+        """(device views, AoP targets or None) that full-resolution steps train on: the trainer's own, or with
+        cfg.objective.render_crop each view's loss-crop window (polgs.views.to_device's `cropped`; docs/method.md
+        "Rendering the loss crop only")."""
+        if not self.cfg.objective.render_crop:
+            return self.dev, self.aop_targets
+        dev = [to_device(v, cropped=True) for v in self.views]
+        aops = None
+        if self.aop_targets is not None:
+            from .azimuth import make_target
+
+            aops = [make_target(loss_crop_view(v), self.cfg.objective.aop_dop_min) for v in self.views]
+        return dev, aops
+
     def _coarse_to_fine(self):
         """polgs.coarse.Levels of cfg.objective.coarse_to_fine (None: every step trains at full resolution)."""
         if not self.cfg.objective.coarse_to_fine:
@@ -315,14 +330,15 @@ class Trainer:
             from .azimuth import make_target
 
             make_aop = lambda v: make_target(v, self.cfg.objective.aop_dop_min)  # noqa: E731
-        return Levels(self.cfg.objective.coarse_to_fine, self.views, self.dev, self.aop_targets, make_aop)
+        return Levels(self.cfg.objective.coarse_to_fine, self.views, self.train_dev, self.train_aops, make_aop,
+                      cropped=self.cfg.objective.render_crop)
 
     def train_views(self, it: int) -> tuple[list[DeviceView], list | None]:
         """(device views, AoP targets or None) that iteration it trains on: the full-resolution ones, or
         with cfg.objective.coarse_to_fine its level's (polgs/coarse.py; a level change also resets the density
         control's budget and units)."""
         if self.levels is None:
-            return self.dev, self.aop_targets
+            return self.train_dev, self.train_aops
         return self.levels.at(it, self.densifier)
 
     # ---------------------------------------------------------------------------------- stepping

@@ -76,6 +76,7 @@ class DeviceView:
     up: object  # Array3f [1]: the camera's up vector in world coordinates (opaque: no per-view kernel)
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
     ssim_target: object  # imageops.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
+    area: float = 1.0  # the fraction of the full image these buffers cover (< 1: a `cropped_view`'s window)
 
 
 MODEL_CHANNELS = 3  # the model's colours, environment and renders are RGB (docs/method.md, "One-channel data")
@@ -107,18 +108,39 @@ def outside_weight(mask: np.ndarray) -> np.ndarray:
     return 1.0 - maximum_filter(mask.astype(np.float32), size=9, mode="nearest")
 
 
-def to_device(v: TrainView, outside: np.ndarray | None = None) -> DeviceView:
+def cropped_view(v: TrainView, window: tuple[int, int, int, int]) -> TrainView:
+    """The pixel window (y0, y1, x0, x1) of v: its images cut to the window, its camera `Camera.window`."""
+    y0, y1, x0, x1 = window
+    return TrainView(name=v.name, camera=v.camera.window(*window), s=np.ascontiguousarray(v.s[:, y0:y1, x0:x1]),
+                     mask=np.ascontiguousarray(v.mask[y0:y1, x0:x1]))
+
+
+def loss_crop_view(v: TrainView) -> TrainView:
+    """v cut to its `loss_crop` window (what a --render-crop step renders and trains on)."""
+    return cropped_view(v, loss_crop(v.mask))
+
+
+def to_device(v: TrainView, outside: np.ndarray | None = None, cropped: bool = False) -> DeviceView:
     """v's buffers on the backend; outside: the mask term's weight [H, W] (None: `outside_weight(v.mask)`;
-    the coarse-to-fine levels pass the full-resolution one binned, polgs/coarse.py)."""
+    the coarse-to-fine levels pass the full-resolution one binned, polgs/coarse.py). cropped: the buffers
+    (and the camera) of the view's `loss_crop` window only, DeviceView.area its fraction of the image
+    (--render-crop; docs/method.md "Rendering the loss crop only")."""
     m = backend.ad()
+    if outside is None:
+        outside = outside_weight(v.mask)
+    area = 1.0
+    if cropped:
+        y0, y1, x0, x1 = loss_crop(v.mask)
+        area = (y1 - y0) * (x1 - x0) / float(v.mask.size)
+        v, outside = loss_crop_view(v), outside[y0:y1, x0:x1]
+        crop = (0, y1 - y0, 0, x1 - x0)
+    else:
+        crop = loss_crop(v.mask)
     _, d = v.camera.pixel_rays()
     d = d.reshape(-1, 3).astype(np.float32)
     ray_d = m.Array3f(d[:, 0], d[:, 1], d[:, 2])
     T = m.TensorXf
     mask = T(np.ascontiguousarray(v.mask[..., None].astype(np.float32)))
-    if outside is None:
-        outside = outside_weight(v.mask)
-    crop = loss_crop(v.mask)
     y0, y1, x0, x1 = crop
     s = [model_channels(c) for c in v.s]
     s0c = (s[0] * v.mask[..., None])[y0:y1, x0:x1]
@@ -133,6 +155,7 @@ def to_device(v: TrainView, outside: np.ndarray | None = None) -> DeviceView:
         up=m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)),
         crop=crop,
         ssim_target=SSIMTarget(T(np.ascontiguousarray(s0c))),
+        area=area,
     )
 
 

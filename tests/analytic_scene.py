@@ -45,9 +45,10 @@ def sky_latlong(height=32):
 
 
 def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albedo=False, seed=0, sizes=None,
-                        envmap=False, stokes_scale=1.0):
+                        envmap=False, stokes_scale=1.0, fov=40.0):
     """sizes: per-view image sizes (views of several sizes), else every view size x size; envmap: write the
-    analytic sky as the GT environment; stokes_scale multiplies every Stokes image (data far off s0 ~ 1)."""
+    analytic sky as the GT environment; stokes_scale multiplies every Stokes image (data far off s0 ~ 1);
+    fov: the horizontal field of view in degrees (wider: a smaller sphere in the image)."""
     w = DatasetWriter(root)
     names = []
     for i in range(n_views):
@@ -55,7 +56,7 @@ def make_sphere_dataset(root, n_views=8, size=48, spec_weight=0.6, varying_albed
         a = 2 * np.pi * i / n_views
         el = 0.35 * np.sin(2.0 * a + seed)
         eye = 2.6 * np.array([np.cos(a) * np.cos(el), np.sin(a) * np.cos(el), np.sin(el)])
-        cam = Camera(intrinsics_from_fov(size, size, 40), look_at(eye, [0, 0, 0]), size, size)
+        cam = Camera(intrinsics_from_fov(size, size, fov), look_at(eye, [0, 0, 0]), size, size)
         hit, p, n, z, d = ray_sphere(cam, RADIUS)
         albedo = np.full(p.shape, 0.4)
         if varying_albedo:

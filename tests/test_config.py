@@ -52,7 +52,7 @@ def test_every_field_but_the_hidden_is_a_flag_with_its_default_and_help():
 def test_fit_help_is_short():
     """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~80 lines
     (168 before the config was split per component; 75 before --coarse-to-fine, 77 before --occlusion and
-    --set, 80 before --lambda-band)."""
+    --set, 80 before --lambda-band, 82 before --render-crop)."""
     import os
     import subprocess
     import sys
@@ -61,7 +61,7 @@ def test_fit_help_is_short():
     r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", "--help"], capture_output=True, text=True,
                        cwd=Path(__file__).resolve().parents[1], env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
-    assert len(r.stdout.splitlines()) <= 82, len(r.stdout.splitlines())
+    assert len(r.stdout.splitlines()) <= 83, len(r.stdout.splitlines())
 
 
 def test_flat_names_are_unique_and_replace_reaches_every_component():

@@ -63,3 +63,81 @@ def test_the_log_has_every_term_and_the_density_counts(sphere, tmp_path, restore
     assert "l_pol" not in log[0]  # before the warm-up
     assert sum(r["cloned"] + r["split"] for r in log) > 0  # densification happened and was logged
     assert sum(r["opacity_resets"] for r in log) == 1  # the reset at iteration 6
+
+
+@pytest.fixture(scope="module")
+def small_sphere(tmp_path_factory):
+    """The analytic sphere small in its images (2 views of 128² at a 70° field of view): its loss crop is
+    ~56 % of the image, so a --render-crop view really is a window."""
+    from analytic_scene import make_sphere_dataset
+    from polgs.dataset import load_dataset
+
+    root = tmp_path_factory.mktemp("small_sphere") / "ds"
+    make_sphere_dataset(root, n_views=2, size=128, fov=70)
+    return load_dataset(root)
+
+
+@pytest.mark.parametrize("pol_loss", ["normalized", "l1"])
+def test_render_crop_is_the_full_objective_inside_the_crop(small_sphere, tmp_path, restore_threads, pol_loss):
+    """--render-crop (objective.render_crop) trains on each view's loss-crop window: where the full render
+    has no alpha outside the crop, the window's render is the full one's inside it, and every term and
+    every parameter's gradient is the full image's (the means over pixels rescaled by DeviceView.area;
+    mask_bce less its floor -log(1 - eps) on the pixels outside). Mask-normalized terms (the normalized
+    L_pol, the AoP term) are not rescaled; a wrong rescaling of either kind fails here."""
+    import numpy as np
+
+    from polgs.views import loss_crop
+
+    cfg, run = settings(iterations=20, n_init=3000, threads=1, render_crop=True, pol_loss=pol_loss,
+                        lambda_mask_bce=0.1, lambda_distortion=0.1, lambda_opacity=0.01)
+    tr = Trainer(small_sphere, tmp_path / "run", cfg, run, progress=False)
+    it = cfg.objective.warmup + 1  # every term on
+    dv_full, dv_crop = tr.dev[0], tr.train_views(it)[0][0]
+    y0, y1, x0, x1 = loss_crop(tr.views[0].mask)
+    H, W = tr.views[0].mask.shape
+    assert (dv_crop.camera.height, dv_crop.camera.width) == (y1 - y0, x1 - x0) and dv_full.camera.width == W
+    assert dv_crop.area == pytest.approx((y1 - y0) * (x1 - x0) / (H * W)) and dv_crop.area < 0.7
+
+    def run_view(dv, aop):
+        for p in tr.params.values():
+            dr.clear_grad(p)
+        r = tr.render_view(dv, it)
+        total, terms = Lo.objective(tr.cfg, it, r, dv, aop, tr.band_prior(dv))
+        dr.backward(total)
+        return r, {k: _f(v) for k, v in terms.items()}, {k: np.array(dr.grad(p)) for k, p in tr.params.items()}
+
+    rf, tf, gf = run_view(dv_full, tr.aop_targets[0])
+    rc, tc, gc = run_view(dv_crop, tr.train_views(it)[1][0])
+    alpha = np.array(rf.raster.alpha.array).reshape(H, W)
+    inside = np.zeros((H, W), bool)
+    inside[y0:y1, x0:x1] = True
+    assert alpha[inside].max() > 0.5 and alpha[~inside].max() == 0  # the identity's premise, not vacuous
+    for name in ("s0", "s1", "s2"):
+        np.testing.assert_allclose(np.array(getattr(rc, name)), np.array(getattr(rf, name))[y0:y1, x0:x1],
+                                   atol=1e-5)
+    assert set(tc) == set(tf) >= {"rgb", "depth_normal", "curvature", "pol", "aop", "band", "mask", "mask_bce",
+                                  "distortion", "opacity"}
+    eps = 1e-4  # polgs.losses.alpha_bce's clamp: an empty pixel still costs -log(1 - eps)
+    floor = tr.cfg.objective.lambda_mask_bce * (~inside).sum() / (H * W) * -np.log1p(-eps)
+    for k in tf:
+        want = tf[k] - (floor if k == "mask_bce" else 0.0)
+        assert tc[k] == pytest.approx(want, rel=2e-4, abs=1e-9), k
+    for k in gf:
+        np.testing.assert_allclose(gc[k], gf[k], rtol=1e-3, atol=1e-4 * np.abs(gf[k]).max() + 1e-12, err_msg=k)
+
+
+def test_render_crop_fits_and_writes_full_images(small_sphere, tmp_path, restore_threads):
+    """A --render-crop fit (polgs.api.fit) runs through its schedule on the windows and writes full-size renders."""
+    import numpy as np
+
+    from polgs.api import fit
+    from polgs.outputs import read_render
+
+    fit(small_sphere, tmp_path / "run", *_cfg(render_crop=True))
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["objective"]["render_crop"] is True
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(log) == 8 and all(np.isfinite(r["loss"]) for r in log) and "l_pol" in log[-1]
+    for v in small_sphere.views:
+        r = read_render(tmp_path / "run", v.name)
+        assert r["alpha"].shape == (v.camera.height, v.camera.width) == r["s"].shape[1:3]
+        assert r["alpha"].max() > 0.05  # the sphere is there (eight iterations, an opacity reset at the sixth)
