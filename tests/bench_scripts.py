@@ -1,6 +1,7 @@
 """Test helpers for the scripts under bench/: import one as a module, and the small sphere dataset they run on."""
 
 import importlib.util
+import os
 from pathlib import Path
 
 from analytic_scene import make_sphere_dataset
@@ -21,3 +22,16 @@ def sphere_dataset(tmp_path_factory, tag: str) -> Path:
     root = tmp_path_factory.mktemp(tag)
     make_sphere_dataset(root / "ds", n_views=3, size=32)
     return root / "ds"
+
+
+def assert_names_the_machine(stdout: str, threads: int) -> None:
+    """A bench's header names where its figures were measured (polgs.summary.machine_text of
+    polgs.api.machine(): backend, threads, cores, the CPU Dr.Jit compiles for, the tile layout)."""
+    from polgs import llvm_target as LT
+    from polgs.raster import tile_layout
+
+    head = next(ln for ln in stdout.splitlines() if ln.startswith("machine: "))
+    assert head.startswith(f"machine: llvm, {threads} threads of {os.cpu_count()} cores"), head
+    assert f"tile layout {tile_layout()}" in head and "drjit=" in head and "load_avg=" in head, head
+    if LT.target_cpu():
+        assert f"{LT.target_cpu()} ({LT.vector_width()} lanes, " in head, head

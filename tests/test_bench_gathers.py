@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from bench_scripts import ROOT, load, sphere_dataset
+from bench_scripts import ROOT, assert_names_the_machine, load, sphere_dataset
 from polgs import backend as B
 from polgs import llvm_target as LT
 
@@ -42,10 +42,11 @@ def test_cli_bad_input_one_line(sphere, tmp_path):
 
 
 def test_cli_probe_only(sphere):
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "gathers.py"), str(sphere), "--probe-only"],
-                       capture_output=True, text=True)
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "gathers.py"), str(sphere), "--probe-only",
+                        "--threads", "1"], capture_output=True, text=True)
     if not LT.available():
         assert r.returncode != 0 and "no switchable" in r.stderr
         return
     assert r.returncode == 0, r.stderr
     assert "auto picks" in r.stdout and "Trainer.step" not in r.stdout
+    assert_names_the_machine(r.stdout, threads=1)

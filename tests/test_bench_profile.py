@@ -7,7 +7,7 @@ import sys
 import numpy as np
 import pytest
 
-from bench_scripts import ROOT, load, sphere_dataset
+from bench_scripts import ROOT, assert_names_the_machine, load, sphere_dataset
 
 
 @pytest.fixture(scope="module")
@@ -88,11 +88,29 @@ def test_layouts_are_profiled_side_by_side(sphere, tmp_path, monkeypatch):
     assert len(runs) == 2 and R.tile_layout() == own
     assert set(seen) == {wide, narrow} and seen[0] == wide and seen[-1] == narrow
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
-                        "--steps", "1", "--warmup-steps", "1", "--layout", "4/4/16/16,4/4/4/4", "--out",
-                        str(tmp_path / "q")], capture_output=True, text=True)
+                        "--steps", "1", "--warmup-steps", "1", "--layout", "4/4/16/16,4/4/4/4", "--threads", "1",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "layout=4/4/4/4 (medians" in r.stdout and "layout 4/4/4/4 / 4/4/16/16, real step:" in r.stdout
-    assert "machine: llvm, " in r.stdout and f"tile layout {own}" in r.stdout  # the header names the machine
+    assert_names_the_machine(r.stdout, threads=1)  # the header names the machine (and the backend's own layout)
     r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--layout", "4/4/5/4"],
                        capture_output=True, text=True)
     assert r.returncode != 0 and "--layout '4/4/5/4'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_render_crop_is_profiled_beside_full_images(tmp_path):
+    """--render-crop: each count on full images and on the loss-crop windows, steps alternating, with their
+    paired ratio; a second comparison flag beside it is one clear line."""
+    from analytic_scene import make_sphere_dataset
+
+    ds = tmp_path / "ds"
+    make_sphere_dataset(ds, n_views=2, size=96, fov=70)  # its windows are smaller than the images
+    script = str(ROOT / "bench" / "step.py")
+    r = subprocess.run([sys.executable, script, str(ds), "--surfels", "300", "--steps", "1", "--warmup-steps", "1",
+                        "--render-crop", "--threads", "1", "--out", str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "render_crop=False (medians" in r.stdout and "render_crop=True (medians" in r.stdout
+    assert "--render-crop / full images, real step:" in r.stdout and "paired" in r.stdout
+    assert_names_the_machine(r.stdout, threads=1)
+    r = subprocess.run([sys.executable, script, str(ds), "--render-crop", "--occlusion"], capture_output=True, text=True)
+    assert r.returncode != 0 and "give one of them" in r.stderr and "Traceback" not in r.stderr

@@ -4,6 +4,8 @@ import os
 import subprocess
 import sys
 
+from bench_scripts import assert_names_the_machine
+
 ROOT = os.path.join(os.path.dirname(__file__), "..")
 
 
@@ -23,19 +25,6 @@ def test_layout_variants_are_timed_side_by_side():
     assert 0 < e8 <= ed
     assert "ratios to 8/1/16/16" in r.stdout
     assert_names_the_machine(r.stdout, threads=1)
-
-
-def assert_names_the_machine(stdout: str, threads: int) -> None:
-    """A bench's header names where its figures were measured (polgs.summary.machine_text of
-    polgs.api.machine(): backend, threads, cores, the CPU Dr.Jit compiles for, the tile layout)."""
-    from polgs import llvm_target as LT
-    from polgs.raster import tile_layout
-
-    head = next(ln for ln in stdout.splitlines() if ln.startswith("machine: "))
-    assert head.startswith(f"machine: llvm, {threads} threads of {os.cpu_count()} cores"), head
-    assert f"tile layout {tile_layout()}" in head and "drjit=" in head and "load_avg=" in head, head
-    if LT.target_cpu():
-        assert f"{LT.target_cpu()} ({LT.vector_width()} lanes, " in head, head
 
 
 def test_bad_layout_is_one_clear_line():
