@@ -141,3 +141,29 @@ def test_render_crop_fits_and_writes_full_images(small_sphere, tmp_path, restore
         r = read_render(tmp_path / "run", v.name)
         assert r["alpha"].shape == (v.camera.height, v.camera.width) == r["s"].shape[1:3]
         assert r["alpha"].max() > 0.05  # the sphere is there (eight iterations, an opacity reset at the sixth)
+
+
+def test_render_crop_cuts_every_coarse_level_to_its_own_crop(tmp_path, restore_threads):
+    """--render-crop with --coarse-to-fine: a coarse level's views are the binned views' own loss-crop
+    windows (camera, area, AoP weights), and the full level is the trainer's cropped views."""
+    import numpy as np
+
+    from analytic_scene import make_sphere_dataset
+    from polgs.azimuth import make_target
+    from polgs.coarse import bin_view
+    from polgs.dataset import load_dataset
+    from polgs.views import loss_crop
+
+    make_sphere_dataset(tmp_path / "ds", n_views=2, size=256, fov=70)
+    cfg, run = settings(iterations=20, n_init=500, hull_grid=32, threads=1, render_crop=True, coarse_to_fine=(10,))
+    tr = Trainer(load_dataset(tmp_path / "ds"), tmp_path / "run", cfg, run, progress=False)
+    dev, aops = tr.train_views(0)
+    b = bin_view(tr.views[0], 2)
+    y0, y1, x0, x1 = loss_crop(b.mask)
+    want = b.camera.window(y0, y1, x0, x1)
+    assert (dev[0].camera.width, dev[0].camera.height) == (want.width, want.height) == (x1 - x0, y1 - y0)
+    np.testing.assert_allclose(dev[0].camera.K, want.K)
+    assert dev[0].area == pytest.approx((y1 - y0) * (x1 - x0) / b.mask.size) and dev[0].area < 0.7
+    assert aops[0].weight_sum == pytest.approx(make_target(b, cfg.objective.aop_dop_min).weight_sum, rel=1e-6)
+    full, _ = tr.train_views(10)
+    assert full is tr.train_dev and full[0].area < 0.7
