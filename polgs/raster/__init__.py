@@ -183,22 +183,21 @@ def _validate(means, quats, scales, opacities, features):
         raise ValueError(f"polgs.raster.render: features must be TensorXf [N={N}, C], got {type(features).__name__} {shape}")
     # one combined check (one host sync) on the common path; name the culprit only on failure
     per_surfel = (means, quats, scales, opacities)
-    fine = True
     if N > 0:
-        ok = None
+        ok = dr.squared_norm(dr.detach(quats)) > 0
         for a in per_surfel:
             for c in ([a] if dr.depth_v(a) == 1 else [a[i] for i in range(len(a))]):
-                f = dr.isfinite(dr.detach(c))
-                ok = f if ok is None else ok & f
-        fine = bool(dr.all(ok))
-    if not fine:
+                ok = ok & dr.isfinite(dr.detach(c))
+        fine = dr.all(ok)
+        if dr.width(features.array) > 0:
+            fine = fine & dr.all(dr.isfinite(dr.detach(features.array)))
+        if bool(fine):
+            return N, features.shape[1]
         for name, a in zip(("means", "quats", "scales", "opacities"), per_surfel):
             _check_finite(name, a)
     _check_finite("features", features.array)
-    if N > 0:
-        qn = dr.squared_norm(dr.detach(quats))
-        if not bool(dr.all(qn > 0)):
-            raise ValueError("polgs.raster.render: quats contains a zero quaternion")
+    if N > 0 and not bool(dr.all(dr.squared_norm(dr.detach(quats)) > 0)):
+        raise ValueError("polgs.raster.render: quats contains a zero quaternion")
     return N, features.shape[1]
 
 
