@@ -426,13 +426,15 @@ class Trainer:
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 
-    def read_loss(self, it: int, loss, out) -> tuple[float, np.ndarray, np.ndarray]:
+    def read_loss(self, it: int, loss, out, dv: DeviceView | None = None) -> tuple[float, np.ndarray, np.ndarray]:
         """Stage "read" (host syncs): the loss value (TrainingError when it is not finite) and the raster's
-        per-surfel statistics density control needs (screen-space gradient norm, radius)."""
+        per-surfel statistics density control needs (screen-space gradient norm in the NDC units of dv's
+        whole image, also when dv is a --render-crop window; radius in pixels)."""
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
         if not math.isfinite(lv):
             raise TrainingError(divergence.diverged(self.cfg, self.views, f"the loss became {lv}", it))
-        return lv, np.asarray(out.meta.mean2d_grad_norm(), np.float64), np.asarray(out.meta.radii, np.float64)
+        g = out.meta.mean2d_grad_norm(dv.image_size if dv is not None else None)
+        return lv, np.asarray(g, np.float64), np.asarray(out.meta.radii, np.float64)
 
     def optimize(self, it: int) -> None:
         """Stage "optimizer": the position learning rate of iteration it, one Adam step of every group."""
@@ -477,7 +479,7 @@ class Trainer:
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
         loss, terms = stage("objective", self.objective, it, r, dv, aop, evaluate=lambda t: [t[0], *t[1].values()])
         stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.params.values()])
-        lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, evaluate=lambda _: None)
+        lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, dv, evaluate=lambda _: None)
         stage("optimizer", self.optimize, it, evaluate=lambda _: None)
         info = stage("density", self.control_density, it, grad2d, radii, evaluate=lambda _: None)
         if self.model.n == 0:

@@ -77,6 +77,7 @@ class DeviceView:
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
     ssim_target: object  # imageops.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
     area: float = 1.0  # the fraction of the full image these buffers cover (< 1: a `cropped_view`'s window)
+    image_size: tuple[int, int] | None = None  # (W, H) of the image they are a window of (None: the camera's own)
 
 
 MODEL_CHANNELS = 3  # the model's colours, environment and renders are RGB (docs/method.md, "One-channel data")
@@ -128,8 +129,9 @@ def to_device(v: TrainView, outside: np.ndarray | None = None, cropped: bool = F
     m = backend.ad()
     if outside is None:
         outside = outside_weight(v.mask)
-    area = 1.0
+    area, image_size = 1.0, None
     if cropped:
+        image_size = (v.camera.width, v.camera.height)
         y0, y1, x0, x1 = loss_crop(v.mask)
         area = (y1 - y0) * (x1 - x0) / float(v.mask.size)
         v, outside = loss_crop_view(v), outside[y0:y1, x0:x1]
@@ -156,6 +158,7 @@ def to_device(v: TrainView, outside: np.ndarray | None = None, cropped: bool = F
         crop=crop,
         ssim_target=SSIMTarget(T(np.ascontiguousarray(s0c))),
         area=area,
+        image_size=image_size,
     )
 
 

@@ -82,8 +82,9 @@ def test_render_crop_is_the_full_objective_inside_the_crop(small_sphere, tmp_pat
     """--render-crop (objective.render_crop) trains on each view's loss-crop window: where the full render
     has no alpha outside the crop, the window's render is the full one's inside it, and every term and
     every parameter's gradient is the full image's (the means over pixels rescaled by DeviceView.area;
-    mask_bce less its floor -log(1 - eps) on the pixels outside). Mask-normalized terms (the normalized
-    L_pol, the AoP term) are not rescaled; a wrong rescaling of either kind fails here."""
+    mask_bce less its floor -log(1 - eps) on the pixels outside), and so are density control's statistics
+    (the screen-space gradient in the whole image's NDC units, the radii). Mask-normalized terms (the
+    normalized L_pol, the AoP term) are not rescaled; a wrong rescaling of either kind fails here."""
     import numpy as np
 
     from polgs.views import loss_crop
@@ -104,7 +105,9 @@ def test_render_crop_is_the_full_objective_inside_the_crop(small_sphere, tmp_pat
         r = tr.render_view(dv, it)
         total, terms = Lo.objective(tr.cfg, it, r, dv, aop, tr.band_prior(dv))
         dr.backward(total)
-        return r, {k: _f(v) for k, v in terms.items()}, {k: np.array(dr.grad(p)) for k, p in tr.params.items()}
+        _, grad2d, radii = tr.read_loss(it, total, r.raster, dv)  # density control's statistics
+        grads = {k: np.array(dr.grad(p)) for k, p in tr.params.items()}
+        return r, {k: _f(v) for k, v in terms.items()}, {**grads, "grad2d": grad2d, "radii": radii}
 
     rf, tf, gf = run_view(dv_full, tr.aop_targets[0])
     rc, tc, gc = run_view(dv_crop, tr.train_views(it)[1][0])

@@ -62,7 +62,7 @@ def test_a_window_is_the_same_rays_and_a_cropped_view_its_pixels():
     cy0, cy1, cx0, cx1 = loss_crop(mask)
     h, w = cy1 - cy0, cx1 - cx0
     assert (h, w) != (H, W) and dv.crop == (0, h, 0, w) and dv.area == pytest.approx(h * w / (H * W))
-    assert full.area == 1.0
+    assert full.area == 1.0 and full.image_size is None and dv.image_size == (W, H)
     np.testing.assert_allclose(np.array(dv.s1), s[1, cy0:cy1, cx0:cx1])
     np.testing.assert_array_equal(np.array(dv.outside).reshape(h, w),
                                   np.array(full.outside).reshape(H, W)[cy0:cy1, cx0:cx1])

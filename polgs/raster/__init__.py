@@ -114,10 +114,13 @@ class RenderMeta:
             return dr.zeros(m.Array2f, dr.width(self.radii))
         return self._xy_grad
 
-    def mean2d_grad_norm(self):
-        """Float [N]: |dL/d xy| in 3DGS's NDC-scaled units (pixel gradient times (W/2, H/2))."""
+    def mean2d_grad_norm(self, image_size: tuple[int, int] | None = None):
+        """Float [N]: |dL/d xy| in 3DGS's NDC-scaled units (pixel gradient times (W/2, H/2)). image_size:
+        the (W, H) of those units (None: this render's; a render of a window of a larger image, as
+        `polgs fit --render-crop` makes, passes the whole image's, so the statistic does not depend on the window)."""
+        W, H = (self.width, self.height) if image_size is None else image_size
         g = self.mean2d_grad()
-        gx, gy = g.x * (0.5 * self.width), g.y * (0.5 * self.height)
+        gx, gy = g.x * (0.5 * W), g.y * (0.5 * H)
         return dr.sqrt(gx * gx + gy * gy)
 
 
