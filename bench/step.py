@@ -6,6 +6,7 @@
     python bench/step.py DATASET --occlusion [hit]        # each count without and with --occlusion, paired
     python bench/step.py DATASET --layout 4/4/16/16,4/4/4/4  # each count under these tile layouts, paired
     python bench/step.py DATASET --render-crop            # each count on full images and on the loss crops, paired
+    python bench/step.py DATASET --t-min 1e-4,1e-2        # each count with the rasterizer's transmittance stop at each
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on).
@@ -136,14 +137,29 @@ def _layout_scope(layout):
         _project.LAYOUTS[B.backend()] = own
 
 
+@contextlib.contextmanager
+def _variant_scope(kw: dict):
+    """A context for one variant's steps: its "layout" (`_layout_scope`) and its "t_min", the rasterizer's
+    transmittance stop (polgs.raster._project.T_MIN, 1e-4 as in 3DGS: an experiment, not a setting: the
+    kernels read it when they are traced, so each value compiles its own and both stay cached)."""
+    from polgs.raster import _kernels
+
+    own = _kernels.T_MIN
+    _kernels.T_MIN = kw.get("t_min", own)
+    try:
+        with _layout_scope(kw.get("layout")):
+            yield
+    finally:
+        _kernels.T_MIN = own
+
+
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
-    """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the key
-    "layout", a TileLayout, runs that trainer's steps under that tile layout instead):
+    """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the keys
+    "layout", a TileLayout, and "t_min", a transmittance stop, run that trainer's steps under them instead):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
     The variants' trainers are built side by side and their steps alternate (round robin), so a drift of
     the machine's speed hits each of them alike and their ratio is a paired one."""
-    layouts = [kw.get("layout") for kw in variants]
-    trs = [make_trainer(dataset_dir, n, Path(out_dir) / f"v{j}", **{k: v for k, v in kw.items() if k != "layout"})
+    trs = [make_trainer(dataset_dir, n, Path(out_dir) / f"v{j}", **{k: v for k, v in kw.items() if k not in SCOPED})
            for j, kw in enumerate(variants)]
     warm = max(warmup_steps, 2 * max(len(tr.dev) for tr in trs))
     it0 = [start_iteration(tr, steps, warm, checkpoint) for tr in trs]
@@ -154,13 +170,13 @@ def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpo
     try:
         # warm-up: every view once in each mode (crops differ per view, so shapes do)
         for k in range(warm):
-            for tr, i0, lay in zip(trs, it0, layouts):
-                with _layout_scope(lay):
+            for tr, i0, kw in zip(trs, it0, variants):
+                with _variant_scope(kw):
                     real_step(tr, i0 + k)
                     timed_step(tr, i0 + k, StageTimer())
         for k in range(warm, warm + steps):
-            for j, (tr, i0, lay) in enumerate(zip(trs, it0, layouts)):
-                with _layout_scope(lay):
+            for j, (tr, i0, kw) in enumerate(zip(trs, it0, variants)):
+                with _variant_scope(kw):
                     real[j].append(real_step(tr, i0 + k))
                     timed_step(tr, i0 + k, S[j])
     finally:
@@ -203,6 +219,20 @@ def raster_alone(tr, it: int, views, warmup: int = 2) -> np.ndarray:
     return np.array(ms)
 
 
+SCOPED = ("layout", "t_min")  # variant keys that are not config fields (`_variant_scope`)
+
+
+def parse_t_min(text: str) -> list[float]:
+    """--t-min's comma-separated stops, each in (0, 1); anything else is one line naming the option."""
+    try:
+        vals = [float(v) for v in text.split(",")]
+    except ValueError:
+        vals = []
+    if not vals or not all(0 < v < 1 for v in vals):
+        sys.exit(f"bench/step.py: --t-min {text!r}: comma-separated transmittances in (0, 1), e.g. 1e-4,1e-2")
+    return vals
+
+
 def parse_layout(text: str):
     """A --layout item: 'T/G/KF/KB' or 'default' (the backend's own layout)."""
     from polgs.raster import _project
@@ -229,6 +259,8 @@ def main() -> None:
                     "step; the rebuild every model.occlusion_every iterations is timed on its own)")
     ap.add_argument("--render-crop", action="store_true", help="profile each count twice, steps alternating: on "
                     "the full images and with --render-crop (each view's loss crop only), with their paired ratio")
+    ap.add_argument("--t-min", default=None, help="comma-separated transmittance stops of the rasterizer (its "
+                    "default 1e-4): profile each count under each, steps alternating, with the paired ratio to the first")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()
@@ -244,11 +276,13 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    if sum(map(bool, (args.occlusion, args.layout, args.render_crop))) > 1:
-        sys.exit("bench/step.py: --occlusion, --layout and --render-crop compare different things; give one of them")
+    if sum(map(bool, (args.occlusion, args.layout, args.render_crop, args.t_min))) > 1:
+        sys.exit("bench/step.py: --occlusion, --layout, --render-crop and --t-min compare different things; give one "
+                 "of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout
-                else [{"render_crop": False}, {"render_crop": True}] if args.render_crop else [{}])
+                else [{"render_crop": False}, {"render_crop": True}] if args.render_crop
+                else [{"t_min": v} for v in parse_t_min(args.t_min)] if args.t_min else [{}])
     LT.configure()  # the gather lowering (its probe) before the machine line names it
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
           f"load_avg={os.getloadavg()[0]:.2f} dataset={args.dataset}")
@@ -256,11 +290,13 @@ def main() -> None:
         runs = profile(args.dataset, n, args.steps, args.warmup_steps, args.out, args.checkpoint, variants)
         for kw, (tr, S, real) in zip(variants, runs):
             report(args, tr, S, real, kw)
-        if args.layout:
+        if args.layout or args.t_min:
+            key = "layout" if args.layout else "t_min"
             r0 = runs[0][2]
             for kw, (_, _, r1) in zip(variants[1:], runs[1:]):
-                print(f"\nlayout {kw['layout']} / {variants[0]['layout']}, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} "
-                      f"paired ({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, medians)")
+                print(f"\n{key.replace('_', '-')} {kw[key]} / {variants[0][key]}, real step: "
+                      f"{np.median(r1[:, 0] / r0[:, 0]):.3f} paired ({np.median(r1[:, 0]):.1f} / "
+                      f"{np.median(r0[:, 0]):.1f} ms, medians)")
         if args.render_crop:
             (_, _, r0), (_, _, r1) = runs
             print(f"\n--render-crop / full images, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} paired "
@@ -296,7 +332,7 @@ def report(args, tr, S: StageTimer, real, cfg_kw: dict) -> None:
     print(f"{'real Trainer.step (median)':<42} {med[0]:8.2f} {med[1]:9.2f} {med[0] - med[1]:8.2f} {med[2]:8.0f} "
           f"{real[:, 3].max():8.0f}")
     views = [int(i) for i in np.random.default_rng(1).integers(0, len(tr.dev), args.steps)]
-    with _layout_scope(cfg_kw.get("layout")):
+    with _variant_scope(cfg_kw):
         ras = np.median(raster_alone(tr, max(tr.start_it, tr.cfg.objective.warmup + 1), views))
     print(f"rasterizer alone (the render stage's call + the backward of its outputs, the same surfels, {len(views)} "
           f"views): {ras:.2f} ms; the rest of the real step: {med[0] - ras:.2f} ms")

@@ -114,3 +114,29 @@ def test_render_crop_is_profiled_beside_full_images(tmp_path):
     assert_names_the_machine(r.stdout, threads=1)
     r = subprocess.run([sys.executable, script, str(ds), "--render-crop", "--occlusion"], capture_output=True, text=True)
     assert r.returncode != 0 and "give one of them" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_t_min_variants_reach_the_rasterizer(sphere, tmp_path):
+    """A "t_min" variant's scope is the rasterizer's transmittance stop (a dense opaque scene's alpha stays
+    below 1 - t_min inside it, reaches ~1 outside, and the stop is restored); --t-min prints the paired
+    ratio to the first value, and a malformed value is one line."""
+    from polgs import backend as B
+    from polgs.raster import _kernels, render
+    from raster_scenes import random_scene, to_drjit
+
+    B.set_backend("llvm")
+    cam, *arrs = random_scene(7, n=60, width=16, height=16, scale_px=6.0, opacity=(0.9, 1.0))
+    own = _kernels.T_MIN
+    with load("step")._variant_scope({"t_min": 0.5}):
+        inside = render(cam, *to_drjit(*arrs)).alpha.numpy().max()
+    assert _kernels.T_MIN == own
+    outside = render(cam, *to_drjit(*arrs)).alpha.numpy().max()
+    assert inside <= 0.5 + 1e-6 < 0.99 < outside
+    script = str(ROOT / "bench" / "step.py")
+    r = subprocess.run([sys.executable, script, str(sphere), "--surfels", "300", "--steps", "1", "--warmup-steps", "1",
+                        "--t-min", "1e-4,1e-2", "--threads", "1", "--out", str(tmp_path / "q")],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "t_min=0.01 (medians" in r.stdout and "t-min 0.01 / 0.0001, real step:" in r.stdout
+    r = subprocess.run([sys.executable, script, str(sphere), "--t-min", "1e-4,2"], capture_output=True, text=True)
+    assert r.returncode != 0 and "--t-min '1e-4,2'" in r.stderr and "Traceback" not in r.stderr
