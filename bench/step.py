@@ -219,6 +219,12 @@ def raster_alone(tr, it: int, views, warmup: int = 2) -> np.ndarray:
     return np.array(ms)
 
 
+def paired(r0, r1) -> str:
+    """'ratio paired (b / a ms, medians)' of two variants' real steps ([steps, 4] arrays, steps k back to back)."""
+    return (f"{np.median(r1[:, 0] / r0[:, 0]):.3f} paired ({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, "
+            "medians)")
+
+
 SCOPED = ("layout", "t_min")  # variant keys that are not config fields (`_variant_scope`)
 
 
@@ -294,21 +300,16 @@ def main() -> None:
             key = "layout" if args.layout else "t_min"
             r0 = runs[0][2]
             for kw, (_, _, r1) in zip(variants[1:], runs[1:]):
-                print(f"\n{key.replace('_', '-')} {kw[key]} / {variants[0][key]}, real step: "
-                      f"{np.median(r1[:, 0] / r0[:, 0]):.3f} paired ({np.median(r1[:, 0]):.1f} / "
-                      f"{np.median(r0[:, 0]):.1f} ms, medians)")
+                print(f"\n{key.replace('_', '-')} {kw[key]} / {variants[0][key]}, real step: {paired(r0, r1)}")
         if args.render_crop:
             (_, _, r0), (_, _, r1) = runs
-            print(f"\n--render-crop / full images, real step: {np.median(r1[:, 0] / r0[:, 0]):.3f} paired "
-                  f"({np.median(r1[:, 0]):.1f} / {np.median(r0[:, 0]):.1f} ms, medians)")
+            print(f"\n--render-crop / full images, real step: {paired(r0, r1)}")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
-            ratio = np.median(r1[:, 0] / r0[:, 0])  # steps k of the two ran back to back
             t0 = time.perf_counter()
             tr._build_tracer()
-            print(f"\n--occlusion / no occlusion, real step: {ratio:.3f} paired ({np.median(r1[:, 0]):.1f} / "
-                  f"{np.median(r0[:, 0]):.1f} ms, medians); one grid rebuild {1e3 * (time.perf_counter() - t0):.1f} ms "
-                  f"(every {tr.cfg.model.occlusion_every} iterations)")
+            print(f"\n--occlusion / no occlusion, real step: {paired(r0, r1)}; one grid rebuild "
+                  f"{1e3 * (time.perf_counter() - t0):.1f} ms (every {tr.cfg.model.occlusion_every} iterations)")
     print(f"\nload_avg at end={os.getloadavg()[0]:.2f}. kernel ms = sum of Dr.Jit's per-kernel execution_time; "
           "other = wall - kernel\n(Python, tracing, scheduling, host syncs); compiles = kernel-cache misses "
           "after the warm-up (max over steps).")

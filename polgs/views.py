@@ -76,8 +76,14 @@ class DeviceView:
     up: object  # Array3f [1]: the camera's up vector in world coordinates (opaque: no per-view kernel)
     crop: tuple[int, int, int, int]  # (y0, y1, x0, x1): the mask's box plus a margin, for the windowed losses
     ssim_target: object  # imageops.SSIMTarget of the GT s0 (masked) inside the crop (its blurs, computed once)
-    area: float = 1.0  # the fraction of the full image these buffers cover (< 1: a `cropped_view`'s window)
     image_size: tuple[int, int] | None = None  # (W, H) of the image they are a window of (None: the camera's own)
+
+    @property
+    def area(self) -> float:
+        """The fraction of the whole image these buffers cover (< 1: a `cropped_view`'s window, --render-crop)."""
+        if self.image_size is None:
+            return 1.0
+        return self.camera.width * self.camera.height / float(self.image_size[0] * self.image_size[1])
 
 
 MODEL_CHANNELS = 3  # the model's colours, environment and renders are RGB (docs/method.md, "One-channel data")
@@ -129,12 +135,11 @@ def to_device(v: TrainView, outside: np.ndarray | None = None, cropped: bool = F
     m = backend.ad()
     if outside is None:
         outside = outside_weight(v.mask)
-    area, image_size = 1.0, None
+    image_size = None
     if cropped:
         image_size = (v.camera.width, v.camera.height)
-        y0, y1, x0, x1 = loss_crop(v.mask)
-        area = (y1 - y0) * (x1 - x0) / float(v.mask.size)
-        v, outside = loss_crop_view(v), outside[y0:y1, x0:x1]
+        y0, y1, x0, x1 = window = loss_crop(v.mask)
+        v, outside = cropped_view(v, window), outside[y0:y1, x0:x1]
         crop = (0, y1 - y0, 0, x1 - x0)
     else:
         crop = loss_crop(v.mask)
@@ -157,7 +162,6 @@ def to_device(v: TrainView, outside: np.ndarray | None = None, cropped: bool = F
         up=m.Array3f(*(dr.opaque(m.Float, float(c)) for c in v.camera.up_world)),
         crop=crop,
         ssim_target=SSIMTarget(T(np.ascontiguousarray(s0c))),
-        area=area,
         image_size=image_size,
     )
 

@@ -186,8 +186,9 @@ def _validate(means, quats, scales, opacities, features):
         raise ValueError(f"polgs.raster.render: features must be TensorXf [N={N}, C], got {type(features).__name__} {shape}")
     # one combined check (one host sync) on the common path; name the culprit only on failure
     per_surfel = (means, quats, scales, opacities)
+    nonzero_q = dr.squared_norm(dr.detach(quats)) > 0 if N > 0 else None
     if N > 0:
-        ok = dr.squared_norm(dr.detach(quats)) > 0
+        ok = nonzero_q
         for a in per_surfel:
             for c in ([a] if dr.depth_v(a) == 1 else [a[i] for i in range(len(a))]):
                 ok = ok & dr.isfinite(dr.detach(c))
@@ -199,7 +200,7 @@ def _validate(means, quats, scales, opacities, features):
         for name, a in zip(("means", "quats", "scales", "opacities"), per_surfel):
             _check_finite(name, a)
     _check_finite("features", features.array)
-    if N > 0 and not bool(dr.all(dr.squared_norm(dr.detach(quats)) > 0)):
+    if N > 0 and not bool(dr.all(nonzero_q)):
         raise ValueError("polgs.raster.render: quats contains a zero quaternion")
     return N, features.shape[1]
 
