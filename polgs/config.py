@@ -52,7 +52,7 @@ class ObjectiveConfig:
     lambda_band: Weight = 4.0  # hull normals on the silhouette band
     warmup: Iterations = 1000  # iterations before L_pol and the lobe
     coarse_to_fine: Annotated[tuple[int, ...], Increasing(1, MAX_ITERATIONS, MAX_LEVELS), arg(metavar="ITER")] = ()  # images ×2 at each (k of them: from 1/2^k)
-    render_crop: Annotated[bool, FlagCreatePairsOff] = False  # render only each view's loss crop
+    render_crop: bool = True  # render each view's loss crop only
     lambda_curv: Hidden[Weight] = 0.005  # normal smoothness (curvature) weight (official 0.005)
     lambda_opacity: Hidden[Weight] = 0.0  # the official regularizer pushing opacities to 0 or 1 (official 0.01): measured worse
     aop_branch: Hidden[Literal["min", "pbrdf", "specular"]] = "min"  # the AoP branch the azimuth loss enforces
@@ -183,9 +183,16 @@ def _component_types(cls) -> dict[str, type]:
     return {f.name: hints[f.name] for f in fields(cls) if dataclasses.is_dataclass(hints[f.name])}
 
 
+# Keys added after configs were first saved, whose default then changed: a config written before the key
+# existed ran with this value, so reading it back (a --resume, a run's config.json) keeps it.
+BEFORE_KEY = {"objective.render_crop": False}  # whole images before --render-crop existed
+
+
 def _from_dict(cls, d, where: str):
     if not isinstance(d, dict):
         raise ValueError(f"{where.rstrip('.') or 'the config'} must be an object, got {d!r:.40}")
+    d = {**{k[len(where):]: v for k, v in BEFORE_KEY.items() if k.startswith(where) and "." not in k[len(where):]},
+         **d}
     comps = _component_types(cls)
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(d) - known)
@@ -252,7 +259,7 @@ PRESETS: dict[str, dict] = {
     "official": {"iterations": 15000, "env_resolution": 128, "lobe": "official", "pol_loss": "l1", "lambda_pol": 0.1,
                  "lambda_opacity": 0.01,
                  "lambda_aop": 0.0, "lambda_band": 0.0, "detach_pol_colors": True, "roughness": False,
-                 "mesh_depth": "mean", "raster_lowpass": 0.3, "occlusion": False},
+                 "mesh_depth": "mean", "raster_lowpass": 0.3, "occlusion": False, "render_crop": False},
 }
 
 

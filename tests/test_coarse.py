@@ -119,7 +119,7 @@ def test_trainer_levels_switch_at_the_schedule_with_a_growing_budget(sphere, tmp
     from polgs.densify import surfel_budget
 
     cfg, run = settings(iterations=8, n_init=500, hull_grid=32, warmup=0, env_resolution=8, threads=1,
-                        coarse_to_fine=(2, 5))
+                        coarse_to_fine=(2, 5), render_crop=False)  # whole images (the crops: test_objective.py)
     tr = Trainer(sphere, tmp_path / "run", cfg, run, progress=False)
     W = tr.views[0].camera.width
     budgets = []

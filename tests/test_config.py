@@ -52,7 +52,8 @@ def test_every_field_but_the_hidden_is_a_flag_with_its_default_and_help():
 def test_fit_help_is_short():
     """`polgs fit --help` at 80 columns: the hidden knobs and short help texts keep it under ~80 lines
     (168 before the config was split per component; 75 before --coarse-to-fine, 77 before --occlusion and
-    --set, 80 before --lambda-band, 82 before --render-crop)."""
+    --set, 80 before --lambda-band, 82 before --render-crop, 83 before
+    its --no-render-crop pair)."""
     import os
     import subprocess
     import sys
@@ -61,7 +62,7 @@ def test_fit_help_is_short():
     r = subprocess.run([sys.executable, "-m", "polgs.cli", "fit", "--help"], capture_output=True, text=True,
                        cwd=Path(__file__).resolve().parents[1], env={**os.environ, "COLUMNS": "80"})
     assert r.returncode == 0, r.stderr
-    assert len(r.stdout.splitlines()) <= 83, len(r.stdout.splitlines())
+    assert len(r.stdout.splitlines()) <= 84, len(r.stdout.splitlines())
 
 
 def test_flat_names_are_unique_and_replace_reaches_every_component():
@@ -116,6 +117,23 @@ def test_bad_flag_values_name_the_flag():
         fit_config("--lambda-dssim", "2")
 
 
+def test_a_config_saved_before_a_key_existed_keeps_what_it_ran_with():
+    """--render-crop became the default after configs without the key were saved (they trained on whole
+    images): such a config (a checkpoint a --resume continues, a run's config.json) reads back as
+    render_crop False; one that holds the key keeps its value; a new config has the new default."""
+    from polgs.config import BEFORE_KEY
+
+    new = FitConfig().to_json()
+    assert new["objective"]["render_crop"] is True and BEFORE_KEY["objective.render_crop"] is False
+    old = json.loads(json.dumps(new))
+    del old["objective"]["render_crop"]
+    assert FitConfig.from_json(old).objective.render_crop is False
+    assert FitConfig.from_json(old).model == FitConfig().model  # nothing else filled
+    assert FitConfig.from_json(new).objective.render_crop is True
+    new["objective"]["render_crop"] = False
+    assert FitConfig.from_json(new).objective.render_crop is False
+
+
 def test_unknown_config_keys_are_refused():
     with pytest.raises(ValueError, match="unknown config keys"):
         FitConfig.from_json({"iterations": 3, "bogus": 1})
@@ -135,6 +153,7 @@ def test_presets_are_configs_and_flags_apply_on_top():
     assert off.outputs.mesh_depth == "mean"  # the official render.py meshes points resampled from the alpha-weighted depth
     assert off.iterations == 15000 and off.environment.env_resolution == 128 and off.objective.pol_loss == "l1"
     assert off.model.roughness is False
+    assert off.objective.render_crop is False and FitConfig().objective.render_crop  # whole images, as the official code
     assert off.model.raster_lowpass == 0.3 and FitConfig().model.raster_lowpass == 0.01  # 3DGS's dilation, ours
     assert preset_config("fast") == FitConfig(iterations=3000) and preset_config("default") == FitConfig()
     import pytest
