@@ -31,6 +31,18 @@ def safe_normalize(v):
     return v * dr.rsqrt(dr.maximum(dr.squared_norm(v), TINY))
 
 
+def unravel(cls, flat):
+    """dr.unravel(cls, flat) (component k of entry i is flat[n i + k]) by one gather per component, so that
+    gradients from every consumer of `flat` add up. Dr.Jit 1.5's dr.unravel writes its gradient over what
+    other consumers of `flat` accumulated there (tests/test_unravel.py; docs/method.md "Gradients through
+    the flat arrays"): use this on arrays attached to the AD graph."""
+    import drjit as dr
+
+    n = len(cls())
+    i = dr.arange(array_module(flat).UInt32, dr.width(flat) // n)
+    return cls(*(dr.gather(type(flat), flat, n * i + k) for k in range(n)))
+
+
 _SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor", "log")  # identical in numpy and Dr.Jit
 
 

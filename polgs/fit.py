@@ -25,7 +25,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend, divergence, llvm_target
-from ._xp import safe_normalize
+from ._xp import safe_normalize, unravel
 from .atomic import save_npz_atomic
 from .checkpoint import CheckpointError, checkpoint_states, open_checkpoint, pack_checkpoint
 from .config import FitConfig, RunSettings
@@ -373,7 +373,7 @@ class Trainer:
         None after training: everything on)."""
         m = backend.ad()
         H, W = dv.camera.height, dv.camera.width
-        nrm = dr.unravel(m.Array3f, out.normal.array)
+        nrm = unravel(m.Array3f, out.normal.array)  # out.normal also feeds the windowed terms: gradients add
         spec_on = (it is None or it >= self.cfg.objective.warmup) and self.cfg.model.lobe != "diffuse"
         sh, roughness = shade_pixels(self.cfg, self.env, self.eta, dv, out.features.array, out.alpha.array, nrm,
                                      spec_on, out.depth.array, self.occlusion_tracer(it))

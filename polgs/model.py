@@ -21,6 +21,7 @@ import drjit as dr
 import numpy as np
 
 from . import backend
+from ._xp import unravel
 from .activation import color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoid
 
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
@@ -119,13 +120,13 @@ class SurfelModel:
     def activated(self) -> Activated:
         m = backend.ad()
         p = self.params
-        means = dr.unravel(m.Array3f, p["means"])
-        quats = dr.unravel(m.Array4f, p["quats"])
-        scales = dr.exp(dr.unravel(m.Array2f, p["log_scales"]))
+        means = unravel(m.Array3f, p["means"])
+        quats = unravel(m.Array4f, p["quats"])
+        scales = dr.exp(unravel(m.Array2f, p["log_scales"]))
         opac = sigmoid(p["opacity_logit"])
-        colors = dr.maximum(dc_to_color(dr.unravel(m.Array3f, p["color_dc"])), 0.0)
+        colors = dr.maximum(dc_to_color(unravel(m.Array3f, p["color_dc"])), 0.0)
         return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]),
-                         dr.unravel(m.Array3f, p["indirect_raw"]))
+                         unravel(m.Array3f, p["indirect_raw"]))
 
     def host_activated(self) -> dict[str, np.ndarray]:
         """Activated values on the host (for export and meshing)."""

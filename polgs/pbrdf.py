@@ -39,7 +39,7 @@ import drjit as dr
 import numpy as np
 
 from polgs import fresnel as F
-from polgs._xp import TINY, array_module, safe_normalize
+from polgs._xp import TINY, array_module, safe_normalize, unravel
 from polgs.camera import stokes_frame
 
 
@@ -150,7 +150,7 @@ def image_to_vec3(img):
         raise ValueError(f"expected an image tensor [H, W, 3], got shape {img.shape}")
     m = array_module(img)
     V = m.Array3f64 if "64" in type(img).__name__ else m.Array3f
-    return dr.unravel(V, img.array)
+    return unravel(V, img.array)
 
 
 def vec3_to_image(v, height: int, width: int):

@@ -170,3 +170,33 @@ def test_render_crop_cuts_every_coarse_level_to_its_own_crop(tmp_path, restore_t
     assert aops[0].weight_sum == pytest.approx(make_target(b, cfg.objective.aop_dop_min).weight_sum, rel=1e-6)
     full, _ = tr.train_views(10)
     assert full is tr.train_dev and full[0].area < 0.7
+
+
+def test_the_step_gradient_is_the_sum_of_its_terms(small_sphere, tmp_path, restore_threads):
+    """dr.backward of the total objective gives every parameter the sum of the gradients that each term
+    alone gives: the rasterizer's normal image feeds the pBRDF and the AoP and band terms (unraveled per
+    pixel) and the depth-normal and curvature terms (sliced); with Dr.Jit 1.5's dr.unravel the sliced
+    terms' normal gradients were overwritten (tests/test_unravel.py), and this fails."""
+    import numpy as np
+
+    cfg, run = settings(iterations=20, n_init=3000, threads=1)
+    tr = Trainer(small_sphere, tmp_path / "run", cfg, run, progress=False)
+    it = cfg.objective.warmup + 1  # every term on
+    dev, aops = tr.train_views(it)
+
+    def grads(pick):
+        for p in tr.params.values():
+            dr.clear_grad(p)
+        r = tr.render_view(dev[0], it)
+        total, terms = Lo.objective(tr.cfg, it, r, dev[0], aops[0], tr.band_prior(dev[0]))
+        dr.backward(pick(total, terms))
+        return {k: np.array(dr.grad(p)) for k, p in tr.params.items()}, sorted(terms)
+
+    total, names = grads(lambda t, _: t)
+    assert {"depth_normal", "curvature", "aop", "band", "pol", "rgb"} <= set(names)
+    parts = [grads(lambda _, terms, k=k: terms[k])[0] for k in names]
+    for k in ("means", "quats", "log_scales", "opacity_logit"):
+        want = sum(p[k] for p in parts)
+        assert np.abs(total[k] - want).max() <= 1e-4 * np.abs(want).max(), k
+    curv = parts[names.index("curvature")]["quats"]
+    assert np.abs(curv).max() > 0  # the curvature term alone moves the rotations (not vacuous)
