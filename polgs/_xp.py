@@ -38,7 +38,7 @@ def unravel(cls, flat):
     the flat arrays"): use this on arrays attached to the AD graph."""
     import drjit as dr
 
-    n = len(cls())
+    n = dr.size_v(cls)  # components per entry
     i = dr.arange(array_module(flat).UInt32, dr.width(flat) // n)
     return cls(*(dr.gather(type(flat), flat, n * i + k) for k in range(n)))
 
