@@ -42,6 +42,25 @@ def _read_rgb(path: Path) -> np.ndarray:
     return stack_channels(read_exr(path), ["R", "G", "B"], str(path))
 
 
+def mesh_chamfer(vertices: np.ndarray, faces: np.ndarray, gt: Dataset, masks: list[np.ndarray],
+                 n_points: int = 100_000) -> dict:
+    """`polgs eval`'s Chamfer of a mesh against gt's mesh (chamfer, chamfer_rel to the GT's bounding-box
+    diagonal, accuracy, completeness, the protocol in words); masks: the GT masks of gt's views."""
+    import trimesh
+
+    gm = trimesh.load(gt.mesh_path, force="mesh", process=False)
+    gpts = M.sample_surface(gm.vertices, gm.faces, n_points, seed=0)
+    vis = M.visible_mask(gpts, [v.camera for v in gt.views], [gt.depth(i) for i in range(len(gt.views))], masks)
+    ppts = M.sample_surface(vertices, faces, n_points, seed=1)
+    cd, acc, comp = M.chamfer(ppts, gpts[vis])
+    diag = float(np.linalg.norm(gm.vertices.max(0) - gm.vertices.min(0)))
+    return {"chamfer": cd, "chamfer_rel": cd / diag, "chamfer_accuracy": acc, "chamfer_completeness": comp,
+            "gt_bbox_diagonal": diag,
+            "chamfer_protocol": f"{n_points} area-uniform points per mesh; GT points unseen by every camera dropped "
+                                f"({int((~vis).sum())} of {n_points}); all predicted points kept; symmetric mean of "
+                                "nearest-neighbour distances"}
+
+
 def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
@@ -113,19 +132,8 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     if gt.mesh_path is not None and gt.mesh_path.is_file() and mesh_path.is_file():
         import trimesh
 
-        gm = trimesh.load(gt.mesh_path, force="mesh", process=False)
         pm = trimesh.load(mesh_path, force="mesh", process=False)
-        gpts = M.sample_surface(gm.vertices, gm.faces, n_points, seed=0)
-        vis = M.visible_mask(gpts, [v.camera for v in gt.views], [gt.depth(i) for i in range(len(gt.views))],
-                             masks)
-        ppts = M.sample_surface(pm.vertices, pm.faces, n_points, seed=1)
-        cd, acc, comp = M.chamfer(ppts, gpts[vis])
-        diag = float(np.linalg.norm(gm.vertices.max(0) - gm.vertices.min(0)))
-        out.update({"chamfer": cd, "chamfer_rel": cd / diag, "chamfer_accuracy": acc,
-                    "chamfer_completeness": comp, "gt_bbox_diagonal": diag,
-                    "chamfer_protocol": f"{n_points} area-uniform points per mesh; GT points unseen by every "
-                                        f"camera dropped ({int((~vis).sum())} of {n_points}); all predicted "
-                                        "points kept; symmetric mean of nearest-neighbour distances"})
+        out.update(mesh_chamfer(pm.vertices, pm.faces, gt, masks, n_points))
     else:
         out["chamfer"] = None
         out["chamfer_note"] = "no mesh.ply in the run or no GT mesh in the dataset"

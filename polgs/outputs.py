@@ -106,12 +106,25 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
             **({"first_depth": ch["Z1"]} if "Z1" in ch else {})}
 
 
+def fuse_mesh(renders: list[dict], key: str, method: str = "tsdf", resolution: int = 256):
+    """(vertices, faces facing outward) of the mesh fused from the renders' depth `key` (a MESH_DEPTHS value
+    or "first_depth") over the pixels with alpha > 0.5: `polgs fit`'s mesh.ply. Each render is a dict of
+    `render_all` (or `read_render` with "camera" added)."""
+    from .mesh import mesh_from_depth, orient_outward
+
+    # the probes read 0 where the ray never crosses their level: those pixels are left out
+    masks = [(r["alpha"] > 0.5) & ((r[key] > 0) if key != "depth" else True) for r in renders]
+    v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
+                           normals=[r["normal"] for r in renders], method=method, resolution=resolution)
+    return v, orient_outward(v, f)
+
+
 def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     """Renders, environment, mesh and surfels of a finished Trainer; `log` gets the status lines (no prefix)."""
     from .rotation import quat_normals
     from .interop.outputs import (mitsuba_envmap_image, write_envmap_exr, write_mesh, write_mitsuba_scene,
                                   write_surfels_ply)
-    from .mesh import mesh_from_depth, orient_outward, surfel_colors, vertex_normals
+    from .mesh import surfel_colors, vertex_normals
 
     cfg = trainer.cfg
     renders = render_all(trainer, run_dir / "renders")
@@ -123,13 +136,9 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
                       h["quats"])
     info = {"views": len(renders), "surfels": trainer.model.n}
     if cfg.outputs.mesh != "none":
-        key = MESH_DEPTHS[cfg.outputs.mesh_depth]  # the probes read 0 where the ray never crosses their level
-        masks = [(r["alpha"] > 0.5) & ((r[key] > 0) if key != "depth" else True) for r in renders]
         try:
-            v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
-                                   normals=[r["normal"] for r in renders], method=cfg.outputs.mesh,
-                                   resolution=cfg.outputs.mesh_resolution)
-            f = orient_outward(v, f)
+            v, f = fuse_mesh(renders, MESH_DEPTHS[cfg.outputs.mesh_depth], cfg.outputs.mesh,
+                             cfg.outputs.mesh_resolution)
             write_mesh(run_dir / "mesh.ply", v, f, normals=vertex_normals(v, f),
                        colors=surfel_colors(v, h["means"], h["colors"], h["opacities"]))
             info["mesh_faces"] = int(len(f))

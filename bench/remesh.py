@@ -1,0 +1,85 @@
+"""Re-mesh a finished run from its renders with each depth the renders carry, and score every mesh with
+`polgs eval`'s Chamfer protocol: which depth `outputs.mesh_depth` should fuse, without refitting.
+
+    python bench/remesh.py RUN DATASET                        # mean, median, front and first-hit depth, TSDF
+    python bench/remesh.py RUN DATASET --depths front_depth --method poisson
+
+The meshes are `polgs fit`'s (polgs.outputs.fuse_mesh over run/renders/*.exr, the run's own resolution), the
+scores `polgs eval`'s (polgs.evaluate.mesh_chamfer): the row of the run's own `mesh_depth` is its
+metrics.json's chamfer_rel (tests/test_bench_remesh.py). docs/roundtrip.md "After the fix: every scene at
+128², `--no-pol` refitted, the two weights checked".
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
+
+from polgs.config import FitConfig  # noqa: E402
+from polgs.dataset import load_dataset  # noqa: E402
+from polgs.evaluate import mesh_chamfer  # noqa: E402
+from polgs.outputs import MESH_DEPTHS, fuse_mesh, read_render  # noqa: E402
+
+DEPTHS = (*MESH_DEPTHS.values(), "first_depth")
+"""What the renders carry: the alpha-weighted mean, the median and front probes, the first surfel met (Z1)."""
+
+
+def remesh(run: Path, dataset: Path, depths=DEPTHS, method: str = "tsdf", resolution: int | None = None,
+           n_points: int = 100_000) -> dict[str, dict]:
+    """{depth key: mesh_chamfer's dict} of run's renders fused with each depth (resolution None: the run's
+    outputs.mesh_resolution)."""
+    gt = load_dataset(dataset)
+    if resolution is None:
+        resolution = FitConfig.from_json(json.loads((run / "config.json").read_text())).outputs.mesh_resolution
+    renders = [{**read_render(run, v.name), "camera": v.camera} for v in gt.views]
+    masks = [gt.mask(i) for i in range(len(gt.views))]
+    out = {}
+    for key in depths:
+        if key not in renders[0]:
+            raise ValueError(f"{run}/renders carry no {key} (a run written before that probe)")
+        v, f = fuse_mesh(renders, key, method, resolution)
+        out[key] = mesh_chamfer(v, f, gt, masks, n_points)
+    return out
+
+
+def main(argv=None) -> int:
+    """Exit status and one-line errors as polgs's own commands (polgs/commandline.py)."""
+    from polgs.commandline import run
+    from polgs.errors import DatasetError
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    return run("bench/remesh.py", _main, argv, debug_env="POLGS_DEBUG", failures=(DatasetError,))
+
+
+def _main(argv: list[str]) -> int:
+    from polgs.commandline import UsageError
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("run", type=Path)
+    ap.add_argument("dataset", type=Path)
+    ap.add_argument("--depths", default=",".join(DEPTHS), help=f"comma-separated, of {', '.join(DEPTHS)}")
+    ap.add_argument("--method", default="tsdf", choices=("tsdf", "poisson"))
+    ap.add_argument("--resolution", type=int, default=None, help="TSDF voxels (default: the run's)")
+    a = ap.parse_args(argv)
+    depths = [d for d in a.depths.split(",") if d]
+    if bad := [d for d in depths if d not in DEPTHS]:
+        raise UsageError(f"--depths: unknown {', '.join(bad)} (choose from {', '.join(DEPTHS)})")
+    for path in (a.run / "config.json", a.run / "renders"):
+        if not path.exists():
+            raise UsageError(f"{path}: missing (is {a.run} the output folder of `polgs fit`?)")
+    res = remesh(a.run, a.dataset, depths, a.method, a.resolution)
+    print(f"{a.run} against {a.dataset} ({a.method}): Chamfer rel % (accuracy / completeness)")
+    for key, r in res.items():
+        d = r["gt_bbox_diagonal"]
+        print(f"  {key:13s} {100 * r['chamfer_rel']:.3f}  ({100 * r['chamfer_accuracy'] / d:.3f}"
+              f" / {100 * r['chamfer_completeness'] / d:.3f})")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
