@@ -65,6 +65,7 @@ def _main(argv: list[str]) -> int:
     ap.add_argument("--depths", default=",".join(DEPTHS), help=f"comma-separated, of {', '.join(DEPTHS)}")
     ap.add_argument("--method", default="tsdf", choices=("tsdf", "poisson"))
     ap.add_argument("--resolution", type=int, default=None, help="TSDF voxels (default: the run's)")
+    ap.add_argument("--json", type=Path, default=None, help="also write {depth: mesh_chamfer's dict} here")
     a = ap.parse_args(argv)
     depths = [d for d in a.depths.split(",") if d]
     if bad := [d for d in depths if d not in DEPTHS]:
@@ -73,6 +74,8 @@ def _main(argv: list[str]) -> int:
         if not path.exists():
             raise UsageError(f"{path}: missing (is {a.run} the output folder of `polgs fit`?)")
     res = remesh(a.run, a.dataset, depths, a.method, a.resolution)
+    if a.json is not None:
+        a.json.write_text(json.dumps(res, indent=1))
     print(f"{a.run} against {a.dataset} ({a.method}): Chamfer rel % (accuracy / completeness)")
     for key, r in res.items():
         d = r["gt_bbox_diagonal"]
