@@ -106,10 +106,11 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
             **({"first_depth": ch["Z1"]} if "Z1" in ch else {})}
 
 
-def fuse_mesh(renders: list[dict], key: str, method: str = "tsdf", resolution: int = 256):
+def fuse_mesh(renders: list[dict], key: str, method: str, resolution: int):
     """(vertices, faces facing outward) of the mesh fused from the renders' depth `key` (a MESH_DEPTHS value
-    or "first_depth") over the pixels with alpha > 0.5: `polgs fit`'s mesh.ply. Each render is a dict of
-    `render_all` (or `read_render` with "camera" added)."""
+    or "first_depth") over the pixels with alpha > 0.5: `polgs fit`'s mesh.ply (method, resolution:
+    OutputsConfig's mesh, mesh_resolution). Each render is a dict of `render_all` (or `read_render` with
+    "camera" added)."""
     from .mesh import mesh_from_depth, orient_outward
 
     # the probes read 0 where the ray never crosses their level: those pixels are left out
