@@ -20,6 +20,7 @@ Errors, each a one-line message that names the file, key or flag:
 
 from __future__ import annotations
 
+import contextlib
 import os
 import sys
 import time
@@ -167,7 +168,7 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, settin
         except ValueError as e:
             raise DatasetError(str(e)) from None
     log = log or _quiet
-    with held(out, "polgs fit", what="run folder"):
+    with held(out, "polgs fit", what="run folder"), _thread_count_restored():
         try:
             return _fit_locked(ds, out, cfg, run, inputs, force, progress, log)
         except KeyboardInterrupt:  # SIGINT/SIGTERM outside the training loop (which checkpoints itself)
@@ -175,6 +176,21 @@ def fit(dataset, out: str | os.PathLike, config: FitConfig | None = None, settin
             raise TrainingInterrupted("interrupted; " + (
                 f"{ck} holds the last checkpoint: rerun with --resume to continue" if ck.is_file() else
                 "no checkpoint was written yet: rerun the same command with --force to start over")) from None
+
+
+@contextlib.contextmanager
+def _thread_count_restored():
+    """Dr.Jit's thread count as the caller had it, after the fit (the Trainer sets settings.threads for
+    itself): a process left at one thread hangs Mitsuba's EXR reader and scene loader, Dr.Jit 1.5 /
+    Mitsuba 3.9.1 (docs/suites.md "Executors (`polgs/executor.py`)")."""
+    import drjit as dr
+
+    threads = dr.thread_count()
+    try:
+        yield
+    finally:
+        if dr.thread_count() != threads:
+            dr.set_thread_count(threads)
 
 
 def _fit_locked(ds, out: Path, cfg: FitConfig, run: RunSettings, inputs: tuple, force: bool, progress: bool,

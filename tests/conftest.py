@@ -30,8 +30,17 @@ LONGEST_FIRST = (  # by a serial run's --durations (the round trips fit several 
 )
 
 
+SLOW_TIMEOUT_S = 4 * 3600
+"""pytest-timeout's limit for a test marked slow (full-size round trips fit for an hour and more); the others
+have pyproject's `timeout`."""
+
+
 def pytest_collection_modifyitems(config, items):
-    """On an xdist worker, LONGEST_FIRST's files go first (a serial run keeps the collection order)."""
+    """Tests marked slow get SLOW_TIMEOUT_S (unless they name their own); on an xdist worker, LONGEST_FIRST's
+    files go first (a serial run keeps the collection order)."""
+    for item in items:
+        if item.get_closest_marker("slow") and not item.get_closest_marker("timeout"):
+            item.add_marker(pytest.mark.timeout(SLOW_TIMEOUT_S))
     if not os.environ.get("PYTEST_XDIST_WORKER"):
         return
     rank = {name: k for k, name in enumerate(LONGEST_FIRST)}
@@ -89,8 +98,10 @@ def sphere(sphere_dir):
 @pytest.fixture(autouse=True)
 def restore_threads():
     """Dr.Jit's thread count taken before every test, restored after: a Trainer with threads=1 sets one
-    thread, and a process left at one thread hangs Mitsuba's scene loader in a later test of the same
-    worker (autouse, so that no test can forget it; the tests that name it get this same fixture)."""
+    thread, and a process left at one thread hangs Mitsuba's EXR reader and scene loader in a later test of
+    the same worker (autouse, so that no test can forget it; the tests that name it get this same fixture).
+    A module or session fixture's Trainer runs before this fixture takes the count: polgs.api.fit puts the
+    caller's count back itself (tests/test_api.py), a bare Trainer in such a fixture must too."""
     import drjit as dr
 
     old = dr.thread_count()

@@ -119,3 +119,22 @@ def test_evaluate_refuses_a_folder_that_is_no_finished_run(tmp_path, sphere_dir)
     with pytest.raises(polgs.DatasetError, match="none"):
         polgs.evaluate(tmp_path / "run", tmp_path / "none")
     assert list((tmp_path / "run").iterdir()) == []
+
+
+def test_fit_leaves_the_callers_thread_count_and_mitsuba_reads_an_exr_after_it(tmp_path, sphere_dir):
+    """A --threads 1 fit sets Dr.Jit's pool to one thread for itself; left so, the process's next Mitsuba
+    EXR read (a scene's envmap) waits forever on its thread pool (Dr.Jit 1.5 / Mitsuba 3.9.1). The fit puts
+    the caller's count back, so the read returns (pytest-timeout fails the test if it does not)."""
+    import drjit as dr
+    import numpy as np
+    from polgs.cli import _parse
+
+    mi = pytest.importorskip("mitsuba")
+    dr.set_thread_count(2)  # (the autouse restore_threads puts the session's back)
+    args = _parse("fit", [str(sphere_dir), "-o", str(tmp_path / "run"), "--threads", "1", "--iterations", "2",
+                          "--n-init", "200", "--hull-grid", "24", "--mesh-resolution", "24"])
+    polgs.fit(sphere_dir, tmp_path / "run", args.config, args.run)
+    assert dr.thread_count() == 2
+    mi.set_variant("scalar_rgb")
+    mi.Bitmap(np.full((4, 8, 3), 0.5, np.float32)).write(str(tmp_path / "env.exr"))
+    assert np.allclose(np.array(mi.Bitmap(str(tmp_path / "env.exr"))), 0.5)
