@@ -5,7 +5,7 @@
     python bench/remesh.py RUN DATASET --depths front_depth --method poisson
 
 The meshes are `polgs fit`'s (polgs.outputs.fuse_mesh over run/renders/*.exr, the run's own resolution), the
-scores `polgs eval`'s (polgs.evaluate.mesh_chamfer): the row of the run's own `mesh_depth` is its
+scores `polgs eval`'s (polgs.evaluate.ChamferReference, made once): the row of the run's own `mesh_depth` is its
 metrics.json's chamfer_rel (tests/test_bench_remesh.py). docs/roundtrip.md "After the fix: every scene at
 128², `--no-pol` refitted, the two weights checked".
 """
@@ -22,7 +22,7 @@ sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
 from polgs.config import FitConfig  # noqa: E402
 from polgs.dataset import load_dataset  # noqa: E402
-from polgs.evaluate import mesh_chamfer  # noqa: E402
+from polgs.evaluate import ChamferReference  # noqa: E402
 from polgs.outputs import MESH_DEPTHS, fuse_mesh, read_render  # noqa: E402
 
 DEPTHS = (*MESH_DEPTHS.values(), "first_depth")
@@ -31,19 +31,19 @@ DEPTHS = (*MESH_DEPTHS.values(), "first_depth")
 
 def remesh(run: Path, dataset: Path, depths=DEPTHS, method: str = "tsdf", resolution: int | None = None,
            n_points: int = 100_000) -> dict[str, dict]:
-    """{depth key: mesh_chamfer's dict} of run's renders fused with each depth (resolution None: the run's
+    """{depth key: ChamferReference.score's dict} of run's renders fused with each depth (resolution None: the run's
     outputs.mesh_resolution)."""
     gt = load_dataset(dataset)
     if resolution is None:
         resolution = FitConfig.from_json(json.loads((run / "config.json").read_text())).outputs.mesh_resolution
     renders = [{**read_render(run, v.name), "camera": v.camera} for v in gt.views]
-    masks = [gt.mask(i) for i in range(len(gt.views))]
+    ref = ChamferReference.from_dataset(gt, [gt.mask(i) for i in range(len(gt.views))], n_points)
     out = {}
     for key in depths:
         if key not in renders[0]:
             raise ValueError(f"{run}/renders carry no {key} (a run written before that probe)")
         v, f = fuse_mesh(renders, key, method, resolution)
-        out[key] = mesh_chamfer(v, f, gt, masks, n_points)
+        out[key] = ref.score(v, f)
     return out
 
 
@@ -65,7 +65,7 @@ def _main(argv: list[str]) -> int:
     ap.add_argument("--depths", default=",".join(DEPTHS), help=f"comma-separated, of {', '.join(DEPTHS)}")
     ap.add_argument("--method", default="tsdf", choices=("tsdf", "poisson"))
     ap.add_argument("--resolution", type=int, default=None, help="TSDF voxels (default: the run's)")
-    ap.add_argument("--json", type=Path, default=None, help="also write {depth: mesh_chamfer's dict} here")
+    ap.add_argument("--json", type=Path, default=None, help="also write {depth: ChamferReference.score's dict} here")
     a = ap.parse_args(argv)
     depths = [d for d in a.depths.split(",") if d]
     if bad := [d for d in depths if d not in DEPTHS]:

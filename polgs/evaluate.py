@@ -9,6 +9,7 @@ loss curve, config and timing; polgs.summary).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -42,23 +43,44 @@ def _read_rgb(path: Path) -> np.ndarray:
     return stack_channels(read_exr(path), ["R", "G", "B"], str(path))
 
 
+@dataclass(frozen=True)
+class ChamferReference:
+    """The GT side of `polgs eval`'s Chamfer protocol, made once per dataset: n_points area-uniform points of
+    gt's mesh, those that some camera sees, and the bounding-box diagonal that chamfer_rel divides by."""
+
+    points: np.ndarray  # (k, 3), the visible GT points
+    n_points: int
+    n_dropped: int
+    diag: float
+
+    @classmethod
+    def from_dataset(cls, gt: Dataset, masks: list[np.ndarray], n_points: int = 100_000) -> "ChamferReference":
+        """masks: the GT masks of gt's views."""
+        import trimesh
+
+        gm = trimesh.load(gt.mesh_path, force="mesh", process=False)
+        gpts = M.sample_surface(gm.vertices, gm.faces, n_points, seed=0)
+        vis = M.visible_mask(gpts, [v.camera for v in gt.views], [gt.depth(i) for i in range(len(gt.views))], masks)
+        diag = float(np.linalg.norm(gm.vertices.max(0) - gm.vertices.min(0)))
+        return cls(gpts[vis], n_points, int((~vis).sum()), diag)
+
+    def score(self, vertices: np.ndarray, faces: np.ndarray) -> dict:
+        """chamfer, chamfer_rel (to the GT's bounding-box diagonal), accuracy, completeness, the protocol in
+        words, of a mesh against this reference."""
+        ppts = M.sample_surface(vertices, faces, self.n_points, seed=1)
+        cd, acc, comp = M.chamfer(ppts, self.points)
+        return {"chamfer": cd, "chamfer_rel": cd / self.diag, "chamfer_accuracy": acc, "chamfer_completeness": comp,
+                "gt_bbox_diagonal": self.diag,
+                "chamfer_protocol": f"{self.n_points} area-uniform points per mesh; GT points unseen by every camera "
+                                    f"dropped ({self.n_dropped} of {self.n_points}); all predicted points kept; "
+                                    "symmetric mean of nearest-neighbour distances"}
+
+
 def mesh_chamfer(vertices: np.ndarray, faces: np.ndarray, gt: Dataset, masks: list[np.ndarray],
                  n_points: int = 100_000) -> dict:
-    """`polgs eval`'s Chamfer of a mesh against gt's mesh (chamfer, chamfer_rel to the GT's bounding-box
-    diagonal, accuracy, completeness, the protocol in words); masks: the GT masks of gt's views."""
-    import trimesh
-
-    gm = trimesh.load(gt.mesh_path, force="mesh", process=False)
-    gpts = M.sample_surface(gm.vertices, gm.faces, n_points, seed=0)
-    vis = M.visible_mask(gpts, [v.camera for v in gt.views], [gt.depth(i) for i in range(len(gt.views))], masks)
-    ppts = M.sample_surface(vertices, faces, n_points, seed=1)
-    cd, acc, comp = M.chamfer(ppts, gpts[vis])
-    diag = float(np.linalg.norm(gm.vertices.max(0) - gm.vertices.min(0)))
-    return {"chamfer": cd, "chamfer_rel": cd / diag, "chamfer_accuracy": acc, "chamfer_completeness": comp,
-            "gt_bbox_diagonal": diag,
-            "chamfer_protocol": f"{n_points} area-uniform points per mesh; GT points unseen by every camera dropped "
-                                f"({int((~vis).sum())} of {n_points}); all predicted points kept; symmetric mean of "
-                                "nearest-neighbour distances"}
+    """`polgs eval`'s Chamfer of a mesh against gt's mesh (ChamferReference.score's dict); masks: the GT
+    masks of gt's views. Scoring several meshes against one dataset: make the ChamferReference once."""
+    return ChamferReference.from_dataset(gt, masks, n_points).score(vertices, faces)
 
 
 def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
