@@ -3,8 +3,9 @@
 
     python bench/remesh.py RUN DATASET                        # mean, median, front and first-hit depth, TSDF
     python bench/remesh.py RUN DATASET --depths front_depth --method poisson
+    python bench/remesh.py RUN DATASET --depths front_depth --alpha 0.05   # fuse fainter pixels too
 
-The meshes are `polgs fit`'s (polgs.outputs.fuse_mesh over run/renders/*.exr, the run's own resolution), the
+The meshes are `polgs fit`'s (polgs.outputs.fuse_mesh over run/renders/*.exr, the run's own resolution and alpha), the
 scores `polgs eval`'s (polgs.evaluate.ChamferReference, made once): the row of the run's own `mesh_depth` is its
 metrics.json's chamfer_rel (tests/test_bench_remesh.py). docs/roundtrip.md "After the fix: every scene at
 128², `--no-pol` refitted, the two weights checked".
@@ -30,19 +31,20 @@ DEPTHS = (*MESH_DEPTHS.values(), "first_depth")
 
 
 def remesh(run: Path, dataset: Path, depths=DEPTHS, method: str = "tsdf", resolution: int | None = None,
-           n_points: int = 100_000) -> dict[str, dict]:
-    """{depth key: ChamferReference.score's dict} of run's renders fused with each depth (resolution None: the run's
-    outputs.mesh_resolution)."""
+           n_points: int = 100_000, alpha: float | None = None) -> dict[str, dict]:
+    """{depth key: ChamferReference.score's dict} of run's renders fused with each depth (resolution, alpha
+    None: the run's outputs.mesh_resolution, outputs.mesh_alpha)."""
     gt = load_dataset(dataset)
-    if resolution is None:
-        resolution = FitConfig.from_json(json.loads((run / "config.json").read_text())).outputs.mesh_resolution
+    outputs = FitConfig.from_json(json.loads((run / "config.json").read_text())).outputs
+    resolution = outputs.mesh_resolution if resolution is None else resolution
+    alpha = outputs.mesh_alpha if alpha is None else alpha
     renders = [{**read_render(run, v.name), "camera": v.camera} for v in gt.views]
     ref = ChamferReference.from_dataset(gt, [gt.mask(i) for i in range(len(gt.views))], n_points)
     out = {}
     for key in depths:
         if key not in renders[0]:
             raise ValueError(f"{run}/renders carry no {key} (a run written before that probe)")
-        v, f = fuse_mesh(renders, key, method, resolution)
+        v, f = fuse_mesh(renders, key, method, resolution, alpha)
         out[key] = ref.score(v, f)
     return out
 
@@ -65,6 +67,8 @@ def _main(argv: list[str]) -> int:
     ap.add_argument("--depths", default=",".join(DEPTHS), help=f"comma-separated, of {', '.join(DEPTHS)}")
     ap.add_argument("--method", default="tsdf", choices=("tsdf", "poisson"))
     ap.add_argument("--resolution", type=int, default=None, help="TSDF voxels (default: the run's)")
+    ap.add_argument("--alpha", type=float, default=None,
+                    help="fuse the pixels whose rendered alpha is above this (default: the run's outputs.mesh_alpha)")
     ap.add_argument("--json", type=Path, default=None, help="also write {depth: ChamferReference.score's dict} here")
     a = ap.parse_args(argv)
     depths = [d for d in a.depths.split(",") if d]
@@ -73,7 +77,9 @@ def _main(argv: list[str]) -> int:
     for path in (a.run / "config.json", a.run / "renders"):
         if not path.exists():
             raise UsageError(f"{path}: missing (is {a.run} the output folder of `polgs fit`?)")
-    res = remesh(a.run, a.dataset, depths, a.method, a.resolution)
+    if a.alpha is not None and not 0 <= a.alpha < 1:
+        raise UsageError(f"--alpha must be in [0, 1), got {a.alpha}")
+    res = remesh(a.run, a.dataset, depths, a.method, a.resolution, alpha=a.alpha)
     if a.json is not None:
         a.json.write_text(json.dumps(res, indent=1))
     print(f"{a.run} against {a.dataset} ({a.method}): Chamfer rel % (accuracy / completeness)")

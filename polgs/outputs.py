@@ -106,15 +106,15 @@ def read_render(run_dir: Path, name: str) -> dict[str, np.ndarray]:
             **({"first_depth": ch["Z1"]} if "Z1" in ch else {})}
 
 
-def fuse_mesh(renders: list[dict], key: str, method: str, resolution: int):
+def fuse_mesh(renders: list[dict], key: str, method: str, resolution: int, alpha_min: float):
     """(vertices, faces facing outward) of the mesh fused from the renders' depth `key` (a MESH_DEPTHS value
-    or "first_depth") over the pixels with alpha > 0.5: `polgs fit`'s mesh.ply (method, resolution:
-    OutputsConfig's mesh, mesh_resolution). Each render is a dict of `render_all` (or `read_render` with
-    "camera" added)."""
+    or "first_depth") over the pixels with alpha > alpha_min: `polgs fit`'s mesh.ply (method, resolution,
+    alpha_min: OutputsConfig's mesh, mesh_resolution, mesh_alpha). Each render is a dict of `render_all` (or
+    `read_render` with "camera" added)."""
     from .mesh import mesh_from_depth, orient_outward
 
     # the probes read 0 where the ray never crosses their level: those pixels are left out
-    masks = [(r["alpha"] > 0.5) & ((r[key] > 0) if key != "depth" else True) for r in renders]
+    masks = [(r["alpha"] > alpha_min) & ((r[key] > 0) if key != "depth" else True) for r in renders]
     v, f = mesh_from_depth([r[key] for r in renders], masks, [r["camera"] for r in renders],
                            normals=[r["normal"] for r in renders], method=method, resolution=resolution)
     return v, orient_outward(v, f)
@@ -139,7 +139,7 @@ def write_outputs(trainer, run_dir: Path, log=print) -> dict:
     if cfg.outputs.mesh != "none":
         try:
             v, f = fuse_mesh(renders, MESH_DEPTHS[cfg.outputs.mesh_depth], cfg.outputs.mesh,
-                             cfg.outputs.mesh_resolution)
+                             cfg.outputs.mesh_resolution, cfg.outputs.mesh_alpha)
             write_mesh(run_dir / "mesh.ply", v, f, normals=vertex_normals(v, f),
                        colors=surfel_colors(v, h["means"], h["colors"], h["opacities"]))
             info["mesh_faces"] = int(len(f))
