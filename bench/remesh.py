@@ -14,6 +14,7 @@ metrics.json's chamfer_rel (tests/test_bench_remesh.py). docs/roundtrip.md "Afte
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import sys
@@ -21,7 +22,7 @@ from pathlib import Path
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 
-from polgs.config import FitConfig  # noqa: E402
+from polgs.config import FitConfig, replace, validate  # noqa: E402
 from polgs.dataset import load_dataset  # noqa: E402
 from polgs.evaluate import ChamferReference  # noqa: E402
 from polgs.outputs import MESH_DEPTHS, fuse_mesh, read_render  # noqa: E402
@@ -77,8 +78,11 @@ def _main(argv: list[str]) -> int:
     for path in (a.run / "config.json", a.run / "renders"):
         if not path.exists():
             raise UsageError(f"{path}: missing (is {a.run} the output folder of `polgs fit`?)")
-    if a.alpha is not None and not 0 <= a.alpha < 1:
-        raise UsageError(f"--alpha must be in [0, 1), got {a.alpha}")
+    if a.alpha is not None:
+        try:  # the config's own bounds (OutputsConfig.mesh_alpha)
+            validate(replace(FitConfig(), outputs=dataclasses.replace(FitConfig().outputs, mesh_alpha=a.alpha)))
+        except ValueError as e:
+            raise UsageError(f"--alpha: {e}") from None
     res = remesh(a.run, a.dataset, depths, a.method, a.resolution, alpha=a.alpha)
     if a.json is not None:
         a.json.write_text(json.dumps(res, indent=1))

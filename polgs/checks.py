@@ -44,11 +44,12 @@ _HIDDEN = get_args(Suppress[int])[1:]
 
 @dataclass(frozen=True, eq=False)  # eq=False: typing caches Annotated[...] by equality, and 1 == 1.0
 class Range:
-    """The bounds of a number: lo <= v (lo < v with lo_open) and v <= hi; None: unbounded."""
+    """The bounds of a number: lo <= v (lo < v with lo_open) and v <= hi (v < hi with hi_open); None: unbounded."""
 
     lo: float | None = None
     hi: float | None = None
     lo_open: bool = False
+    hi_open: bool = False
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,8 +149,8 @@ def _check(v, leaf: Leaf) -> None:
         return
     if r.lo is not None and (v <= r.lo if r.lo_open else v < r.lo):
         raise ValueError(f"{where} must be {'greater than' if r.lo_open else 'at least'} {r.lo}, got {v}")
-    if r.hi is not None and v > r.hi:
-        raise ValueError(f"{where} must be at most {r.hi}, got {v}")
+    if r.hi is not None and (v >= r.hi if r.hi_open else v > r.hi):
+        raise ValueError(f"{where} must be {'less than' if r.hi_open else 'at most'} {r.hi}, got {v}")
 
 
 def parse(text: str, leaf: Leaf):

@@ -118,7 +118,7 @@ class OutputsConfig:
     mesh: Annotated[Literal["tsdf", "poisson", "none"], arg(metavar="NAME")] = "tsdf"  # mesh.ply: tsdf|poisson|none
     mesh_resolution: Annotated[int, Range(8, MAX_TSDF)] = 256  # TSDF voxels along the longest side
     mesh_depth: Hidden[Literal["mean", "median", "front"]] = "front"  # depth fused: the front (T < 0.9; polgs.outputs.FRONT_LEVEL), median, or alpha-weighted mean
-    mesh_alpha: Hidden[Annotated[float, Range(0, 1)]] = 0.5  # pixels fused: rendered alpha above this
+    mesh_alpha: Hidden[Annotated[float, Range(0, 1, hi_open=True)]] = 0.5  # pixels fused: rendered alpha above this
 
 
 @dataclass

@@ -241,6 +241,7 @@ def test_set_changes_hidden_keys_on_fit_and_bench():
 @pytest.mark.parametrize("assignment, needle", [
     ("objective.lambda_curv=-1", "--set objective.lambda_curv must be at least 0, got -1.0"),
     ("densify.opacity_reset_factor=0", "--set densify.opacity_reset_factor must be greater than 0, got 0.0"),
+    ("outputs.mesh_alpha=1", "--set outputs.mesh_alpha must be less than 1, got 1.0"),
     ("objective.lambda_curv=abc", "--set objective.lambda_curv must be a finite number, got 'abc'"),
     ("objective.lambda_curv=nan", "--set objective.lambda_curv must be a finite number, got nan"),
     ("model.raster_antialiased=yes", "--set model.raster_antialiased must be true or false, got 'yes'"),
