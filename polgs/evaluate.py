@@ -76,13 +76,6 @@ class ChamferReference:
                                     "symmetric mean of nearest-neighbour distances"}
 
 
-def mesh_chamfer(vertices: np.ndarray, faces: np.ndarray, gt: Dataset, masks: list[np.ndarray],
-                 n_points: int = 100_000) -> dict:
-    """`polgs eval`'s Chamfer of a mesh against gt's mesh (ChamferReference.score's dict); masks: the GT
-    masks of gt's views. Scoring several meshes against one dataset: make the ChamferReference once."""
-    return ChamferReference.from_dataset(gt, masks, n_points).score(vertices, faces)
-
-
 def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
     t0 = time.perf_counter()
     run_dir = Path(run_dir)
@@ -155,7 +148,7 @@ def evaluate(run_dir: str | Path, gt: Dataset, n_points: int = 100_000) -> dict:
         import trimesh
 
         pm = trimesh.load(mesh_path, force="mesh", process=False)
-        out.update(mesh_chamfer(pm.vertices, pm.faces, gt, masks, n_points))
+        out.update(ChamferReference.from_dataset(gt, masks, n_points).score(pm.vertices, pm.faces))
     else:
         out["chamfer"] = None
         out["chamfer_note"] = "no mesh.ply in the run or no GT mesh in the dataset"
