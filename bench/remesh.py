@@ -78,11 +78,12 @@ def _main(argv: list[str]) -> int:
     for path in (a.run / "config.json", a.run / "renders"):
         if not path.exists():
             raise UsageError(f"{path}: missing (is {a.run} the output folder of `polgs fit`?)")
-    if a.alpha is not None:
-        try:  # the config's own bounds (OutputsConfig.mesh_alpha)
-            validate(replace(FitConfig(), outputs=dataclasses.replace(FitConfig().outputs, mesh_alpha=a.alpha)))
-        except ValueError as e:
-            raise UsageError(f"--alpha: {e}") from None
+    for flag, key, value in (("--resolution", "mesh_resolution", a.resolution), ("--alpha", "mesh_alpha", a.alpha)):
+        if value is not None:
+            try:  # the config's own bounds (OutputsConfig's)
+                validate(replace(FitConfig(), outputs=dataclasses.replace(FitConfig().outputs, **{key: value})))
+            except ValueError as e:
+                raise UsageError(f"{flag}: {e}") from None
     res = remesh(a.run, a.dataset, depths, a.method, a.resolution, alpha=a.alpha)
     if a.json is not None:
         a.json.write_text(json.dumps(res, indent=1))

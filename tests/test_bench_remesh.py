@@ -64,5 +64,7 @@ def test_the_cli_prints_a_row_per_depth_and_refuses_bad_input(fitted, tmp_path):
     assert r.returncode == 2 and "--depths: unknown front" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = run_main(main, [str(run), str(ds), "--alpha", "1.5"], prog="bench/remesh.py")
     assert r.returncode == 2 and "--alpha:" in r.stderr and "must be less than 1" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    r = run_main(main, [str(run), str(ds), "--resolution", "2"], prog="bench/remesh.py")
+    assert r.returncode == 2 and "--resolution:" in r.stderr and "must be at least 8" in r.stderr and len(r.stderr.strip().splitlines()) == 1
     r = run_main(main, [str(tmp_path), str(ds)], prog="bench/remesh.py")
     assert r.returncode == 2 and "config.json: missing" in r.stderr and len(r.stderr.strip().splitlines()) == 1
