@@ -140,12 +140,22 @@ class Densifier:
         self.resets = int(state["resets"])
         self.rng.bit_generator.state = state["rng"]
 
+    def stop_at(self, iterations: int) -> int:
+        """The iteration densification stops at in a fit of `iterations` (densify.stop, or T/2)."""
+        return self.cfg.stop if self.cfg.stop is not None else iterations // 2
+
+    def observing(self, it: int, iterations: int) -> bool:
+        """Whether iteration it's statistics can still be used: `step(it + 1)` follows `observe` of it, and
+        nothing reads the accumulators from the stop on. After it the trainer reads no statistics (a host
+        transfer and a wait on the backward pass each step) and calls no `observe`."""
+        return it + 1 < self.stop_at(iterations)
+
     def step(self, it: int, model: SurfelModel, opt: Adam, n_views: int, iterations: int) -> dict | None:
         """Densify/prune/reset when due; returns counts of what was done, or None."""
         c = self.cfg
         info = None
         interval = max(c.interval, n_views)
-        stop = c.stop if c.stop is not None else iterations // 2
+        stop = self.stop_at(iterations)
         if c.start <= it < stop and it > 0 and it % interval == 0:
             info = self.densify_and_prune(model, opt, prune_big=self.resets > 0)
         if c.opacity_reset_every > 0 and it > 0 and it % c.opacity_reset_every == 0 and it < stop:

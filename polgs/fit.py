@@ -426,13 +426,16 @@ class Trainer:
         dr.schedule(*terms.values())  # the terms are computed in the loss's kernel, read only when logged
         return loss, terms
 
-    def read_loss(self, it: int, loss, out, dv: DeviceView | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    def read_loss(self, it: int, loss, out, dv: DeviceView | None = None, stats: bool = True):
         """Stage "read" (host syncs): the loss value (TrainingError when it is not finite) and the raster's
         per-surfel statistics density control needs (screen-space gradient norm in the NDC units of dv's
-        whole image, also when dv is a --render-crop window; radius in pixels)."""
+        whole image, also when dv is a --render-crop window; radius in pixels), or (loss, None, None) when
+        not `stats` (density control no longer observes: `Densifier.observing`)."""
         lv = float(loss.array[0]) if hasattr(loss, "array") else float(loss[0])
         if not math.isfinite(lv):
             raise TrainingError(divergence.diverged(self.cfg, self.views, f"the loss became {lv}", it))
+        if not stats:
+            return lv, None, None
         g = out.meta.mean2d_grad_norm(dv.image_size if dv is not None else None)
         return lv, np.asarray(g, np.float64), np.asarray(out.meta.radii, np.float64)
 
@@ -441,10 +444,11 @@ class Trainer:
         self.opt.lrs["means"] = _lr_means(self.cfg, self.extent, it)
         update_params((self.model, self.env), self.opt.step(self.params))
 
-    def control_density(self, it: int, grad2d: np.ndarray, radii: np.ndarray) -> dict | None:
-        """Stage "density": accumulate the step's statistics, then clone/split/prune/reset when due
-        (what was done, or None)."""
-        self.densifier.observe(grad2d, radii)
+    def control_density(self, it: int, grad2d: np.ndarray | None, radii: np.ndarray | None) -> dict | None:
+        """Stage "density": accumulate the step's statistics (none read: nothing to accumulate), then
+        clone/split/prune/reset when due (what was done, or None)."""
+        if grad2d is not None:
+            self.densifier.observe(grad2d, radii)
         return self.densifier.step(it + 1, self.model, self.opt, len(self.dev), self.cfg.iterations)
 
     def _stage(self, name: str, fn, *args, evaluate=lambda out: out):
@@ -479,7 +483,8 @@ class Trainer:
         r = stage("shade", self.shade_view, dv, act, out, it, evaluate=lambda v: [v.s0, v.s1, v.s2])
         loss, terms = stage("objective", self.objective, it, r, dv, aop, evaluate=lambda t: [t[0], *t[1].values()])
         stage("backward", dr.backward, loss, evaluate=lambda _: [dr.grad(p) for p in self.params.values()])
-        lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, dv, evaluate=lambda _: None)
+        stats = self.densifier.observing(it, self.cfg.iterations)
+        lv, grad2d, radii = stage("read", self.read_loss, it, loss, out, dv, stats, evaluate=lambda _: None)
         stage("optimizer", self.optimize, it, evaluate=lambda _: None)
         info = stage("density", self.control_density, it, grad2d, radii, evaluate=lambda _: None)
         if self.model.n == 0:

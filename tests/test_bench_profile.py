@@ -140,3 +140,23 @@ def test_t_min_variants_reach_the_rasterizer(sphere, tmp_path):
     assert "t_min=0.01 (medians" in r.stdout and "t-min 0.01 / 0.0001, real step:" in r.stdout
     r = subprocess.run([sys.executable, script, str(sphere), "--t-min", "1e-4,2"], capture_output=True, text=True)
     assert r.returncode != 0 and "--t-min '1e-4,2'" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_statistics_are_profiled_beside_the_steps_after_the_stop(sphere, tmp_path, monkeypatch):
+    """The bench's steps are those after densification stops (no statistics read); an "observe" variant's
+    trainer reads and accumulates them every step; --observe prints their paired ratio."""
+    from polgs.densify import Densifier
+
+    calls = []
+    real_observe = Densifier.observe
+    monkeypatch.setattr(Densifier, "observe", lambda self, g, r: (calls.append(id(self)), real_observe(self, g, r))[1])
+    runs = load("step").profile(sphere, 300, steps=2, warmup_steps=1, out_dir=tmp_path / "p",
+                                variants=({"observe": False}, {"observe": True}))
+    (plain, _, _), (observing, _, _) = runs
+    assert calls and set(calls) == {id(observing.densifier)}
+    assert not plain.densifier.observing(10**6 - 2, 10**6) and observing.densifier.state.count.max() > 0
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", "--observe", "--threads", "1",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "observe=True (medians" in r.stdout and "/ statistics read (before it), real step:" in r.stdout

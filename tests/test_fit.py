@@ -327,3 +327,33 @@ def test_timing_hook_sees_every_stage_in_order_and_changes_nothing(sphere, tmp_p
     for k, p in plain.model.params.items():
         np.testing.assert_array_equal(np.asarray(timed.model.params[k]), np.asarray(p), err_msg=k)
     np.testing.assert_array_equal(np.asarray(timed.env.texels), np.asarray(plain.env.texels))
+
+
+def test_no_statistics_after_densification_stops_and_the_same_fit(sphere, tmp_path, request):
+    """From the iteration whose statistics no densification can use on (`Densifier.observing`), the step
+    reads none and calls no `observe`; the fit is the one that kept reading them, to the bit (one thread)."""
+    import drjit as dr
+
+    request.addfinalizer(lambda n=dr.thread_count(): dr.set_thread_count(n))
+    from polgs.densify import DensifyConfig
+
+    ds = load_dataset(sphere)
+    T, n_views = 12, len(ds.views)  # one densification, at iteration n_views (its interval), before the stop
+    dens = DensifyConfig(start=1, interval=1, stop=n_views + 2, grad_threshold=1e-12, grad_threshold_res=0,
+                         opacity_reset_every=0)
+    cfg = tiny(iterations=T, warmup=1, threads=1, densify=dens)
+    plain = Trainer(ds, tmp_path / "a", *cfg, progress=False)
+    always = Trainer(ds, tmp_path / "b", *cfg, progress=False)
+    always.densifier.observing = lambda it, iterations: True
+    observed = {id(plain): [], id(always): []}
+    for tr in (plain, always):
+        now, own = [0], tr.densifier.observe
+        tr.densifier.observe = lambda g, r, tr=tr, own=own, now=now: (observed[id(tr)].append(now[0]), own(g, r))[1]
+        for now[0] in range(T):
+            tr.step(now[0])
+    stop = plain.densifier.stop_at(T)
+    assert stop == n_views + 2 < T and plain.model.n > 500  # it densified (from the 500 seeds)
+    assert observed[id(plain)] == list(range(stop - 1)) and observed[id(always)] == list(range(T))
+    for k, p in plain.model.params.items():
+        np.testing.assert_array_equal(np.asarray(always.model.params[k]), np.asarray(p), err_msg=k)
+    np.testing.assert_array_equal(np.asarray(always.env.texels), np.asarray(plain.env.texels))
