@@ -141,6 +141,7 @@ class DensifyConfig:
     mask_prune: Annotated[bool, FlagCreatePairsOff] = False  # prune/split surfels off the masks
     mask_prune_px: Hidden[Annotated[float, Range(0)]] = 1.5  # pixels off a mask still on it
     prune_weight: Hidden[Annotated[float, Range(0)]] = 0.0  # at the end: prune surfels below this blending weight in every view (0: off)
+    coarse_budget: Hidden[Literal["level", "full"]] = "level"  # with --coarse-to-fine: a coarse level's budget is its own masks', or the full-size views'
 
 
 @dataclass

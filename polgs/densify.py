@@ -83,15 +83,17 @@ class Densifier:
             self.grad_threshold = scaled_grad_threshold(cfg, w, h)
             if cfg.mask_prune:
                 self.silhouettes = [(v.camera, grow_mask(v.mask, cfg.mask_prune_px)) for v in views]
+        self.full_budget = self.budget  # the full-size views' (a coarse level's with densify.coarse_budget "full")
 
     def set_level(self, factor: int, masks) -> None:
         """Coarse to fine (polgs/coarse.py): the views are now binned factor x factor, with these masks.
-        The budget becomes the level's (:func:`surfel_budget` of its masks: it grows with the resolution);
-        `observe` reads the statistics in full-resolution pixels from now on, so that one densification
-        interval may span a level change and the thresholds keep their meaning (gradient: the level's own
-        size-scaled threshold; radius: full-resolution pixels). The mask test stays at full resolution."""
+        The budget becomes the level's (:func:`surfel_budget` of its masks: it grows with the resolution), or
+        with densify.coarse_budget "full" stays the full-size views'; `observe` reads the statistics in
+        full-resolution pixels from now on, so that one densification interval may span a level change and
+        the thresholds keep their meaning (gradient: the level's own size-scaled threshold; radius:
+        full-resolution pixels). The mask test stays at full resolution."""
         self.level = int(factor)
-        self.budget = surfel_budget(self.cfg, masks)
+        self.budget = self.full_budget if self.cfg.coarse_budget == "full" else surfel_budget(self.cfg, masks)
 
     def off_mask(self, pts: np.ndarray) -> np.ndarray:
         """[N] int: the views in which points [N, 3] project into the image but off the grown mask."""

@@ -139,6 +139,14 @@ def test_trainer_levels_switch_at_the_schedule_with_a_growing_budget(sphere, tmp
     tr.densifier.state.max_radius[:] = 0
     tr.densifier.observe(np.full(tr.model.n, 8.0), np.full(tr.model.n, 3.0))
     assert tr.densifier.state.grad_accum[0] == 2.0 and tr.densifier.state.max_radius[0] == 12.0
+    # densify.coarse_budget "full": every level keeps the full-size views' budget
+    from dataclasses import replace
+
+    full_cfg = replace(cfg, densify=replace(cfg.densify, coarse_budget="full"))
+    full = Trainer(sphere, tmp_path / "full", full_cfg, run, progress=False)
+    for it in (0, 2, 5):
+        full.train_views(it)
+        assert full.densifier.budget == budgets[4] and full.densifier.level == full.levels.factor, it
 
 
 def test_resume_across_a_level_change_equals_the_uninterrupted_run(sphere, tmp_path, restore_threads):
