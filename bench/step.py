@@ -8,12 +8,14 @@
     python bench/step.py DATASET --render-crop            # each count on full images and on the loss crops, paired
     python bench/step.py DATASET --t-min 1e-4,1e-2        # each count with the rasterizer's transmittance stop at each
     python bench/step.py DATASET --observe                # each count without and with density control's statistics, paired
+    python bench/step.py DATASET --check-finite           # each count without and with the renders' NaN test, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on). With density
 control off the steps are those of a fit after densification stops: no statistics are read
 (`Densifier.observing`); `--observe` pairs them with steps that read and accumulate them, as a fit does
-before the stop.
+before the stop; training renders leave out the rasterizer's NaN test of the inputs (`Trainer.render_checks`),
+and `--check-finite` pairs them with renders that make it.
 Two measurements per step, alternating, after warm-up steps that compile:
 
 * real: ``Trainer.step(it)`` as `polgs fit` runs it (wall time, kernel launches, kernel time);
@@ -160,7 +162,8 @@ def _variant_scope(kw: dict):
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
     """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the keys
     "layout", a TileLayout, and "t_min", a transmittance stop, run that trainer's steps under them instead,
-    and "observe" true has its trainer read and accumulate density control's statistics every step):
+    "observe" true has its trainer read and accumulate density control's statistics every step, and
+    "check_finite" true has its renders test the inputs for NaN/inf):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
     The variants' trainers are built side by side and their steps alternate (round robin), so a drift of
     the machine's speed hits each of them alike and their ratio is a paired one."""
@@ -169,6 +172,8 @@ def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpo
     for tr, kw in zip(trs, variants):
         if kw.get("observe"):  # the statistics read and accumulated each step, as before densification stops
             tr.densifier.observing = lambda it, iterations: True
+        if kw.get("check_finite"):  # the rasterizer's NaN/inf test of the inputs in every render (a host sync)
+            tr.render_checks = True
     warm = max(warmup_steps, 2 * max(len(tr.dev) for tr in trs))
     it0 = [start_iteration(tr, steps, warm, checkpoint) for tr in trs]
     S = [StageTimer() for _ in trs]
@@ -233,7 +238,7 @@ def paired(r0, r1) -> str:
             "medians)")
 
 
-SCOPED = ("layout", "t_min", "observe")  # variant keys that are not config fields (`_variant_scope`, `profile`)
+SCOPED = ("layout", "t_min", "observe", "check_finite")  # variant keys that are not config fields (`_variant_scope`, `profile`)
 
 
 def parse_t_min(text: str) -> list[float]:
@@ -278,6 +283,9 @@ def main() -> None:
     ap.add_argument("--observe", action="store_true", help="profile each count twice, steps alternating: as "
                     "after densification stops (no statistics read) and with density control's statistics read "
                     "and accumulated each step, with their paired ratio")
+    ap.add_argument("--check-finite", action="store_true", help="profile each count twice, steps alternating: "
+                    "as training renders (no NaN test of the inputs) and with the rasterizer's NaN/inf test (a host "
+                    "sync per render), with their paired ratio")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()
@@ -293,13 +301,15 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    if sum(map(bool, (args.occlusion, args.layout, args.render_crop, args.t_min, args.observe))) > 1:
-        sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min and --observe compare different "
-                 "things; give one of them")
+    flags = (args.occlusion, args.layout, args.render_crop, args.t_min, args.observe, args.check_finite)
+    if sum(map(bool, flags)) > 1:
+        sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min, --observe and --check-finite "
+                 "compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout
                 else [{"render_crop": False}, {"render_crop": True}] if args.render_crop
                 else [{"observe": False}, {"observe": True}] if args.observe
+                else [{"check_finite": False}, {"check_finite": True}] if args.check_finite
                 else [{"t_min": v} for v in parse_t_min(args.t_min)] if args.t_min else [{}])
     LT.configure()  # the gather lowering (its probe) before the machine line names it
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
@@ -319,6 +329,9 @@ def main() -> None:
         if args.observe:
             (_, _, r0), (_, _, r1) = runs
             print(f"\nno statistics (after the stop) / statistics read (before it), real step: {paired(r1, r0)}")
+        if args.check_finite:
+            (_, _, r0), (_, _, r1) = runs
+            print(f"\nno NaN test (training) / the renders' NaN test, real step: {paired(r1, r0)}")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
             t0 = time.perf_counter()

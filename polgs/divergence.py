@@ -73,8 +73,11 @@ def check_surfels(cfg: FitConfig, views, means: np.ndarray, centre: np.ndarray, 
 
 
 def check(trainer, it: int) -> str | None:
-    """check_surfels on a polgs.fit.Trainer after iteration `it` (one host read of the means)."""
-    from . import backend
-
-    means = backend.host(trainer.model.params["means"]).reshape(-1, 3)
-    return check_surfels(trainer.cfg, trainer.views, means, trainer.centre, trainer.extent, it)
+    """check_surfels on a polgs.fit.Trainer after iteration `it`, and the error line when any other surfel
+    group is not finite (one host read of the surfels; training renders without the rasterizer's NaN test,
+    and a NaN surfel that projects nowhere leaves the loss finite)."""
+    host = trainer.model.to_host()
+    if (why := check_surfels(trainer.cfg, trainer.views, host["means"], trainer.centre, trainer.extent, it)):
+        return why
+    bad = [k for k, a in host.items() if not np.isfinite(a).all()]
+    return diverged(trainer.cfg, trainer.views, f"surfel {', '.join(bad)} became NaN/inf", it) if bad else None

@@ -357,7 +357,13 @@ class Trainer:
                            lowpass=lowpass,
                            depth2=self.cfg.objective.lambda_distortion > 0,
                            antialiased=self.antialiased_now(),
-                           dilation=self.cfg.model.raster_dilation)
+                           dilation=self.cfg.model.raster_dilation,
+                           check_finite=it is None or self.render_checks)
+
+    # Training renders leave out the rasterizer's NaN/inf test of the surfels (a host sync per step): read_loss
+    # stops a non-finite loss before any update and the log line's divergence.check finds a NaN surfel that
+    # projects nowhere. True: test them anyway (bench/step.py --check-finite measures the difference).
+    render_checks = False
 
     def antialiased_now(self) -> bool:
         """Whether the current render keeps each splat's integral under the dilation (polgs.raster.render's

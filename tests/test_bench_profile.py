@@ -160,3 +160,21 @@ def test_statistics_are_profiled_beside_the_steps_after_the_stop(sphere, tmp_pat
                         "--out", str(tmp_path / "q")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "observe=True (medians" in r.stdout and "/ statistics read (before it), real step:" in r.stdout
+
+
+def test_the_renders_nan_test_is_profiled_beside_training_renders(sphere, tmp_path, monkeypatch):
+    """Training renders leave out the rasterizer's NaN test; a "check_finite" variant's renders make it;
+    --check-finite prints the paired ratio."""
+    import polgs.raster as R
+
+    seen = []
+    real_validate = R._validate
+    monkeypatch.setattr(R, "_validate", lambda *a: (seen.append(a[-1]), real_validate(*a))[1])
+    runs = load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
+                                variants=({"check_finite": False}, {"check_finite": True}))
+    assert [tr.render_checks for tr, _, _ in runs] == [False, True] and True in seen and False in seen
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", "--check-finite", "--threads", "1",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "check_finite=True (medians" in r.stdout and "/ the renders' NaN test, real step:" in r.stdout

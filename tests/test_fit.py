@@ -45,6 +45,19 @@ def test_nan_loss_stops_with_iteration_named(sphere, tmp_path):
         tr.run()
 
 
+@pytest.mark.parametrize("key", ["means", "log_scales", "quats"])
+def test_a_nan_surfel_stops_training_as_a_divergence(sphere, tmp_path, key):
+    """Training renders without the rasterizer's NaN test (a host sync per step): a surfel that became NaN
+    still stops the fit with a TrainingError (a non-finite loss, or the log line's divergence check), never a
+    ValueError from the rasterizer or a silent result."""
+    tr = Trainer(load_dataset(sphere), tmp_path / "run", *tiny(iterations=5), progress=False)
+    h = tr.model.to_host()
+    h[key][0] = np.nan
+    tr.model.assign({key: h[key]})  # as an update would (load_host refuses NaN)
+    with pytest.raises(TrainingError, match="training diverged at iteration [01]"):
+        tr.run()
+
+
 class _Broken:
     """A dataset wrapper whose images can be damaged per test."""
 

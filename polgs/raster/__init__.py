@@ -69,8 +69,8 @@ Sizes and camera values are passed with ``dr.opaque``, so a new camera or N does
 (the backward's gradient buffer grows in buckets of 2^k / 1.5*2^k rows on LLVM, so N crossing a
 bucket compiles once). Keep parameters as Dr.Jit-owned arrays: arrays wrapping numpy memory can be
 unaligned, and Dr.Jit compiles alignment-specialized kernel variants for them.
-NaN/inf inputs raise ValueError; forward-mode AD (dr.forward) through the rasterizer is not
-implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units);
+NaN/inf inputs raise ValueError (unless ``render(..., check_finite=False)``); forward-mode AD (dr.forward)
+through the rasterizer is not implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units);
 A tile lists a surfel only where its cut-off ellipse meets the tile (:func:`bin_tiles`).
 """
 
@@ -172,7 +172,9 @@ def _check_finite(name, arr) -> None:
         raise ValueError(f"polgs.raster.render: {name} contains NaN or inf")
 
 
-def _validate(means, quats, scales, opacities, features):
+def _validate(means, quats, scales, opacities, features, finite: bool = True):
+    """(N, C) after the type and size checks (host side), and with `finite` the one-sync test that no value
+    is NaN or inf and no quaternion zero (ValueError naming the input)."""
     m = _b.ad()
     N = dr.width(opacities)
     for name, a, t in (("means", means, m.Array3f), ("quats", quats, m.Array4f), ("scales", scales, m.Array2f),
@@ -184,6 +186,8 @@ def _validate(means, quats, scales, opacities, features):
     if not isinstance(features, m.TensorXf) or features.ndim != 2 or features.shape[0] != N:
         shape = getattr(features, "shape", None)
         raise ValueError(f"polgs.raster.render: features must be TensorXf [N={N}, C], got {type(features).__name__} {shape}")
+    if not finite:
+        return N, features.shape[1]
     # one combined check (one host sync) on the common path; name the culprit only on failure
     per_surfel = (means, quats, scales, opacities)
     nonzero_q = dr.squared_norm(dr.detach(quats)) > 0 if N > 0 else None
@@ -260,10 +264,13 @@ def rasterize(proj: Projected, bins: Bins, cam: CameraParams, features, backgrou
 
 def render(camera: Camera, means, quats, scales, opacities, features, background=None,
            near: float = 0.2, lowpass: float = LOWPASS, depth2: bool = False,
-           antialiased: bool = False, dilation: str = "add") -> RenderOutput:
-    """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract."""
+           antialiased: bool = False, dilation: str = "add", check_finite: bool = True) -> RenderOutput:
+    """Render N Gaussian surfels into ``camera``; see the module docstring for the full contract.
+    check_finite=False leaves out the NaN/inf test of the inputs (a host sync: the device is waited for
+    before projection) for a caller that guards its values itself (polgs.fit: a non-finite loss stops
+    training before any update)."""
     m = _b.ad()
-    N, C = _validate(means, quats, scales, opacities, features)
+    N, C = _validate(means, quats, scales, opacities, features, check_finite)
     cam = camera_params(camera, near)
     if N == 0:
         meta = RenderMeta(radii=m.Float(), visible=m.Bool(), width=cam.width, height=cam.height)
