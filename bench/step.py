@@ -9,6 +9,7 @@
     python bench/step.py DATASET --t-min 1e-4,1e-2        # each count with the rasterizer's transmittance stop at each
     python bench/step.py DATASET --observe                # each count without and with density control's statistics, paired
     python bench/step.py DATASET --check-finite           # each count without and with the renders' NaN test, paired
+    python bench/step.py DATASET --balance                # each count with the raster's lanes in tile order and balanced, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on). With density
@@ -147,23 +148,27 @@ def _layout_scope(layout):
 def _variant_scope(kw: dict):
     """A context for one variant's steps: its "layout" (`_layout_scope`) and its "t_min", the rasterizer's
     transmittance stop (polgs.raster._project.T_MIN, 1e-4 as in 3DGS: an experiment, not a setting: the
-    kernels read it when they are traced, so each value compiles its own and both stay cached)."""
+    kernels read it when they are traced, so each value compiles its own and both stay cached), and its
+    "balance", whether the backward's lanes are balanced by work (polgs.raster._kernels.BALANCE, read the
+    same way)."""
     from polgs.raster import _kernels
 
-    own = _kernels.T_MIN
+    own, own_balance = _kernels.T_MIN, _kernels.BALANCE
     _kernels.T_MIN = kw.get("t_min", own)
+    _kernels.BALANCE = kw.get("balance", own_balance)
     try:
         with _layout_scope(kw.get("layout")):
             yield
     finally:
-        _kernels.T_MIN = own
+        _kernels.T_MIN, _kernels.BALANCE = own, own_balance
 
 
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
     """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the keys
     "layout", a TileLayout, and "t_min", a transmittance stop, run that trainer's steps under them instead,
-    "observe" true has its trainer read and accumulate density control's statistics every step, and
-    "check_finite" true has its renders test the inputs for NaN/inf):
+    "balance" the rasterizer's backward lanes balanced or in tile order, "observe" true has its trainer read
+    and accumulate density control's statistics every step, and "check_finite" true has its renders test the
+    inputs for NaN/inf):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
     The variants' trainers are built side by side and their steps alternate (round robin), so a drift of
     the machine's speed hits each of them alike and their ratio is a paired one."""
@@ -238,7 +243,7 @@ def paired(r0, r1) -> str:
             "medians)")
 
 
-SCOPED = ("layout", "t_min", "observe", "check_finite")  # variant keys that are not config fields (`_variant_scope`, `profile`)
+SCOPED = ("layout", "t_min", "observe", "check_finite", "balance")  # variant keys that are not config fields (`_variant_scope`, `profile`)
 
 
 def parse_t_min(text: str) -> list[float]:
@@ -286,6 +291,9 @@ def main() -> None:
     ap.add_argument("--check-finite", action="store_true", help="profile each count twice, steps alternating: "
                     "as training renders (no NaN test of the inputs) and with the rasterizer's NaN/inf test (a host "
                     "sync per render), with their paired ratio")
+    ap.add_argument("--balance", action="store_true", help="profile each count twice, steps alternating: with "
+                    "the rasterizer's backward lanes in tile order and balanced by work (docs/raster.md \"Balanced "
+                    "lanes\"), with their paired ratio")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()
@@ -301,15 +309,16 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    flags = (args.occlusion, args.layout, args.render_crop, args.t_min, args.observe, args.check_finite)
+    flags = (args.occlusion, args.layout, args.render_crop, args.t_min, args.observe, args.check_finite, args.balance)
     if sum(map(bool, flags)) > 1:
-        sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min, --observe and --check-finite "
-                 "compare different things; give one of them")
+        sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min, --observe, --check-finite and "
+                 "--balance compare different things; give one of them")
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout
                 else [{"render_crop": False}, {"render_crop": True}] if args.render_crop
                 else [{"observe": False}, {"observe": True}] if args.observe
                 else [{"check_finite": False}, {"check_finite": True}] if args.check_finite
+                else [{"balance": False}, {"balance": True}] if args.balance
                 else [{"t_min": v} for v in parse_t_min(args.t_min)] if args.t_min else [{}])
     LT.configure()  # the gather lowering (its probe) before the machine line names it
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
@@ -332,6 +341,9 @@ def main() -> None:
         if args.check_finite:
             (_, _, r0), (_, _, r1) = runs
             print(f"\nno NaN test (training) / the renders' NaN test, real step: {paired(r1, r0)}")
+        if args.balance:
+            (_, _, r0), (_, _, r1) = runs
+            print(f"\nbalanced lanes / tile order, real step: {paired(r0, r1)}")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
             t0 = time.perf_counter()

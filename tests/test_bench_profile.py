@@ -178,3 +178,22 @@ def test_the_renders_nan_test_is_profiled_beside_training_renders(sphere, tmp_pa
                         "--out", str(tmp_path / "q")], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     assert "check_finite=True (medians" in r.stdout and "/ the renders' NaN test, real step:" in r.stdout
+
+
+def test_balanced_lanes_are_profiled_beside_tile_order(sphere, tmp_path, monkeypatch):
+    """A "balance" variant runs its trainer's steps with the rasterizer's backward lanes balanced or in tile
+    order (the kernels see it, the module's own setting is back afterwards); --balance prints the ratio."""
+    from polgs.raster import _kernels
+
+    own = _kernels.BALANCE
+    seen = []
+    real = _kernels.balanced_tiles
+    monkeypatch.setattr(_kernels, "balanced_tiles", lambda *a: (seen.append(_kernels.BALANCE), real(*a))[1])
+    load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
+                         variants=({"balance": False}, {"balance": True}))
+    assert set(seen) == {False, True} and _kernels.BALANCE == own
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", "--balance", "--threads", "1",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert "balance=True (medians" in r.stdout and "balanced lanes / tile order, real step:" in r.stdout

@@ -468,3 +468,41 @@ def test_tiled_torch_reference_agrees_without_t_cutoff():
     assert not ref.stopped.any()
     for x, y in zip(tiled, _ref_outputs(ref)):
         np.testing.assert_allclose(x.detach().numpy(), y.detach().numpy(), atol=1e-10)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_balanced_lanes_agree_with_tile_order(backend, threads, monkeypatch, restore_threads):
+    """The backward loop's lanes take the tiles in the order of their work (docs/raster.md "Balanced
+    lanes"): the same images and, up to the order of the gradient sums, the same gradients as tile order,
+    on an image that is not a whole number of tiles or groups and at several pool sizes."""
+    from polgs.raster import _kernels
+
+    if backend == "llvm":
+        dr.set_thread_count(threads)
+    scene = random_scene(31, n=60, width=37, height=29)
+    monkeypatch.setattr(_kernels, "BALANCE", False)
+    base_out, _, base_grads = _vjp_both(scene, 31)
+    monkeypatch.setattr(_kernels, "BALANCE", True)
+    out, ref, grads = _vjp_both(scene, 31)
+    for x, y in zip(_outputs(out), _outputs(base_out)):
+        np.testing.assert_array_equal(x, y)  # the forward is untouched
+    for (name, g, gr), (_, gb, _) in zip(grads, base_grads):
+        np.testing.assert_allclose(g, gb, rtol=1e-4, atol=1e-5 * np.abs(gb).max(), err_msg=name)
+        rel = np.linalg.norm(g - gr) / max(np.linalg.norm(gr), 1e-12)
+        assert rel <= GRAD_TOL, f"{name}: relative VJP error {rel:.3g}"
+
+
+@pytest.mark.parametrize("n, blocks", [(16, 1), (4096, 2), (100, 3), (7, 2)])
+def test_slot_ranks_deal_chunks_of_similar_work_to_equal_blocks(n, blocks):
+    """Every work rank is taken by exactly one slot; a chunk of CHUNK consecutive ranks stays together; the
+    launch's `blocks` equal parts get every blocks-th chunk, so their total work is as even as the chunks'."""
+    from polgs.raster._kernels import CHUNK, _slot_ranks
+
+    r = np.asarray(_slot_ranks(n, blocks))
+    assert sorted(r.tolist()) == list(range(n))
+    n_ch = -(-n // CHUNK)
+    dealt = sorted(range(n_ch), key=lambda c: (c % blocks, c // blocks))  # block by block, in rank order
+    np.testing.assert_array_equal(r, np.concatenate([np.arange(c * CHUNK, min(c * CHUNK + CHUNK, n)) for c in dealt]))
+    if n == 4096:  # ranks 0..n-1 as the work: the two halves carry the same total within one chunk's spread
+        half = r.astype(np.int64).reshape(2, -1).sum(1)  # tile order would give 1 : 3
+        assert abs(half[0] - half[1]) <= 0.01 * half.mean()

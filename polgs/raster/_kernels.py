@@ -117,14 +117,53 @@ def _features(F, C, sid, g1, g2, g3):
     return [packed[c] if c < 3 else dr.gather(type(g1.w), F, sid * (C - 3) + (c - 3)) for c in range(C)]
 
 
-def _lane_pixels(K, cam, n_tiles):
-    """Lanes of K pixels each (L = tile² / K lanes per tile): lane l of a tile walks its pixels l, l + L, l + 2L, ..."""
+# Balanced lanes (docs/raster.md "Balanced lanes"): the backward loop's lanes take the tiles in the order of
+# the entries each walks back, so that the lanes of one SIMD packet (which loops until its longest lane is
+# done) have similar work, dealt out so that each thread's block of the launch gets an equal share. The
+# forward keeps tile order: its loop kernel runs faster balanced too, but its work is known only after
+# binning, and the wait for it there costs what the kernel saves. False: tile order (the reference;
+# bench/step.py --balance pairs the two).
+BALANCE = True
+CHUNK = 16  # tiles of similar work kept side by side: a 16-lane packet on AVX-512, two 8-lane ones on AVX2
+_RANKS: dict = {}  # (n_tiles, blocks) -> [n_tiles] ints: the work rank each lane slot takes
+
+
+def _slot_ranks(n: int, blocks: int):
+    """int [n] (numpy), a permutation: slot s takes the tile of work rank ranks[s]. Ranks are cut into chunks of
+    CHUNK (similar work, one packet); chunk c goes to block c % blocks, so each of the launch's equal
+    blocks (one per thread of the LLVM pool) gets every blocks-th chunk of the sorted order."""
+    key = (n, blocks)
+    if key not in _RANKS:
+        import numpy as np
+
+        chunks = np.arange(-(-n // CHUNK))
+        chunks = chunks[np.lexsort((chunks // blocks, chunks % blocks))]
+        ranks = np.concatenate([np.arange(c * CHUNK, min((c + 1) * CHUNK, n)) for c in chunks])
+        _RANKS[key] = ranks
+    return _RANKS[key]
+
+
+def balanced_tiles(work, n_tiles: int):
+    """UInt32 [n_tiles]: the tile each lane slot walks; None (tile order) with BALANCE off and on CUDA, where
+    a tile's lanes are its pixels (a warp never mixes two tiles' lists) and blocks are scheduled dynamically.
+    work: UInt32 [n_tiles], the list entries each tile's loop runs (read to the host: one wait for it)."""
+    if not BALANCE or _b.backend() != "llvm":
+        return None
+    import numpy as np
+
+    order = np.argsort(np.asarray(work), kind="stable")  # ascending; dr.argsort takes 6 launches
+    return _b.ad().UInt32(order[_slot_ranks(n_tiles, max(int(dr.thread_count()), 1))].astype(np.uint32))
+
+
+def _lane_pixels(K, cam, n_tiles, tiles=None):
+    """Lanes of K pixels each (L = tile² / K lanes per tile): lane l of a tile walks its pixels l, l + L, l + 2L, ...
+    tiles: the tile of each slot (`balanced_tiles`; None: slot t is tile t)."""
     m = _b.ad()
     U = m.UInt32
     TT = cam.layout.tile ** 2
     L = TT // K  # lanes per tile
     lane = dr.arange(U, n_tiles * L)
-    tile = lane // L
+    tile = lane // L if tiles is None else dr.gather(U, tiles, lane // L)
     l = lane % L
     pixs = []
     for k in range(K):
@@ -324,7 +363,8 @@ def backward_kernel(G, N, F, C, bins: Bins, cam: CameraParams, bg, saved, grads)
     gD2 = grads[4] if len(grads) > 4 else None
     K = cam.layout.k_bwd
     V = _grad_width(C)
-    tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
+    used = dr.select(tile_last > bins.start, tile_last - bins.start, 0)  # the entries each tile walks back
+    tile, pixs = _lane_pixels(K, cam, bins.n_tiles, balanced_tiles(used, bins.n_tiles))
     start = dr.gather(U, bins.start, tile)
     jstart = dr.gather(U, tile_last, tile)
     ids = bins.ids
