@@ -146,8 +146,9 @@ def _slot_ranks(n: int, blocks: int):
 def balanced_tiles(work, n_tiles: int):
     """UInt32 [n_tiles]: the tile each lane slot walks; None (tile order) with BALANCE off and on CUDA, where
     a tile's lanes are its pixels (a warp never mixes two tiles' lists) and blocks are scheduled dynamically.
-    work: UInt32 [n_tiles], the list entries each tile's loop runs (read to the host: one wait for it)."""
-    if not BALANCE or _b.backend() != "llvm":
+    work: UInt32 [n_tiles], the list entries each tile's loop runs (read to the host: one wait for it; so
+    inside a function being recorded by @dr.freeze, which may not read the device, tile order too)."""
+    if not BALANCE or _b.backend() != "llvm" or dr.flag(dr.JitFlag.FreezingScope):
         return None
     import numpy as np
 
