@@ -117,43 +117,54 @@ def _features(F, C, sid, g1, g2, g3):
     return [packed[c] if c < 3 else dr.gather(type(g1.w), F, sid * (C - 3) + (c - 3)) for c in range(C)]
 
 
-# Balanced lanes (docs/raster.md "Balanced lanes"): the backward loop's lanes take the tiles in the order of
-# the entries each walks back, so that the lanes of one SIMD packet (which loops until its longest lane is
-# done) have similar work, dealt out so that each thread's block of the launch gets an equal share. The
-# forward keeps tile order: its loop kernel runs faster balanced too, but its work is known only after
-# binning, and the wait for it there costs what the kernel saves. False: tile order (the reference;
-# bench/step.py --balance pairs the two).
+# Balanced lanes (docs/raster.md "Balanced lanes"): the loops' lanes take the tiles in the order of their
+# work (the forward: its list lengths; the backward: the entries each walks back), so that the lanes of
+# one SIMD packet (which loops until its longest lane is done) have similar work, dealt out so that each
+# thread's block of the launch gets an equal share. False: tile order (the reference; bench/step.py
+# --balance pairs the two).
 BALANCE = True
 CHUNK = 16  # tiles of similar work kept side by side: a 16-lane packet on AVX-512, two 8-lane ones on AVX2
-_RANKS: dict = {}  # (n_tiles, blocks) -> [n_tiles] ints: the work rank each lane slot takes
+WORK_BUCKET, N_BUCKETS = 4, 1024  # the sort's key: work // 4 entries, the last bucket holding the rest
+_SLOTS: dict = {}  # (n_tiles, blocks) -> UInt32 [n_tiles]: the lane slot of each work rank
 
 
 def _slot_ranks(n: int, blocks: int):
     """int [n] (numpy), a permutation: slot s takes the tile of work rank ranks[s]. Ranks are cut into chunks of
     CHUNK (similar work, one packet); chunk c goes to block c % blocks, so each of the launch's equal
     blocks (one per thread of the LLVM pool) gets every blocks-th chunk of the sorted order."""
-    key = (n, blocks)
-    if key not in _RANKS:
-        import numpy as np
+    import numpy as np
 
-        chunks = np.arange(-(-n // CHUNK))
-        chunks = chunks[np.lexsort((chunks // blocks, chunks % blocks))]
-        ranks = np.concatenate([np.arange(c * CHUNK, min((c + 1) * CHUNK, n)) for c in chunks])
-        _RANKS[key] = ranks
-    return _RANKS[key]
+    chunks = np.arange(-(-n // CHUNK))
+    chunks = chunks[np.lexsort((chunks // blocks, chunks % blocks))]
+    return np.concatenate([np.arange(c * CHUNK, min((c + 1) * CHUNK, n)) for c in chunks])
 
 
 def balanced_tiles(work, n_tiles: int):
-    """UInt32 [n_tiles]: the tile each lane slot walks; None (tile order) with BALANCE off and on CUDA, where
-    a tile's lanes are its pixels (a warp never mixes two tiles' lists) and blocks are scheduled dynamically.
-    work: UInt32 [n_tiles], the list entries each tile's loop runs (read to the host: one wait for it; so
-    inside a function being recorded by @dr.freeze, which may not read the device, tile order too)."""
+    """UInt32 [n_tiles]: the tile each lane slot walks; None (tile order) with BALANCE off, on CUDA (a tile's
+    lanes are its pixels, so a warp never mixes two tiles' lists, and blocks are scheduled dynamically) and
+    inside a function @dr.freeze records. work: UInt32 [n_tiles], the list entries each tile's loop runs.
+    On the device, without a host read: a counting sort by work // WORK_BUCKET (the order inside a bucket
+    is that of the atomic increments, so with several threads it may change from call to call; a pixel's
+    compositing does not depend on it, the order of the backward's gradient sums does)."""
     if not BALANCE or _b.backend() != "llvm" or dr.flag(dr.JitFlag.FreezingScope):
         return None
     import numpy as np
 
-    order = np.argsort(np.asarray(work), kind="stable")  # ascending; dr.argsort takes 6 launches
-    return _b.ad().UInt32(order[_slot_ranks(n_tiles, max(int(dr.thread_count()), 1))].astype(np.uint32))
+    U = _b.ad().UInt32
+    key = (n_tiles, max(int(dr.thread_count()), 1))
+    if key not in _SLOTS:
+        ranks = _slot_ranks(*key)
+        slot_of = np.empty(n_tiles, np.uint32)
+        slot_of[ranks] = np.arange(n_tiles, dtype=np.uint32)
+        _SLOTS[key] = U(slot_of)
+    bucket = dr.minimum(work // WORK_BUCKET, N_BUCKETS - 1)
+    counts = dr.zeros(U, N_BUCKETS)
+    within = dr.scatter_inc(counts, bucket)
+    dr.eval(within)  # the increments' results exist only in their own kernel (no host wait: evaluation only)
+    rank = dr.gather(U, dr.prefix_sum(counts), bucket) + within  # exclusive offsets: ascending work
+    tiles = dr.empty(U, n_tiles)
+    dr.scatter(tiles, dr.arange(U, n_tiles), dr.gather(U, _SLOTS[key], rank))
+    return tiles
 
 
 def _lane_pixels(K, cam, n_tiles, tiles=None):
@@ -196,7 +207,7 @@ def forward_kernel(G, F, C, bins: Bins, cam: CameraParams, bg, depth2: bool = Fa
     U, Fl = m.UInt32, m.Float
     W, H = cam.width, cam.height
     K = cam.layout.k_fwd
-    tile, pixs = _lane_pixels(K, cam, bins.n_tiles)
+    tile, pixs = _lane_pixels(K, cam, bins.n_tiles, balanced_tiles(bins.end - bins.start, bins.n_tiles))
     start = dr.gather(U, bins.start, tile)
     end = dr.gather(U, bins.end, tile)
     ids = bins.ids
