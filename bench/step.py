@@ -243,6 +243,12 @@ def paired(r0, r1) -> str:
             "medians)")
 
 
+# the two-variant flags ({flag: False}, {flag: True}): the label of their paired ratio, and whether it is the
+# first variant's steps over the second's
+PAIRS = {"render_crop": ("--render-crop / full images", False),
+         "observe": ("no statistics (after the stop) / statistics read (before it)", True),
+         "check_finite": ("no NaN test (training) / the renders' NaN test", True),
+         "balance": ("balanced lanes / tile order", False)}
 SCOPED = ("layout", "t_min", "observe", "check_finite", "balance")  # variant keys that are not config fields (`_variant_scope`, `profile`)
 
 
@@ -313,12 +319,10 @@ def main() -> None:
     if sum(map(bool, flags)) > 1:
         sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min, --observe, --check-finite and "
                  "--balance compare different things; give one of them")
+    pair = next((f for f in PAIRS if getattr(args, f)), None)
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout
-                else [{"render_crop": False}, {"render_crop": True}] if args.render_crop
-                else [{"observe": False}, {"observe": True}] if args.observe
-                else [{"check_finite": False}, {"check_finite": True}] if args.check_finite
-                else [{"balance": False}, {"balance": True}] if args.balance
+                else [{pair: False}, {pair: True}] if pair
                 else [{"t_min": v} for v in parse_t_min(args.t_min)] if args.t_min else [{}])
     LT.configure()  # the gather lowering (its probe) before the machine line names it
     print(f"machine: {machine_text(machine())}; drjit={dr.__version__} "
@@ -332,18 +336,10 @@ def main() -> None:
             r0 = runs[0][2]
             for kw, (_, _, r1) in zip(variants[1:], runs[1:]):
                 print(f"\n{key.replace('_', '-')} {kw[key]} / {variants[0][key]}, real step: {paired(r0, r1)}")
-        if args.render_crop:
-            (_, _, r0), (_, _, r1) = runs
-            print(f"\n--render-crop / full images, real step: {paired(r0, r1)}")
-        if args.observe:
-            (_, _, r0), (_, _, r1) = runs
-            print(f"\nno statistics (after the stop) / statistics read (before it), real step: {paired(r1, r0)}")
-        if args.check_finite:
-            (_, _, r0), (_, _, r1) = runs
-            print(f"\nno NaN test (training) / the renders' NaN test, real step: {paired(r1, r0)}")
-        if args.balance:
-            (_, _, r0), (_, _, r1) = runs
-            print(f"\nbalanced lanes / tile order, real step: {paired(r0, r1)}")
+        for flag, (label, first_over_second) in PAIRS.items():
+            if getattr(args, flag):
+                (_, _, r0), (_, _, r1) = runs
+                print(f"\n{label}, real step: {paired(r1, r0) if first_over_second else paired(r0, r1)}")
         if args.occlusion:
             (_, _, r0), (tr, _, r1) = runs
             t0 = time.perf_counter()

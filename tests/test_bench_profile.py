@@ -142,6 +142,15 @@ def test_t_min_variants_reach_the_rasterizer(sphere, tmp_path):
     assert r.returncode != 0 and "--t-min '1e-4,2'" in r.stderr and "Traceback" not in r.stderr
 
 
+def _assert_pair_printed(sphere, tmp_path, flag: str, variant: str, ratio: str) -> None:
+    """bench/step.py FLAG on the sphere: it prints the second variant's table and the paired ratio."""
+    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
+                        "--steps", "1", "--warmup-steps", "1", flag, "--threads", "1",
+                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert f"{variant} (medians" in r.stdout and ratio in r.stdout
+
+
 def test_statistics_are_profiled_beside_the_steps_after_the_stop(sphere, tmp_path, monkeypatch):
     """The bench's steps are those after densification stops (no statistics read); an "observe" variant's
     trainer reads and accumulates them every step; --observe prints their paired ratio."""
@@ -155,11 +164,7 @@ def test_statistics_are_profiled_beside_the_steps_after_the_stop(sphere, tmp_pat
     (plain, _, _), (observing, _, _) = runs
     assert calls and set(calls) == {id(observing.densifier)}
     assert not plain.densifier.observing(10**6 - 2, 10**6) and observing.densifier.state.count.max() > 0
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
-                        "--steps", "1", "--warmup-steps", "1", "--observe", "--threads", "1",
-                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "observe=True (medians" in r.stdout and "/ statistics read (before it), real step:" in r.stdout
+    _assert_pair_printed(sphere, tmp_path, "--observe", "observe=True", "/ statistics read (before it), real step:")
 
 
 def test_the_renders_nan_test_is_profiled_beside_training_renders(sphere, tmp_path, monkeypatch):
@@ -173,11 +178,7 @@ def test_the_renders_nan_test_is_profiled_beside_training_renders(sphere, tmp_pa
     runs = load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
                                 variants=({"check_finite": False}, {"check_finite": True}))
     assert [tr.render_checks for tr, _, _ in runs] == [False, True] and True in seen and False in seen
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
-                        "--steps", "1", "--warmup-steps", "1", "--check-finite", "--threads", "1",
-                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "check_finite=True (medians" in r.stdout and "/ the renders' NaN test, real step:" in r.stdout
+    _assert_pair_printed(sphere, tmp_path, "--check-finite", "check_finite=True", "/ the renders' NaN test, real step:")
 
 
 def test_balanced_lanes_are_profiled_beside_tile_order(sphere, tmp_path, monkeypatch):
@@ -192,8 +193,4 @@ def test_balanced_lanes_are_profiled_beside_tile_order(sphere, tmp_path, monkeyp
     load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
                          variants=({"balance": False}, {"balance": True}))
     assert set(seen) == {False, True} and _kernels.BALANCE == own
-    r = subprocess.run([sys.executable, str(ROOT / "bench" / "step.py"), str(sphere), "--surfels", "300",
-                        "--steps", "1", "--warmup-steps", "1", "--balance", "--threads", "1",
-                        "--out", str(tmp_path / "q")], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert "balance=True (medians" in r.stdout and "balanced lanes / tile order, real step:" in r.stdout
+    _assert_pair_printed(sphere, tmp_path, "--balance", "balance=True", "balanced lanes / tile order, real step:")
