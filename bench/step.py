@@ -149,7 +149,7 @@ def _variant_scope(kw: dict):
     """A context for one variant's steps: its "layout" (`_layout_scope`) and its "t_min", the rasterizer's
     transmittance stop (polgs.raster._project.T_MIN, 1e-4 as in 3DGS: an experiment, not a setting: the
     kernels read it when they are traced, so each value compiles its own and both stay cached), and its
-    "balance", whether the backward's lanes are balanced by work (polgs.raster._kernels.BALANCE, read the
+    "balance", whether the raster loops' lanes are balanced by work (polgs.raster._kernels.BALANCE, read the
     same way)."""
     from polgs.raster import _kernels
 
@@ -166,7 +166,7 @@ def _variant_scope(kw: dict):
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
     """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the keys
     "layout", a TileLayout, and "t_min", a transmittance stop, run that trainer's steps under them instead,
-    "balance" the rasterizer's backward lanes balanced or in tile order, "observe" true has its trainer read
+    "balance" the raster loops' lanes balanced or in tile order, "observe" true has its trainer read
     and accumulate density control's statistics every step, and "check_finite" true has its renders test the
     inputs for NaN/inf):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
@@ -298,7 +298,7 @@ def main() -> None:
                     "as training renders (no NaN test of the inputs) and with the rasterizer's NaN/inf test (a host "
                     "sync per render), with their paired ratio")
     ap.add_argument("--balance", action="store_true", help="profile each count twice, steps alternating: with "
-                    "the rasterizer's backward lanes in tile order and balanced by work (docs/raster.md \"Balanced "
+                    "the raster loops' lanes in tile order and balanced by work (docs/raster.md \"Balanced "
                     "lanes\"), with their paired ratio")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
@@ -315,10 +315,10 @@ def main() -> None:
         counts = [1000]  # seeds for the Trainer; the checkpoint then replaces them with its own surfels
     if args.threads:
         dr.set_thread_count(args.threads)
-    flags = (args.occlusion, args.layout, args.render_crop, args.t_min, args.observe, args.check_finite, args.balance)
-    if sum(map(bool, flags)) > 1:
-        sys.exit("bench/step.py: --occlusion, --layout, --render-crop, --t-min, --observe, --check-finite and "
-                 "--balance compare different things; give one of them")
+    compared = ("occlusion", "layout", "t_min", *PAIRS)
+    if sum(bool(getattr(args, f)) for f in compared) > 1:
+        sys.exit(f"bench/step.py: {', '.join('--' + f.replace('_', '-') for f in compared)} compare different "
+                 "things; give one of them")
     pair = next((f for f in PAIRS if getattr(args, f)), None)
     variants = ([{"occlusion": False}, {"occlusion": True, "occlusion_indirect": args.occlusion}] if args.occlusion
                 else [{"layout": parse_layout(t)} for t in args.layout.split(",")] if args.layout

@@ -70,7 +70,8 @@ Sizes and camera values are passed with ``dr.opaque``, so a new camera or N does
 bucket compiles once). Keep parameters as Dr.Jit-owned arrays: arrays wrapping numpy memory can be
 unaligned, and Dr.Jit compiles alignment-specialized kernel variants for them.
 NaN/inf inputs raise ValueError (unless ``render(..., check_finite=False)``); forward-mode AD (dr.forward)
-through the rasterizer is not implemented (reverse mode only). ``render(..., near=0.2)`` sets the near plane (world units);
+through the rasterizer is not implemented (reverse mode only). ``render(..., near=0.2)`` sets the near
+plane (world units);
 A tile lists a surfel only where its cut-off ellipse meets the tile (:func:`bin_tiles`).
 """
 
