@@ -290,20 +290,24 @@ def test_sigterm_during_fit_start_up_is_an_interrupt(data, tmp_path):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_a_signal_during_a_render_is_an_interrupt_and_the_render_resumes(scene, tmp_path, sig):
+    """The signal goes once view 0 is on disk, so it lands inside Mitsuba's render of a later view however
+    fast the machine is (a fixed sleep let a warm kernel cache finish all views first); the rerun renders
+    only the views the interrupted one did not finish."""
     ds = tmp_path / "ds"
-    args = ["--views", "2", "--width", "48", "--height", "48", "--spp", "512"]
+    args = ["--views", "12", "--width", "48", "--height", "48", "--spp", "1024"]
     p = subprocess.Popen(cmd("polsynth", "render", scene, "-o", ds, *args), stdout=subprocess.PIPE,
                          stderr=subprocess.PIPE, text=True, env=ENV, cwd=ROOT)
-    head = p.stderr.readline()
-    assert "rendering 2 of views 0:2" in head, head
-    time.sleep(0.3)  # inside Mitsuba's render of view 0
+    _wait_for(p, (ds / "views" / "0000.json").is_file, "view 0")
     p.send_signal(sig)
     out, err = p.communicate(timeout=300)
     assert p.returncode == 130 and "Traceback" not in err and "error" not in err, err
     assert "polsynth: interrupted; rerun the same command to resume" in err
     assert not list(ds.glob(".polgs-lock*"))
+    done = len(list((ds / "views").glob("*.json")))
+    assert 1 <= done < 12, done
     r = run("polsynth", "render", scene, "-o", ds, *args)
     assert r.returncode == 0 and "dataset complete" in r.stderr, r.stderr
+    assert f"rendering {12 - done} of views" in r.stderr, r.stderr
 
 
 # ---------------------------------------------------------------------------- messages (item 8)
