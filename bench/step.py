@@ -10,6 +10,7 @@
     python bench/step.py DATASET --observe                # each count without and with density control's statistics, paired
     python bench/step.py DATASET --check-finite           # each count without and with the renders' NaN test, paired
     python bench/step.py DATASET --balance                # each count with the raster's lanes in tile order and balanced, paired
+    python bench/step.py DATASET --sole-reader            # each count with the parameter leaves' unravels additive and plain, paired
 
 For each surfel count a Trainer is built on DATASET with n_init = N and density control off (so N
 stays fixed), and the iteration index is put past the warm-up (L_pol and the specular lobe on). With density
@@ -150,23 +151,27 @@ def _variant_scope(kw: dict):
     transmittance stop (polgs.raster._project.T_MIN, 1e-4 as in 3DGS: an experiment, not a setting: the
     kernels read it when they are traced, so each value compiles its own and both stay cached), and its
     "balance", whether the raster loops' lanes are balanced by work (polgs.raster._kernels.BALANCE, read the
-    same way)."""
+    same way), and its "sole_reader", whether the parameter leaves' unravels are plain-scatter permutations
+    (polgs.model.SOLE_READER, read the same way)."""
+    from polgs import model
     from polgs.raster import _kernels
 
-    own, own_balance = _kernels.T_MIN, _kernels.BALANCE
+    own, own_balance, own_sole = _kernels.T_MIN, _kernels.BALANCE, model.SOLE_READER
     _kernels.T_MIN = kw.get("t_min", own)
     _kernels.BALANCE = kw.get("balance", own_balance)
+    model.SOLE_READER = kw.get("sole_reader", own_sole)
     try:
         with _layout_scope(kw.get("layout")):
             yield
     finally:
-        _kernels.T_MIN, _kernels.BALANCE = own, own_balance
+        _kernels.T_MIN, _kernels.BALANCE, model.SOLE_READER = own, own_balance, own_sole
 
 
 def profile(dataset_dir, n: int, steps: int, warmup_steps: int, out_dir, checkpoint=None, variants=({},)):
     """Per variant (config fields by flat name, polgs.config.replace, e.g. {"occlusion": True}; the keys
     "layout", a TileLayout, and "t_min", a transmittance stop, run that trainer's steps under them instead,
-    "balance" the raster loops' lanes balanced or in tile order, "observe" true has its trainer read
+    "balance" the raster loops' lanes balanced or in tile order, "sole_reader" the parameter leaves'
+    unravels plain or additive, "observe" true has its trainer read
     and accumulate density control's statistics every step, and "check_finite" true has its renders test the
     inputs for NaN/inf):
     (trainer, StageTimer of the timed steps, [steps, 4] real steps), Dr.Jit's kernel history on meanwhile.
@@ -248,8 +253,9 @@ def paired(r0, r1) -> str:
 PAIRS = {"render_crop": ("--render-crop / full images", False),
          "observe": ("no statistics (after the stop) / statistics read (before it)", True),
          "check_finite": ("no NaN test (training) / the renders' NaN test", True),
-         "balance": ("balanced lanes / tile order", False)}
-SCOPED = ("layout", "t_min", "observe", "check_finite", "balance")  # variant keys that are not config fields (`_variant_scope`, `profile`)
+         "balance": ("balanced lanes / tile order", False),
+         "sole_reader": ("plain-scatter leaves / additive leaves", False)}
+SCOPED = ("layout", "t_min", "observe", "check_finite", "balance", "sole_reader")  # variant keys that are not config fields (`_variant_scope`, `profile`)
 
 
 def parse_t_min(text: str) -> list[float]:
@@ -300,6 +306,9 @@ def main() -> None:
     ap.add_argument("--balance", action="store_true", help="profile each count twice, steps alternating: with "
                     "the raster loops' lanes in tile order and balanced by work (docs/raster.md \"Balanced "
                     "lanes\"), with their paired ratio")
+    ap.add_argument("--sole-reader", action="store_true", help="profile each count twice, steps alternating: "
+                    "with the parameter leaves' unravels additive and as plain-scatter permutations "
+                    "(polgs._xp.unravel's sole_reader), with their paired ratio")
     ap.add_argument("--layout", default=None, help="comma-separated tile layouts T/G/KF/KB (or 'default', the "
                     "backend's): profile each count under each, steps alternating, with the paired ratio to the first")
     args = ap.parse_args()

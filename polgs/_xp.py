@@ -31,16 +31,24 @@ def safe_normalize(v):
     return v * dr.rsqrt(dr.maximum(dr.squared_norm(v), TINY))
 
 
-def unravel(cls, flat):
+def unravel(cls, flat, sole_reader: bool = False):
     """dr.unravel(cls, flat) (component k of entry i is flat[n i + k]) by one gather per component, so that
     gradients from every consumer of `flat` add up. Dr.Jit 1.5's dr.unravel writes its gradient over what
     other consumers of `flat` accumulated there (tests/test_unravel.py; docs/method.md "Gradients through
-    the flat arrays"): use this on arrays attached to the AD graph."""
+    the flat arrays"): use this on arrays attached to the AD graph.
+
+    sole_reader: the caller guarantees that this call is the only reader of `flat` on the AD graph (a
+    parameter leaf that one unravel per step reads): the gathers are declared a permutation
+    (`ReduceMode.Permute`: together they read every entry once), so their backward is a plain scatter
+    instead of the additive one (per-thread copies and their reduction on LLVM, atomics on CUDA). A second
+    reader's gradient would be overwritten, as with dr.unravel; tests/test_unravel.py checks a training
+    step's parameter gradients against the additive form."""
     import drjit as dr
 
     n = dr.size_v(cls)  # components per entry
     i = dr.arange(array_module(flat).UInt32, dr.width(flat) // n)
-    return cls(*(dr.gather(type(flat), flat, n * i + k) for k in range(n)))
+    mode = dr.ReduceMode.Permute if sole_reader else dr.ReduceMode.Auto
+    return cls(*(dr.gather(type(flat), flat, n * i + k, mode=mode) for k in range(n)))
 
 
 _SAME_NAME = ("sqrt", "maximum", "minimum", "abs", "cos", "sin", "floor", "log")  # identical in numpy and Dr.Jit

@@ -26,6 +26,9 @@ from .activation import color_to_dc, dc_to_color, expit, inverse_sigmoid, sigmoi
 
 GROUPS: dict[str, int] = {"means": 3, "quats": 4, "log_scales": 2, "opacity_logit": 1, "color_dc": 3,
                           "roughness_logit": 1, "indirect_raw": 3}
+# The parameter leaves' unravels are plain-scatter permutations (polgs._xp.unravel's sole_reader); False: the
+# additive form, the reference tests/test_unravel.py compares a training step's gradients with.
+SOLE_READER = True
 ROUGHNESS_INIT = 0.1  # initial GGX roughness of every surfel (mid-range for glossy dielectrics)
 
 
@@ -120,13 +123,15 @@ class SurfelModel:
     def activated(self) -> Activated:
         m = backend.ad()
         p = self.params
-        means = unravel(m.Array3f, p["means"])
-        quats = unravel(m.Array4f, p["quats"])
-        scales = dr.exp(unravel(m.Array2f, p["log_scales"]))
+        # each leaf is read here only, once per step: its unravel's backward is a plain scatter (polgs._xp)
+        leaf = lambda cls, k: unravel(cls, p[k], sole_reader=SOLE_READER)  # noqa: E731
+        means = leaf(m.Array3f, "means")
+        quats = leaf(m.Array4f, "quats")
+        scales = dr.exp(leaf(m.Array2f, "log_scales"))
         opac = sigmoid(p["opacity_logit"])
-        colors = dr.maximum(dc_to_color(unravel(m.Array3f, p["color_dc"])), 0.0)
+        colors = dr.maximum(dc_to_color(leaf(m.Array3f, "color_dc")), 0.0)
         return Activated(means, quats, scales, opac, colors, sigmoid(p["roughness_logit"]),
-                         unravel(m.Array3f, p["indirect_raw"]))
+                         leaf(m.Array3f, "indirect_raw"))
 
     def host_activated(self) -> dict[str, np.ndarray]:
         """Activated values on the host (for export and meshing)."""

@@ -194,3 +194,19 @@ def test_balanced_lanes_are_profiled_beside_tile_order(sphere, tmp_path, monkeyp
                          variants=({"balance": False}, {"balance": True}))
     assert set(seen) == {False, True} and _kernels.BALANCE == own
     _assert_pair_printed(sphere, tmp_path, "--balance", "balance=True", "balanced lanes / tile order, real step:")
+
+
+def test_the_leaves_plain_scatter_is_profiled_beside_the_additive_unravel(sphere, tmp_path, monkeypatch):
+    """A "sole_reader" variant runs its trainer's steps with the parameter leaves' unravels additive or plain
+    (the model sees it, the module's own setting is back afterwards); --sole-reader prints the ratio."""
+    from polgs import _xp, model
+
+    own = model.SOLE_READER
+    seen = []
+    real = _xp.unravel
+    monkeypatch.setattr(model, "unravel", lambda *a, **kw: (seen.append(kw.get("sole_reader")), real(*a, **kw))[1])
+    load("step").profile(sphere, 300, steps=1, warmup_steps=1, out_dir=tmp_path / "p",
+                         variants=({"sole_reader": False}, {"sole_reader": True}))
+    assert set(seen) == {False, True} and model.SOLE_READER == own
+    _assert_pair_printed(sphere, tmp_path, "--sole-reader", "sole_reader=True",
+                         "plain-scatter leaves / additive leaves, real step:")

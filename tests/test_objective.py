@@ -200,3 +200,32 @@ def test_the_step_gradient_is_the_sum_of_its_terms(small_sphere, tmp_path, resto
         assert np.abs(total[k] - want).max() <= 1e-4 * np.abs(want).max(), k
     curv = parts[names.index("curvature")]["quats"]
     assert np.abs(curv).max() > 0  # the curvature term alone moves the rotations (not vacuous)
+
+
+def test_the_parameter_leaves_plain_scatter_gives_the_additive_gradients(small_sphere, tmp_path, monkeypatch,
+                                                                           restore_threads):
+    """A training step's parameter gradients with the leaves' unravels as plain-scatter permutations
+    (polgs.model.SOLE_READER, the default) are those of the additive unravel, bit for bit: nothing else on
+    the AD graph reads a parameter leaf (polgs._xp.unravel's sole_reader)."""
+    import numpy as np
+
+    from polgs import model as M
+
+    cfg, run = settings(iterations=20, n_init=3000, threads=1)
+    tr = Trainer(small_sphere, tmp_path / "run", cfg, run, progress=False)
+    it = cfg.objective.warmup + 1  # every term on
+    dev, aops = tr.train_views(it)
+
+    def grads(sole: bool):
+        monkeypatch.setattr(M, "SOLE_READER", sole)
+        for p in tr.params.values():
+            dr.clear_grad(p)
+        r = tr.render_view(dev[0], it)
+        total, _ = Lo.objective(tr.cfg, it, r, dev[0], aops[0], tr.band_prior(dev[0]))
+        dr.backward(total)
+        return {k: np.array(dr.grad(p)) for k, p in tr.params.items()}
+
+    ref, fast = grads(False), grads(True)
+    for k in M.GROUPS:
+        assert np.abs(ref[k]).max() > 0, k  # every group is trained by this step (not vacuous)
+        np.testing.assert_array_equal(fast[k], ref[k], err_msg=k)

@@ -42,3 +42,22 @@ def test_unravel_is_dr_unravel_with_gradients_that_add_up():
                    "(if this passes, a Dr.Jit release fixed it: polgs._xp.unravel may go)")
 def test_dr_unravel_gradients_add_up():
     np.testing.assert_allclose(_grad(_uses(dr.unravel)), WANT)
+
+
+def test_a_sole_reader_unravel_is_the_additive_one_when_it_is_the_only_reader():
+    """unravel(..., sole_reader=True) (the parameter leaves' form: a plain-scatter backward) gives the additive
+    form's values and, with no other reader of the flat array, its gradients; a second reader's gradient is
+    overwritten, which is why only a leaf read once per step may use it (polgs.model.SurfelModel.activated)."""
+    m = backend.ad()
+    flat = m.Float(np.arange(12, dtype=np.float32))
+    for cls in (m.Array2f, m.Array3f, m.Array4f):
+        np.testing.assert_array_equal(np.array(unravel(cls, flat, sole_reader=True)), np.array(unravel(cls, flat)))
+    sole = lambda cls, y: unravel(cls, y, sole_reader=True)  # noqa: E731
+
+    def one_reader(m, y):
+        v = sole(m.Array3f, y)
+        return dr.sum(v.x * 3.0) + dr.sum(v.y * 2.0) + dr.sum(v.z * v.z)
+
+    want = np.array([[3.0, 2.0, 2.0 * (3 * i + 2) * 0.5] for i in range(4)]).reshape(-1)
+    np.testing.assert_allclose(_grad(one_reader), want)
+    assert not np.allclose(_grad(_uses(sole)), WANT)  # two readers: the plain scatter loses one's gradient
