@@ -67,11 +67,13 @@ def pack(xy, conic, opacity, plane, qmin, normal, feats, C, rank_of):
     kernel: a lane per surfel reads its inputs in place and scatters its row (on the CPU a packed
     scatter of a row is far cheaper than a gather per value: docs/raster.md "Memory traffic"). The
     first three feature channels ride in the otherwise unused 4th slots of g1..g3; channels 3.. go to
-    F [N * (C - 3)], also in rank order."""
+    F [N * P] (P = `_tail_width(C)`: a row padded to 2^k, written and read as one packet), also in rank
+    order."""
     m = _b.ad()
     N = dr.width(opacity)
+    P = _tail_width(C)
     G = dr.empty(m.Float, 16 * N)  # every row is written: no memset
-    F = dr.empty(m.Float, N * (C - 3)) if C > 3 else dr.zeros(m.Float, 1)
+    F = dr.empty(m.Float, N * P) if P else dr.zeros(m.Float, 1)
 
     def write(s):
         Fl, A4 = m.Float, m.Array4f
@@ -83,8 +85,9 @@ def pack(xy, conic, opacity, plane, qmin, normal, feats, C, rank_of):
         dr.scatter(G, A4(conic.z, opacity, qmin, f[0]), r4 + 1)
         dr.scatter(G, A4(plane.x, plane.y, plane.z, f[1]), r4 + 2)
         dr.scatter(G, A4(normal.x, normal.y, normal.z, f[2]), r4 + 3)
-        for c in range(3, C):
-            dr.scatter(F, dr.gather(Fl, feats, s * C + c), r * (C - 3) + (c - 3))
+        if P:
+            tail = [dr.gather(Fl, feats, s * C + c) for c in range(3, C)]
+            dr.scatter(F, m.ArrayXf(tail + [z] * (P - len(tail))) if P > 1 else tail[0], r)  # one packet
 
     s = dr.arange(m.UInt32, N)
     fused(s >= 0, write, s)
@@ -111,10 +114,22 @@ def per_entry(G, ids):
     return GE
 
 
+def _tail_width(C: int) -> int:
+    """Values per row of F, the feature channels 3..C-1: C - 3 padded to 2^k (0 when C <= 3)."""
+    return 1 << (C - 4).bit_length() if C > 3 else 0
+
+
 def _features(F, C, sid, g1, g2, g3):
-    """Feature channels of surfel ``sid``: 0..2 from the packed slots, the rest gathered from F."""
-    packed = (g1.w, g2.w, g3.w)
-    return [packed[c] if c < 3 else dr.gather(type(g1.w), F, sid * (C - 3) + (c - 3)) for c in range(C)]
+    """Feature channels of surfel ``sid``: 0..2 from the packed slots, the rest from F's row (one packet)."""
+    packed = [g1.w, g2.w, g3.w][:C]
+    P = _tail_width(C)
+    if not P:
+        return packed
+    if P == 1:
+        return packed + [dr.gather(type(g1.w), F, sid)]
+    m = _b.ad()
+    row = dr.gather(m.ArrayXf, F, sid, shape=(P, dr.width(sid)))
+    return packed + [row[k] for k in range(C - 3)]
 
 
 # Balanced lanes (docs/raster.md "Balanced lanes"): the loops' lanes take the tiles in the order of their
