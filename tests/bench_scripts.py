@@ -2,6 +2,7 @@
 
 import importlib.util
 import os
+import sys
 from pathlib import Path
 
 from analytic_scene import make_sphere_dataset
@@ -13,6 +14,7 @@ def load(name: str):
     """bench/<name>.py as a module (its main() is not run)."""
     spec = importlib.util.spec_from_file_location(f"bench_{name}", ROOT / "bench" / f"{name}.py")
     mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod  # registered first, as an import would: dataclasses look their module up
     spec.loader.exec_module(mod)
     return mod
 
