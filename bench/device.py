@@ -229,13 +229,10 @@ def fit_figures(run_dir: Path) -> dict:
     if log.is_file():
         rows = [json.loads(x) for x in log.read_text().splitlines() if x.strip().startswith("{")]
         rows = [r for r in rows if "it_per_s" in r]
-        if rows:
-            out["last_log"] = {k: rows[-1][k] for k in ("iteration", "surfels", "it_per_s")}
-            prev, t = 0, 0.0
-            for r in rows:  # each line's rate covers the iterations since the line before
-                t += (r["iteration"] - prev) / max(r["it_per_s"], 1e-9)
-                prev = r["iteration"]
-            out["last_log"]["seconds_logged"] = t
+        if rows:  # a line's it_per_s is the mean rate since the fit (re)started, not since the line before
+            last = rows[-1]
+            out["last_log"] = {k: last[k] for k in ("iteration", "surfels", "it_per_s")}
+            out["last_log"]["seconds_logged"] = last["iteration"] / max(last["it_per_s"], 1e-9)
     return out
 
 
@@ -246,8 +243,8 @@ def fit_line(fig: dict) -> str:
         parts.append(f"train {s['train_seconds']:.1f} s, {s['iterations']} it, {s['surfels']} surfels")
     elif "last_log" in fig:
         ll = fig["last_log"]
-        parts.append(f"cut short at iteration {ll['iteration']} ({ll['seconds_logged']:.0f} s logged, "
-                     f"{ll['it_per_s']:.1f} it/s at the end, {ll['surfels']} surfels)")
+        parts.append(f"cut short at iteration {ll['iteration']} after {ll['seconds_logged']:.0f} s of training "
+                     f"({ll['it_per_s']:.1f} it/s on average, {ll['surfels']} surfels)")
     met = fig.get("metrics")
     if met:
         parts.append(", ".join(f"{k} {v:.4g}" for k, v in met.items()))

@@ -85,8 +85,9 @@ def test_a_fit_cut_short_reports_where_it_got(tmp_path):
             {"iteration": 150, "surfels": 25000, "it_per_s": 20.0}]
     (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
     fig = D.fit_figures(run)
-    assert fig["last_log"] == {"iteration": 150, "surfels": 25000, "it_per_s": 20.0, "seconds_logged": 10.0}
-    assert D.fit_line(fig).startswith("cut short at iteration 150 (10 s logged, 20.0 it/s at the end")
+    # it_per_s is the mean rate since the start (polgs.fit.Trainer.run): 150 iterations at 20 it/s took 7.5 s
+    assert fig["last_log"] == {"iteration": 150, "surfels": 25000, "it_per_s": 20.0, "seconds_logged": 7.5}
+    assert D.fit_line(fig).startswith("cut short at iteration 150 after 8 s of training (20.0 it/s on average")
     (run / "fit_summary.json").write_text(json.dumps({"train_seconds": 12.5, "iterations": 200, "surfels": 26000}))
     (run / "metrics.json").write_text(json.dumps({"normal_mae_deg": 1.5, "aop_err_deg": 2.25, "views": 4}))
     assert D.fit_line(D.fit_figures(run)) == ("train 12.5 s, 200 it, 26000 surfels; normal_mae_deg 1.5, "
