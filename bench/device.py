@@ -278,8 +278,11 @@ def cmd_run(args) -> int:
         env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
     else:
         env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    if args.backend:
-        env["POLGS_BACKEND"] = args.backend
+    # CUDA unless told otherwise: polgs.backend's "auto" looks for libcuda where ldconfig lists it, and a device
+    # container may keep the driver elsewhere (Dr.Jit finds it on its loader path all the same)
+    backend = args.backend or (None if args.smoke else "cuda")
+    if backend:
+        env["POLGS_BACKEND"] = backend
     log = out / "device.log"
     log.write_text("")
     R = Runner(log, args.deadline_s, env)
@@ -339,6 +342,7 @@ def cmd_run(args) -> int:
             continue
         fit = R.run(Stage(f"fit {res}²", 120 if smoke else 420,
                           [py, "-m", "polgs.cli", "fit", str(data), "-o", str(run), "--force", "--mesh", "none",
+                           *(["--backend", backend] if backend else []),
                            *(["--iterations", str(iters)] if iters else [])]), min_s=30)
         if fit.status == "ok":
             ev = R.run(Stage(f"eval {res}²", 60, [py, "-m", "polgs.cli", "eval", str(run), "--gt", str(data)]))
@@ -380,7 +384,11 @@ print("libLLVM >= 16", find_libllvm())
 import drjit as dr
 print("drjit", dr.__version__, "cuda", dr.has_backend(dr.JitBackend.CUDA), "llvm", dr.has_backend(dr.JitBackend.LLVM))
 from polgs import backend as B
-print("backend", B.backend())
+try:
+    print("backend", B.backend())
+except Exception as e:  # polgs.errors.BackendError: no such backend here
+    print("backend none:", e)
+    raise SystemExit(1)
 """
 
 
@@ -393,7 +401,8 @@ def main(argv=None) -> int:
     r.add_argument("--out", default=None, help="folder for device.log / device.md (default: $OUT)")
     r.add_argument("--work", default="/tmp/polgs-device-work", help="scratch folder: datasets, runs, packages")
     r.add_argument("--deadline-s", type=float, default=540.0, help="all stages together (default 540 s)")
-    r.add_argument("--backend", choices=("llvm", "cuda"), default=None, help="POLGS_BACKEND (default: auto)")
+    r.add_argument("--backend", choices=("llvm", "cuda"), default=None,
+                   help="POLGS_BACKEND for every stage (default: cuda; with --smoke, auto)")
     r.add_argument("--variant", choices=VARIANTS, default=None,
                    help="Mitsuba variant for the renders (default: the first of these that renders)")
     r.add_argument("--only", default=None,
