@@ -340,6 +340,7 @@ def cmd_run(args) -> int:
             step.figures = tail_lines(step.output, r"^real Trainer\.step|^rasterizer alone|^N=", 4)
         if not want_fit:
             continue
+        shutil.rmtree(run, ignore_errors=True)  # no figures of an earlier call's fit left to be read as this one's
         fit = R.run(Stage(f"fit {res}²", 120 if smoke else 420,
                           [py, "-m", "polgs.cli", "fit", str(data), "-o", str(run), "--force", "--mesh", "none",
                            *(["--backend", backend] if backend else []),
