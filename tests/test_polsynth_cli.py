@@ -106,11 +106,13 @@ def _bad(tmp_path):
         "unwritable": ([ok, "-o", tmp_path / "afile" / "sub"], "cannot write"),
         "bad_variant": ([ok, "-o", tmp_path / "o6", "--variant", "scalar_rgb"], "not polarized"),
         "bad_range": ([ok, "-o", tmp_path / "o7", "--views", 2, "--views-range", "1:5"], "outside"),
+        "scalar_variant": ([ok, "-o", tmp_path / "o8", "--variant", "scalar_spectral_polarized"],
+                           "'scalar_spectral_polarized' is a scalar variant; polsynth renders with a JIT one: "),
     }
 
 
 @pytest.mark.parametrize("case", ["missing", "malformed", "unknown_plugin", "no_shapes", "missing_mesh",
-                                  "unwritable", "bad_variant", "bad_range"])
+                                  "unwritable", "bad_variant", "bad_range", "scalar_variant"])
 def test_bad_input_one_line(tmp_path, case, capsys):
     args, needle = _bad(tmp_path)[case]
     rc = run_cli("render", *args, *SMALL)
