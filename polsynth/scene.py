@@ -43,16 +43,16 @@ def _mitsuba():
 
 
 def variant_problem(variant: str) -> str | None:
-    """Why `variant` cannot render a polsynth dataset (unknown to this Mitsuba, or not polarized), else None."""
+    """Why `variant` cannot render a polsynth dataset (unknown to this Mitsuba, not polarized, or scalar), else None."""
     mi = _mitsuba()
     # polsynth traces its rays as arrays (one lane per pixel): a JIT variant (llvm_*, cuda_*), not a scalar one
-    polarized = [v for v in mi.variants() if "polarized" in v and not v.startswith("scalar_")]
+    usable = [v for v in mi.variants() if "polarized" in v and not v.startswith("scalar_")]
     if variant not in mi.variants():
-        return f"{variant!r} is not a variant of this Mitsuba build; its polarized ones: {', '.join(polarized)}"
+        return f"{variant!r} is not a variant of this Mitsuba build; its polarized ones: {', '.join(usable)}"
     if "polarized" not in variant:
-        return f"{variant!r} is not polarized; polsynth needs one of {', '.join(polarized)}"
+        return f"{variant!r} is not polarized; polsynth needs one of {', '.join(usable)}"
     if variant.startswith("scalar_"):
-        return f"{variant!r} is a scalar variant; polsynth renders with a JIT one: {', '.join(polarized)}"
+        return f"{variant!r} is a scalar variant; polsynth renders with a JIT one: {', '.join(usable)}"
     return None
 
 
