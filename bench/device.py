@@ -35,6 +35,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from polgs.summary import read_log  # noqa: E402  (stdlib only: importable before the wheels are unzipped)
 
 # cp312 wheels the device lacks, at the versions this machine runs (pip list here); tyro's two dependencies
 # that are not on the device ride along.
@@ -157,10 +160,10 @@ class Runner:
         limit = min(st.limit_s, self.left())
         if limit < min_s:
             st.status = f"skipped ({self.left():.0f} s left of the deadline)"
-            self._write(f"\n=== {st.name}: {st.status}\n")
+            self.write(f"\n=== {st.name}: {st.status}\n")
             return st
         shown = ["<script>" if "\n" in a else a for a in st.argv]
-        self._write(f"\n=== {st.name} (limit {limit:.0f} s): {' '.join(shown)}\n")
+        self.write(f"\n=== {st.name} (limit {limit:.0f} s): {' '.join(shown)}\n")
         t0 = self.clock()
         chunks = []
         try:
@@ -168,7 +171,7 @@ class Runner:
                                  start_new_session=True)
         except OSError as e:
             st.status, st.output = f"could not start ({e})", ""
-            self._write(st.status + "\n")
+            self.write(st.status + "\n")
             return st
         timed_out = False
         try:
@@ -184,7 +187,7 @@ class Runner:
                         break
                     text = data.decode(errors="replace")
                     chunks.append(text)
-                    self._write(text)
+                    self.write(text)
         finally:
             if p.poll() is None:  # an interrupt first: a fit saves its checkpoint and exits 130
                 os.killpg(p.pid, signal.SIGINT)
@@ -197,10 +200,10 @@ class Runner:
                      "ok" if p.returncode == 0 else f"failed (rc {p.returncode})")
         st.seconds = self.clock() - t0
         st.output = "".join(chunks)
-        self._write(f"=== {st.name}: {st.status} in {st.seconds:.1f} s\n")
+        self.write(f"=== {st.name}: {st.status} in {st.seconds:.1f} s\n")
         return st
 
-    def _write(self, text: str) -> None:
+    def write(self, text: str) -> None:
         with open(self.log, "a") as f:
             f.write(text)
         sys.stdout.write(text)
@@ -226,9 +229,8 @@ def fit_figures(run_dir: Path) -> dict:
         out["metrics"] = {k: met[k] for k in ("normal_mae_deg", "aop_err_deg", "aop_flip_frac", "psnr_s0",
                                               "chamfer_rel") if k in met}
     log = run_dir / "log.jsonl"
-    if log.is_file():
-        rows = [json.loads(x) for x in log.read_text().splitlines() if x.strip().startswith("{")]
-        rows = [r for r in rows if "it_per_s" in r]
+    if log.is_file():  # a fit killed at the deadline may leave a partial last line: read_log skips it
+        rows = [r for r in read_log(log)[0] if "it_per_s" in r]
         if rows:  # a line's it_per_s is the mean rate since the fit (re)started, not since the line before
             last = rows[-1]
             out["last_log"] = {k: last[k] for k in ("iteration", "surfels", "it_per_s")}
@@ -270,14 +272,12 @@ def cmd_run(args) -> int:
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    installed = []
+    installed, paths = [], [str(ROOT)]
     wheel_dir = ROOT / ".whl"
     if wheel_dir.is_dir() and any(wheel_dir.glob("*.whl")):
-        site = work / "site"
-        installed = install(wheel_dir, site)
-        env["PYTHONPATH"] = os.pathsep.join([str(site), str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
-    else:
-        env["PYTHONPATH"] = os.pathsep.join([str(ROOT), env.get("PYTHONPATH", "")]).rstrip(os.pathsep)
+        installed = install(wheel_dir, work / "site")
+        paths.insert(0, str(work / "site"))
+    env["PYTHONPATH"] = os.pathsep.join(paths + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     # CUDA unless told otherwise: polgs.backend's "auto" looks for libcuda where ldconfig lists it, and a device
     # container may keep the driver elsewhere (Dr.Jit finds it on its loader path all the same)
     backend = args.backend or (None if args.smoke else "cuda")
@@ -287,7 +287,7 @@ def cmd_run(args) -> int:
     log.write_text("")
     R = Runner(log, args.deadline_s, env)
     if installed:
-        R._write("wheels:\n" + "\n".join("  " + x for x in installed) + "\n")
+        R.write("wheels:\n" + "\n".join("  " + x for x in installed) + "\n")
     py = sys.executable
     smoke = args.smoke
     # (image size, views, spp, iterations: None = the default schedule)

@@ -83,7 +83,8 @@ def test_a_fit_cut_short_reports_where_it_got(tmp_path):
     run.mkdir()
     rows = [{"iteration": 50, "surfels": 20000, "it_per_s": 10.0}, {"note": "no rate"},
             {"iteration": 150, "surfels": 25000, "it_per_s": 20.0}]
-    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + "\n")
+    # the last line cut off mid-record, as a fit killed at the deadline leaves it
+    (run / "log.jsonl").write_text("\n".join(json.dumps(r) for r in rows) + '\n{"iteration": 200, "surf')
     fig = D.fit_figures(run)
     # it_per_s is the mean rate since the start (polgs.fit.Trainer.run): 150 iterations at 20 it/s took 7.5 s
     assert fig["last_log"] == {"iteration": 150, "surfels": 25000, "it_per_s": 20.0, "seconds_logged": 7.5}
